@@ -1,0 +1,205 @@
+"""Controller parameters: one frozen dataclass with documented defaults and units.
+
+Scenario files carry a ``controller`` table whose keys override these defaults
+(:meth:`ControllerConfig.from_overrides`). Frames: world frame; units m, rad, s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """All parameters of one robot's controller (nominal state, MPC-CLF, filter, deadlock)."""
+
+    # --- timing / horizon ------------------------------------------------------------
+    dt: float = 0.1
+    """Control period and MPC discretisation step, s."""
+    horizon: int = 12
+    """MPC horizon, steps (>= 10)."""
+
+    # --- limits of the planning model (paper eq. 1) ------------------------------------
+    v_min: float = 0.0
+    """Lowest forward speed, m/s (0: the planner never reverses)."""
+    v_max: float = 0.8
+    """Highest forward speed, m/s."""
+    a_min: float = -1.5
+    """Strongest deceleration, m/s^2 (negative)."""
+    a_max: float = 1.0
+    """Strongest acceleration, m/s^2."""
+    omega_max: float = 1.5
+    """Yaw-rate bound |omega| <= omega_max, rad/s."""
+
+    # --- MPC-CLF (paper eq. 3) ---------------------------------------------------------
+    beta: float = 0.8
+    """CLF decay rate: V(e_{k+1}) <= (1 - beta*dt) V(e_k), 1/s."""
+    weight_a: float = 1.0
+    """Control-effort weight on a^2, s^4/m^2."""
+    weight_omega: float = 0.3
+    """Control-effort weight on omega^2, s^2/rad^2."""
+    clf_weight_pos: float = 1.0
+    """CLF weight on position error, 1/m^2 (V = e^T P e)."""
+    clf_weight_heading: float = 0.1
+    """CLF weight on heading error (wrapped), 1/rad^2."""
+    clf_weight_speed: float = 0.2
+    """CLF weight on speed error, s^2/m^2."""
+    clf_lookahead_m: float = 0.3
+    """The CLF position error is taken at a point this far ahead of the robot centre
+    (and of the nominal one), so a unicycle can decrease a lateral error by steering, m.
+    0 gives the paper's plain V = e^T P e."""
+    slack_penalty: float = 1.0e4
+    """Penalty on the CLF slack, per unit of V (quadratic and linear)."""
+    slack_active_tol: float = 1.0e-4
+    """Slack above this counts as "slack active" (units of V)."""
+    terminal_weight: float = 0.0
+    """Weight on V at the end of the horizon (0: the paper's pure control-effort cost)."""
+    solver: str = "sqp-daqp"
+    """MPC solver: "sqp-daqp" (CasADi sqpmethod + DAQP, default), "sqp-qrqp",
+    "sqp-osqp", "ipopt" (warm-started IPOPT). See agent.mpc for measurements."""
+    sqp_max_iter: int = 6
+    """SQP iterations per control step (real-time iteration style; warm-started)."""
+    ipopt_max_iter: int = 60
+    """IPOPT iteration cap."""
+    plan_speed_tol: float = 1.0e-3
+    """A returned plan whose speeds leave [v_min, v_max] by more than this is rejected
+    (braking instead), m/s."""
+    solve_deadline_s: float = 0.05
+    """A solve slower than this is 'late': its result is replaced by braking, s."""
+
+    # --- nominal state / reference -------------------------------------------------------
+    neighbour_weight: float = 1.0
+    """Weight c_ij of every neighbour j in the nominal-state mean (paper c_ij)."""
+    leader_weight: float = 1.0
+    """Weight s_i of the leader's reference for robots that hear it."""
+    cruise_speed: float = 0.5
+    """Reference speed along waypoints for per-robot-goal scenarios, m/s (formations use
+    the formation's own cruise speed)."""
+    goal_slowdown_m: float = 1.0
+    """The reference speed ramps to zero over this distance before the goal, m."""
+    reference_max_lead_m: float = 1.5
+    """The leader's reference stops advancing when it is this far ahead of the leader
+    (full speed up to half of it), so it never runs away from a blocked formation, m."""
+    plan_max_age_s: float = 0.5
+    """A neighbour's published plan older than this is ignored (constant velocity used), s."""
+
+    # --- radii / safety -------------------------------------------------------------------
+    sensing_radius_m: float = 3.0
+    """Neighbours and scan points beyond this distance are ignored, m."""
+    safety_distance_m: float = 0.6
+    """Minimum centre-to-centre distance between robots, m."""
+    obstacle_clearance_m: float = 0.35
+    """Minimum distance from a robot centre to an obstacle surface, m."""
+    cbf_margin_m: float = 0.05
+    """Extra distance the filter keeps to cover the sampled-data (zero-order hold) gap, m."""
+    cbf_alpha: float = 2.0
+    """Class-K gain alpha(h) = cbf_alpha*h of the CBF condition, 1/s."""
+    cbf_brake_decel: float = 1.0
+    """Deceleration assumed in the braking-distance barrier, m/s^2 (<= -a_min)."""
+    filter_max_constraints: int = 12
+    """Most binding CBF constraints kept in the filter QP (nearest first)."""
+    filter_weight_omega: float = 0.25
+    """Relative weight of omega vs a in the filter's ||u - u_nom||^2 (s^2/rad^2 per s^4/m^2)."""
+
+    # --- perception ------------------------------------------------------------------------
+    neighbour_removal_radius_m: float = 0.45
+    """Scan points within this distance of a known neighbour centre are that neighbour, m."""
+    scan_voxel_m: float = 0.1
+    """Scan down-sampling grid size, m."""
+    max_obstacle_points: int = 64
+    """Most obstacle points handed to the filter (nearest kept)."""
+    cluster_gap_m: float = 0.3
+    """Points closer than this belong to one cluster, m."""
+    cluster_match_m: float = 0.5
+    """Largest centroid jump between scans for a cluster to be the same object, m."""
+    obstacle_speed_max: float = 2.0
+    """Cluster velocity estimates above this are rejected as mismatches, m/s."""
+    velocity_smoothing: float = 0.5
+    """Exponential smoothing factor of cluster velocities (0: none, ->1: slow)."""
+    static_speed_m_s: float = 0.08
+    """Cluster speeds below this are reported as zero (static), m/s."""
+
+    # --- deadlock (paper III.D) -------------------------------------------------------------
+    deadlock_resolution: bool = True
+    """Enable event-triggered deadlock resolution."""
+    deadlock_speed_m_s: float = 0.05
+    """The robot counts as 'not moving' below this speed, m/s."""
+    deadlock_clf_min: float = 0.05
+    """The robot 'wants to move' when V exceeds this (units of V)."""
+    deadlock_detect_s: float = 1.5
+    """'Wants to move, cannot' must last this long to count as a deadlock, s."""
+    deadlock_hold_s: float = 2.0
+    """The rotated nominal state is held this long, s."""
+    deadlock_rotation_rad: float = math.pi / 3.0
+    """Rotation angle of T (positive: counter-clockwise on every robot), rad."""
+    deadlock_resolve_speed_m_s: float = 0.15
+    """Moving again faster than this counts as resolved, m/s."""
+    deadlock_resolve_drop: float = 0.2
+    """A relative drop of V by this fraction since detection also counts as resolved."""
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.dt <= 0:
+            problems.append("dt must be > 0")
+        if self.horizon < 2:
+            problems.append("horizon must be >= 2")
+        if not self.v_min <= self.v_max:
+            problems.append("v_min must be <= v_max")
+        if not self.a_min < 0 < self.a_max:
+            problems.append("need a_min < 0 < a_max")
+        if self.omega_max <= 0:
+            problems.append("omega_max must be > 0")
+        if not 0 < self.beta * self.dt < 1:
+            problems.append("need 0 < beta*dt < 1")
+        if self.cbf_brake_decel <= 0 or self.cbf_brake_decel > -self.a_min + 1e-9:
+            problems.append("need 0 < cbf_brake_decel <= -a_min")
+        if self.solver not in SOLVERS:
+            problems.append(f"solver must be one of {SOLVERS}")
+        if problems:
+            raise ValueError("invalid ControllerConfig: " + "; ".join(problems))
+
+    @classmethod
+    def from_overrides(cls, overrides: Mapping[str, Any] | None = None) -> "ControllerConfig":
+        """Defaults with ``overrides`` applied; unknown keys raise ``ValueError``.
+
+        Values are coerced to the field's type (int/float/bool/str) so TOML ``1`` works for
+        a float field; a bool is not accepted for a numeric field.
+        """
+        overrides = dict(overrides or {})
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - set(fields))
+        if unknown:
+            raise ValueError(
+                f"unknown controller key(s) {unknown}; valid keys: {sorted(fields)}"
+            )
+        defaults = cls()
+        coerced = {k: _coerce(k, v, type(getattr(defaults, k))) for k, v in overrides.items()}
+        return dataclasses.replace(defaults, **coerced)
+
+    def replace(self, **changes: Any) -> "ControllerConfig":
+        """A copy with ``changes`` applied (same validation as :meth:`from_overrides`)."""
+        return self.__class__.from_overrides({**dataclasses.asdict(self), **changes})
+
+
+SOLVERS = ("sqp-daqp", "sqp-qrqp", "sqp-osqp", "ipopt")
+
+
+def _coerce(key: str, value: Any, kind: type) -> Any:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"controller key {key!r} needs a bool, got {value!r}")
+        return value
+    if kind in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"controller key {key!r} needs a number, got {value!r}")
+        if kind is int and float(value) != int(value):
+            raise ValueError(f"controller key {key!r} needs an integer, got {value!r}")
+        return kind(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise ValueError(f"controller key {key!r} needs a string, got {value!r}")
+        return value
+    return value

@@ -1,0 +1,101 @@
+"""Event-triggered deadlock resolution (paper section III.D).
+
+Detection: the paper's E_i < 0, "the CLF says move, the robot does not": speed below
+``deadlock_speed_m_s`` while V(e) (the formation/goal error cost) exceeds
+``deadlock_clf_min``, sustained for ``deadlock_detect_s``. A robot at its goal has V ~ 0
+and is never flagged.
+
+Resolution: the nominal state is replaced by x̃ = T (x̂ - x) + x, T rotating the position
+error by ``deadlock_rotation_rad`` in the same sense on every robot (so a symmetric jam
+breaks: every robot sidesteps to the same hand), held for ``deadlock_hold_s``. One
+perturbation per occurrence; a new occurrence needs the stuck condition to last
+``deadlock_detect_s`` again after the hold. A detection counts as resolved once the robot
+moves again (speed above ``deadlock_resolve_speed_m_s``) or V has dropped by
+``deadlock_resolve_drop`` of its value at detection. With resolution disabled the
+detector still runs and counts (for comparison runs), but nothing is perturbed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.config import ControllerConfig
+
+
+@dataclass(frozen=True)
+class DeadlockStatus:
+    """active: the rotated nominal state is in use now. detected: a detection this tick."""
+
+    active: bool
+    detected: bool
+    detections: int
+    resolutions: int
+    stuck_s: float
+
+
+class DeadlockResolver:
+    """Detector + fixed-sense rotation of the nominal state. Call ``update`` every tick."""
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self.config = config
+        phi = config.deadlock_rotation_rad
+        self.rotation = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
+        self.detections = 0
+        self.resolutions = 0
+        self._stuck_since: float | None = None
+        self._active_until: float | None = None
+        self._armed_from = -np.inf
+        self._awaiting = False
+        self._clf_at_detection = 0.0
+
+    def active_at(self, t: float) -> bool:
+        return self._active_until is not None and t < self._active_until
+
+    def update(self, t: float, speed: float, clf: float) -> DeadlockStatus:
+        """Advance the detector with this tick's speed (m/s) and unperturbed V at time t s."""
+        cfg = self.config
+        speed = abs(float(speed)) if np.isfinite(speed) else 0.0
+        clf = float(clf) if np.isfinite(clf) else 0.0
+        if self._awaiting and (
+            speed > cfg.deadlock_resolve_speed_m_s
+            or clf < (1.0 - cfg.deadlock_resolve_drop) * self._clf_at_detection
+        ):
+            self.resolutions += 1
+            self._awaiting = False
+        if self._active_until is not None and t >= self._active_until:
+            self._active_until = None
+            self._armed_from = t  # the next occurrence is timed from the end of the hold
+        stuck = speed < cfg.deadlock_speed_m_s and clf > cfg.deadlock_clf_min
+        detected = False
+        if stuck and not self.active_at(t) and t >= self._armed_from:
+            if self._stuck_since is None:
+                self._stuck_since = t
+            if t - self._stuck_since >= cfg.deadlock_detect_s - 1e-9:
+                detected = True
+                self.detections += 1
+                self._awaiting = True
+                self._clf_at_detection = clf
+                self._stuck_since = None
+                if cfg.deadlock_resolution:
+                    self._active_until = t + cfg.deadlock_hold_s
+                else:
+                    self._armed_from = t + cfg.deadlock_hold_s
+        elif not stuck:
+            self._stuck_since = None
+        stuck_s = 0.0 if self._stuck_since is None else t - self._stuck_since
+        return DeadlockStatus(
+            active=self.active_at(t),
+            detected=detected,
+            detections=self.detections,
+            resolutions=self.resolutions,
+            stuck_s=stuck_s,
+        )
+
+    def perturb(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
+        """x̃ = T (x̂ - x) + x for nominal states xhat (T, 4); only the position part rotates."""
+        out = np.array(xhat, dtype=float, copy=True)
+        err = out[:, 0:2] - np.asarray(x, dtype=float)[0:2]
+        out[:, 0:2] = err @ self.rotation.T + np.asarray(x, dtype=float)[0:2]
+        return out

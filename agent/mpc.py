@@ -1,0 +1,302 @@
+"""MPC-CLF (paper eq. 3) on the unicycle-with-speed planning model, with CasADi.
+
+    min   dt Σ_k (w_a a_k^2 + w_ω ω_k^2) + ρ Σ_k (s_k + s_k^2) + w_T V(e_N)
+    s.t.  x_{k+1} = step(x_k, u_k)                    (agent.dynamics, single shooting)
+          V(e_{k+1}) <= (1 - β dt) V(e_k) + s_k,  s_k >= 0   (discrete CLF, softened)
+          v_min <= v_{k+1} <= v_max,  u_min <= u_k <= u_max
+
+e_k = x_k - x̂_k with the nominal state's future x̂_k (from neighbours' plans or constant
+velocity, computed by the caller). The CLF is V = P_p |q - q̂|^2 + P_θ 2(1 - cos(θ - θ̂))
++ P_v (v - v̂)^2 with q = p + L (cos θ, sin θ) a point L m ahead of the robot: for L = 0
+it is the paper's V = e^T P e; L > 0 lets a unicycle decrease the lateral error by
+steering, which keeps the hard CLF feasible far more often (the heading term is the
+smooth wrapped form of the squared angle error).
+
+Solvers (``ControllerConfig.solver``):
+  "sqp-daqp"  CasADi sqpmethod (exact Hessian, regularised) with the dual active-set QP
+              solver DAQP, a few warm-started iterations (default: fastest and steady);
+  "sqp-qrqp"  the same with CasADi's qrqp (fast median, long active-set tails);
+  "sqp-osqp"  the same with OSQP (ADMM);
+  "ipopt"     interior point, warm-started.
+Every solver is built and solved once at construction so the first control step has no
+cold-start spike. A failed, non-finite or late solve gives the braking plan.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from agent import dynamics
+from agent.config import ControllerConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    """One MPC solve. World frame, SI units.
+
+    u: (2,) first input (a m/s^2, omega rad/s). inputs: (N, 2). states: (N+1, 4) predicted.
+    clf: V(e_0) now. effort: the control-effort cost J_CLF of the plan.
+    slack: largest CLF slack (units of V); slack_active: slack > tolerance.
+    fallback: the braking plan replaced the solution (reason in ``status``).
+    """
+
+    u: np.ndarray
+    inputs: np.ndarray
+    states: np.ndarray
+    clf: float
+    effort: float
+    slack: float
+    slack_active: bool
+    fallback: bool
+    status: str
+    solve_ms: float
+
+
+def clf_value(x, xhat, config: ControllerConfig, xp=np):
+    """V(e) for state x and nominal xhat (4,) each; numpy or casadi (``xp``)."""
+    L = config.clf_lookahead_m
+    qx = x[0] + L * xp.cos(x[2]) - (xhat[0] + L * xp.cos(xhat[2]))
+    qy = x[1] + L * xp.sin(x[2]) - (xhat[1] + L * xp.sin(xhat[2]))
+    return (
+        config.clf_weight_pos * (qx**2 + qy**2)
+        + config.clf_weight_heading * 2.0 * (1.0 - xp.cos(x[2] - xhat[2]))
+        + config.clf_weight_speed * (x[3] - xhat[3]) ** 2
+    )
+
+
+def braking_plan(x0: np.ndarray, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(inputs (N,2), states (N+1,4)): strongest allowed deceleration to v_min, no turning."""
+    N, dt = config.horizon, config.dt
+    x0 = np.where(np.isfinite(x0), x0, 0.0)
+    inputs = np.zeros((N, 2))
+    v = float(x0[3])
+    for k in range(N):
+        a = float(np.clip((config.v_min - v) / dt, config.a_min, config.a_max))
+        inputs[k, 0] = a
+        v += a * dt
+    return inputs, dynamics.rollout(x0, inputs, dt)
+
+
+class MpcClf:
+    """The MPC-CLF of one robot: fixed structure, built once, warm-started every solve."""
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self.config = config
+        self.N = config.horizon
+        self._build()
+        self._prev_w: np.ndarray | None = None
+        self._prev_lam_g: np.ndarray | None = None
+        self._prev_lam_x: np.ndarray | None = None
+        self._warm_up()
+
+    # --- construction ------------------------------------------------------------------------
+    def _build(self) -> None:
+        cfg, N, dt = self.config, self.N, self.config.dt
+        U = ca.SX.sym("U", 2, N)
+        S = ca.SX.sym("S", N)
+        x0 = ca.SX.sym("x0", 4)
+        Xhat = ca.SX.sym("Xhat", 4, N + 1)
+        x = x0
+        v_rows, clf_rows = [], []
+        v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
+        effort = 0
+        for k in range(N):
+            u = U[:, k]
+            effort += dt * (cfg.weight_a * u[0] ** 2 + cfg.weight_omega * u[1] ** 2)
+            x = dynamics.step(x, u, dt, ca)
+            v_rows.append(x[3])
+            v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
+            clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
+            v_prev = v_next
+        slack_cost = cfg.slack_penalty * (ca.sum1(S) + ca.sumsqr(S))
+        objective = effort + slack_cost + cfg.terminal_weight * v_prev
+        w = ca.vertcat(ca.vec(U), S)
+        p = ca.vertcat(x0, ca.vec(Xhat))
+        g = ca.vertcat(*v_rows, *clf_rows)
+        self._nlp = {"x": w, "p": p, "f": objective, "g": g}
+        self._effort_fn = ca.Function("effort", [w], [effort])
+        self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
+        self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])
+        self.lbg = np.concatenate([np.full(N, cfg.v_min), np.full(N, -np.inf)])
+        self.ubg = np.concatenate([np.full(N, cfg.v_max), np.zeros(N)])
+        self._solver = self._make_solver(cfg.solver)
+
+    def _make_solver(self, name: str) -> ca.Function:
+        cfg = self.config
+        common = {"print_time": False, "error_on_fail": False}
+        if name == "ipopt":
+            opts = {
+                **common,
+                "ipopt": {
+                    "print_level": 0,
+                    "sb": "yes",
+                    "max_iter": cfg.ipopt_max_iter,
+                    "tol": 1e-6,
+                    "acceptable_tol": 1e-4,
+                    "warm_start_init_point": "yes",
+                    "warm_start_bound_push": 1e-6,
+                    "warm_start_mult_bound_push": 1e-6,
+                    "mu_init": 1e-3,
+                },
+            }
+            return ca.nlpsol("mpc_clf", "ipopt", self._nlp, opts)
+        qpsol = name.removeprefix("sqp-")
+        qp_opts: dict = {"error_on_fail": False}
+        if qpsol == "qrqp":
+            qp_opts.update({"print_iter": False, "print_header": False})
+        elif qpsol == "osqp":
+            qp_opts.update(
+                {
+                    "osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 400},
+                    "warm_start_primal": True,
+                }
+            )
+        opts = {
+            **common,
+            "qpsol": qpsol,
+            "qpsol_options": qp_opts,
+            "max_iter": cfg.sqp_max_iter,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "convexify_strategy": "regularize",
+            "convexify_margin": 1e-6,
+            "tol_pr": 1e-6,
+            "tol_du": 1e-6,
+        }
+        return ca.nlpsol("mpc_clf", "sqpmethod", self._nlp, opts)
+
+    def _warm_up(self) -> None:
+        """Solve once on a representative problem so no control step pays the cold start."""
+        x0 = np.array([0.0, 0.0, 0.0, 0.0])
+        xhat = np.zeros((self.N + 1, 4))
+        xhat[:, 0] = 1.0
+        self.solve(x0, xhat)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a long pause)."""
+        self._prev_w = None
+        self._prev_lam_g = None
+        self._prev_lam_x = None
+
+    # --- solving ---------------------------------------------------------------------------------
+    def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        N = self.N
+        if self._prev_w is None:
+            return np.zeros(3 * N)
+        U = self._prev_w[: 2 * N].reshape(N, 2)
+        S = self._prev_w[2 * N :]
+        U = np.vstack([U[1:], U[-1:]])
+        S = np.concatenate([S[1:], S[-1:]])
+        return np.concatenate([U.reshape(-1), S])
+
+    def solve(self, x0: np.ndarray, xhat: np.ndarray) -> MpcResult:
+        """Plan from state x0 (4,) towards the nominal future xhat (N+1, 4)."""
+        t0 = time.perf_counter()
+        cfg, N = self.config, self.N
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        xhat = np.asarray(xhat, dtype=float)
+        if x0.shape != (4,) or xhat.shape != (N + 1, 4):
+            return self._fallback(x0, xhat, "bad input shape", t0)
+        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(xhat))):
+            return self._fallback(x0, xhat, "non-finite input", t0)
+        # Heading of the nominal state unwrapped next to the robot's (V is periodic anyway).
+        p = np.concatenate([x0, xhat.reshape(-1)])
+        args = {
+            "x0": self._initial_guess(x0),
+            "p": p,
+            "lbx": self.lbw,
+            "ubx": self.ubw,
+            "lbg": self.lbg,
+            "ubg": self.ubg,
+        }
+        if self._prev_lam_g is not None:
+            args["lam_g0"] = self._prev_lam_g
+            args["lam_x0"] = self._prev_lam_x
+        try:
+            sol = self._solver(**args)
+        except RuntimeError as exc:  # CasADi raises on internal errors
+            log.warning("MPC solver raised: %s", exc)
+            return self._fallback(x0, xhat, f"solver error: {exc}", t0)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).reshape(-1)
+        solve_s = time.perf_counter() - t0
+        if not np.all(np.isfinite(w)):
+            self.reset()
+            return self._fallback(x0, xhat, "non-finite solution", t0)
+        if solve_s > cfg.solve_deadline_s:
+            return self._fallback(x0, xhat, f"late ({solve_s * 1e3:.1f} ms)", t0)
+        status = str(stats.get("return_status", "unknown"))
+        if not self._usable(stats):
+            self.reset()
+            return self._fallback(x0, xhat, f"solver failed: {status}", t0)
+        self._prev_w = w
+        self._prev_lam_g = np.asarray(sol["lam_g"]).reshape(-1)
+        self._prev_lam_x = np.asarray(sol["lam_x"]).reshape(-1)
+        inputs = np.clip(w[: 2 * N].reshape(N, 2), self.lbw[:2], self.ubw[:2])
+        slack = float(np.max(w[2 * N :]))
+        states = dynamics.rollout(x0, inputs, cfg.dt)
+        if not self._speeds_ok(x0, states):
+            self.reset()
+            return self._fallback(x0, xhat, f"infeasible plan ({status})", t0)
+        return MpcResult(
+            u=inputs[0].copy(),
+            inputs=inputs,
+            states=states,
+            clf=float(clf_value(x0, xhat[0], cfg)),
+            effort=float(self._effort_fn(w)),
+            slack=max(slack, 0.0),
+            slack_active=slack > cfg.slack_active_tol,
+            fallback=False,
+            status=status,
+            solve_ms=(time.perf_counter() - t0) * 1e3,
+        )
+
+    def _speeds_ok(self, x0: np.ndarray, states: np.ndarray) -> bool:
+        """The plan keeps v in bounds (or, starting outside them, moves towards them)."""
+        cfg, tol = self.config, self.config.plan_speed_tol
+        v = states[1:, 3]
+        lo = min(cfg.v_min, float(x0[3])) - tol
+        hi = max(cfg.v_max, float(x0[3])) + tol
+        return bool(np.all(v >= lo) and np.all(v <= hi))
+
+    def _usable(self, stats: dict) -> bool:
+        """Converged, or stopped at the iteration cap (real-time iterations) with a finite point."""
+        if stats.get("success", False):
+            return True
+        status = str(stats.get("return_status", ""))
+        return status in (
+            "Maximum_Iterations_Exceeded",
+            "Solved_To_Acceptable_Level",
+            "Search_Direction_Becomes_Too_Small",
+        )
+
+    def _fallback(self, x0: np.ndarray, xhat: np.ndarray, reason: str, t0: float) -> MpcResult:
+        cfg = self.config
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (4,):
+            x0 = np.zeros(4)
+        inputs, states = braking_plan(x0, cfg)
+        clf = float("nan")
+        if np.all(np.isfinite(x0)) and np.shape(xhat) == (self.N + 1, 4) and np.all(np.isfinite(xhat)):
+            clf = float(clf_value(x0, np.asarray(xhat)[0], cfg))
+        return MpcResult(
+            u=inputs[0].copy(),
+            inputs=inputs,
+            states=states,
+            clf=clf if np.isfinite(clf) else 0.0,
+            effort=0.0,
+            slack=0.0,
+            slack_active=False,
+            fallback=True,
+            status=reason,
+            solve_ms=(time.perf_counter() - t0) * 1e3,
+        )

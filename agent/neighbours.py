@@ -1,0 +1,84 @@
+"""What a robot knows about a neighbour, and the neighbour's predicted future.
+
+World frame, SI units. A neighbour's future over the MPC horizon comes from its published
+plan where one is available and fresh, else from constant-velocity extrapolation of its
+last published state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.dynamics import velocity, wrap_angle
+
+
+@dataclass(frozen=True)
+class NeighbourInfo:
+    """One neighbour's latest published data (from ``agents/<id>/state`` and ``/plan``).
+
+    state: (px m, py m, theta rad, v m/s) at ``time_s`` (sender's sim clock, s).
+    velocity: world-frame (vx, vy) m/s; None: derived from state.
+    plan: (P, 4) predicted states at ``plan_time_s + k * plan_dt``; None if none received.
+    reference: the leader's formation reference x_r (4,), only the leader sets it.
+    """
+
+    state: np.ndarray
+    time_s: float
+    velocity: np.ndarray | None = None
+    plan: np.ndarray | None = None
+    plan_time_s: float = 0.0
+    plan_dt: float = 0.1
+    reference: np.ndarray | None = None
+
+    def world_velocity(self) -> np.ndarray:
+        """(vx, vy) m/s, finite."""
+        if self.velocity is not None:
+            vel = np.asarray(self.velocity, dtype=float).reshape(2)
+            if np.all(np.isfinite(vel)):
+                return vel
+        return np.nan_to_num(velocity(np.asarray(self.state, dtype=float)))
+
+    def is_finite(self) -> bool:
+        return bool(np.all(np.isfinite(np.asarray(self.state, dtype=float))))
+
+
+def constant_velocity(state: np.ndarray, vel: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """States (len(times), 4) moving at world velocity ``vel`` from ``state`` for ``times`` s."""
+    out = np.tile(np.asarray(state, dtype=float), (len(times), 1))
+    out[:, 0:2] += np.outer(times, vel)
+    return out
+
+
+def predict(info: NeighbourInfo, t: float, dt: float, steps: int, plan_max_age_s: float) -> np.ndarray:
+    """The neighbour's states (steps+1, 4) at t + k*dt, k = 0..steps.
+
+    Uses the plan (linear interpolation, heading unwrapped; constant velocity past its end)
+    when it is at most ``plan_max_age_s`` old, else constant velocity from ``state``.
+    """
+    times = t + dt * np.arange(steps + 1)
+    plan = None if info.plan is None else np.asarray(info.plan, dtype=float)
+    usable = (
+        plan is not None
+        and plan.ndim == 2
+        and plan.shape[0] >= 2
+        and plan.shape[1] == 4
+        and np.all(np.isfinite(plan))
+        and info.plan_dt > 0
+        and 0.0 <= t - info.plan_time_s <= plan_max_age_s
+    )
+    if not usable:
+        return constant_velocity(info.state, info.world_velocity(), times - info.time_s)
+    plan = plan.copy()
+    plan[:, 2] = np.unwrap(plan[:, 2])
+    plan_times = info.plan_time_s + info.plan_dt * np.arange(len(plan))
+    out = np.empty((steps + 1, 4))
+    for col in range(4):
+        out[:, col] = np.interp(times, plan_times, plan[:, col])
+    beyond = times > plan_times[-1]
+    if np.any(beyond):
+        last = plan[-1]
+        out[beyond] = constant_velocity(last, velocity(last), times[beyond] - plan_times[-1])
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out

@@ -1,0 +1,164 @@
+"""From a planar range scan to world-frame obstacle points with velocities.
+
+Steps per scan: beams -> world points within the sensing radius (beams at range_max hit
+nothing and are dropped) -> points within ``neighbour_removal_radius_m`` of a known
+neighbour centre removed (neighbours are handled from their published states) ->
+clusters of consecutive beams (gap ``cluster_gap_m``) -> cluster velocities from centroid
+tracking across scans -> down-sampling on a ``scan_voxel_m`` grid (the point nearest the
+robot per cell) -> the ``max_obstacle_points`` nearest points.
+
+Velocity estimation tracks small clusters only (extent up to ``cluster_max_extent_m``,
+e.g. a pushed chair): the visible part of a wall changes as the robot moves, so its
+centroid "moves" with the robot and is treated as static.
+
+World frame, m, rad, s. Scan beam angles are in the body frame (x forward, y left).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.config import ControllerConfig
+
+
+@dataclass(frozen=True)
+class Obstacles:
+    """Obstacle points (M, 2) world m and their velocities (M, 2) world m/s."""
+
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self) -> None:
+        if np.shape(self.points) != np.shape(self.velocities):
+            raise ValueError("points and velocities must have the same shape (M, 2)")
+
+
+def scan_to_points(
+    ranges: np.ndarray,
+    angles: np.ndarray,
+    pose: np.ndarray,
+    range_max: float,
+    sensing_radius: float,
+) -> np.ndarray:
+    """World points (M, 2) of the beams that hit something within ``sensing_radius`` m.
+
+    ranges (B,) m, angles (B,) body-frame rad, pose (x m, y m, yaw rad). Order of beams
+    is kept (clustering relies on it).
+    """
+    ranges = np.asarray(ranges, dtype=float)
+    angles = np.asarray(angles, dtype=float)
+    hit = np.isfinite(ranges) & (ranges < range_max - 1e-6) & (ranges <= sensing_radius) & (ranges > 0)
+    r, a = ranges[hit], angles[hit] + float(pose[2])
+    return np.stack([pose[0] + r * np.cos(a), pose[1] + r * np.sin(a)], axis=1)
+
+
+def remove_neighbours(points: np.ndarray, neighbour_positions: np.ndarray, radius: float) -> np.ndarray:
+    """Boolean mask (M,) of the points farther than ``radius`` m from every neighbour centre."""
+    nb = np.asarray(neighbour_positions, dtype=float).reshape(-1, 2)
+    if len(points) == 0 or len(nb) == 0:
+        return np.ones(len(points), dtype=bool)
+    d2 = np.sum((points[:, None, :] - nb[None, :, :]) ** 2, axis=2)
+    return np.all(d2 > radius**2, axis=1)
+
+
+def cluster_consecutive(points: np.ndarray, gap: float) -> np.ndarray:
+    """Cluster labels (M,) for points in beam order: a new cluster where the gap > ``gap`` m.
+
+    The first and last clusters merge when they close the 360 degree loop.
+    """
+    if len(points) == 0:
+        return np.zeros(0, dtype=int)
+    jumps = np.linalg.norm(np.diff(points, axis=0), axis=1) > gap
+    labels = np.concatenate([[0], np.cumsum(jumps)])
+    if labels[-1] > 0 and np.linalg.norm(points[0] - points[-1]) <= gap:
+        labels[labels == labels[-1]] = 0
+    return labels
+
+
+def downsample(points: np.ndarray, origin: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point per ``voxel`` m grid cell: the cell's point nearest ``origin``."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=int)
+    cells = np.floor(points / voxel).astype(np.int64)
+    dist = np.linalg.norm(points - origin[:2], axis=1)
+    order = np.lexsort((dist, cells[:, 1], cells[:, 0]))
+    sorted_cells = cells[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
+    return order[first]
+
+
+@dataclass
+class _Track:
+    centroid: np.ndarray
+    velocity: np.ndarray
+    time_s: float
+
+
+class ObstacleTracker:
+    """Scan-to-obstacles pipeline with cluster velocity estimates across successive scans."""
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self.config = config
+        self._tracks: list[_Track] = []
+
+    def update(
+        self,
+        ranges: np.ndarray,
+        angles: np.ndarray,
+        pose: np.ndarray,
+        range_max: float,
+        t: float,
+        neighbour_positions: np.ndarray | None = None,
+    ) -> Obstacles:
+        """Process one scan taken at time t s from ``pose`` (x, y, yaw world) -> Obstacles."""
+        cfg = self.config
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape[0] < 3 or not np.all(np.isfinite(pose[:3])):
+            return Obstacles()
+        points = scan_to_points(ranges, angles, pose, range_max, cfg.sensing_radius_m)
+        if neighbour_positions is not None:
+            points = points[remove_neighbours(points, neighbour_positions, cfg.neighbour_removal_radius_m)]
+        labels = cluster_consecutive(points, cfg.cluster_gap_m)
+        velocities = np.zeros_like(points)
+        tracks: list[_Track] = []
+        for label in np.unique(labels):
+            members = labels == label
+            cluster = points[members]
+            centroid = cluster.mean(axis=0)
+            extent = float(np.linalg.norm(cluster.max(axis=0) - cluster.min(axis=0)))
+            if extent > cfg.cluster_max_extent_m:
+                continue  # walls and large static structure
+            vel = self._match(centroid, t)
+            tracks.append(_Track(centroid, vel, t))
+            velocities[members] = vel
+        self._tracks = tracks
+        keep = downsample(points, pose, cfg.scan_voxel_m)
+        points, velocities = points[keep], velocities[keep]
+        if len(points) > cfg.max_obstacle_points:
+            nearest = np.argsort(np.linalg.norm(points - pose[:2], axis=1))[: cfg.max_obstacle_points]
+            points, velocities = points[nearest], velocities[nearest]
+        return Obstacles(points=points, velocities=velocities)
+
+    def _match(self, centroid: np.ndarray, t: float) -> np.ndarray:
+        """Velocity (2,) m/s of the cluster at ``centroid`` from the nearest previous track."""
+        cfg = self.config
+        if not self._tracks:
+            return np.zeros(2)
+        dists = [np.linalg.norm(tr.centroid - centroid) for tr in self._tracks]
+        best = int(np.argmin(dists))
+        track = self._tracks[best]
+        elapsed = t - track.time_s
+        if dists[best] > cfg.cluster_match_m or elapsed <= 0:
+            return np.zeros(2)
+        raw = (centroid - track.centroid) / elapsed
+        if np.linalg.norm(raw) > cfg.obstacle_speed_max:
+            return np.zeros(2)  # a mismatch, not a real motion
+        vel = cfg.velocity_smoothing * track.velocity + (1.0 - cfg.velocity_smoothing) * raw
+        if np.linalg.norm(vel) < cfg.static_speed_m_s:
+            # Keep the unthresholded estimate in the track so slow motion can build up.
+            self._last_raw = vel
+            return vel * 0.0 if np.linalg.norm(raw) < cfg.static_speed_m_s else vel
+        return vel

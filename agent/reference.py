@@ -1,0 +1,126 @@
+"""The leader's reference x_r moving along the scenario's waypoints.
+
+The path is the polyline from the leader's start position through the waypoints (the last
+one is the goal). The reference point advances along it at the cruise speed, slows to a
+stop at the goal (constant-deceleration profile over ``goal_slowdown_m``), and waits when
+it is too far ahead of the robot that tracks it (``reference_max_lead_m``), so a blocked
+formation is not left behind by a reference that runs away.
+
+Also used for per-robot-goal scenarios: every robot is its own leader with path
+start -> goal. World frame; x_r = (px m, py m, theta rad, v m/s).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.config import ControllerConfig
+
+
+class Reference:
+    """Stateful reference along a polyline. ``update`` once per control tick."""
+
+    def __init__(
+        self,
+        start: tuple[float, float, float],
+        waypoints: tuple[tuple[float, float], ...],
+        cruise_speed: float,
+        config: ControllerConfig,
+    ) -> None:
+        if cruise_speed <= 0:
+            raise ValueError("cruise_speed must be > 0")
+        self.config = config
+        self.cruise_speed = float(cruise_speed)
+        points = [np.array(start[:2], dtype=float)]
+        for wp in waypoints:
+            p = np.array(wp, dtype=float)
+            if np.linalg.norm(p - points[-1]) > 1e-9:  # drop repeated points
+                points.append(p)
+        self.points = np.array(points)
+        seg = np.diff(self.points, axis=0)
+        self.seg_len = np.linalg.norm(seg, axis=1)
+        self.seg_heading = np.arctan2(seg[:, 1], seg[:, 0]) if len(seg) else np.array([])
+        self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        self.length = float(self.cum[-1])
+        self.start_heading = float(start[2])
+        self.s = 0.0
+        self.speed = 0.0
+        self.t_last: float | None = None
+
+    @property
+    def goal(self) -> np.ndarray:
+        """Last point of the path, world m."""
+        return self.points[-1].copy()
+
+    @property
+    def finished(self) -> bool:
+        return self.s >= self.length - 1e-9
+
+    def _point(self, s: float) -> tuple[np.ndarray, float]:
+        """Position (2,) and path heading at arc length s."""
+        if self.length <= 0.0:
+            return self.points[0].copy(), self.start_heading
+        s = min(max(s, 0.0), self.length)
+        i = int(np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.seg_len) - 1))
+        frac = (s - self.cum[i]) / self.seg_len[i]
+        p = self.points[i] + frac * (self.points[i + 1] - self.points[i])
+        return p, float(self.seg_heading[i])
+
+    def _profile_speed(self, s: float, lag_m: float) -> float:
+        """Reference speed m/s at arc length s when the tracker lags lag_m behind."""
+        remaining = max(self.length - s, 0.0)
+        slow = math.sqrt(min(1.0, remaining / self.config.goal_slowdown_m))
+        lead = self.config.reference_max_lead_m
+        governor = float(np.clip(2.0 * (lead - lag_m) / lead, 0.0, 1.0))
+        return self.cruise_speed * slow * governor
+
+    def _advance(self, s: float, lag_m: float, duration: float) -> tuple[float, float]:
+        """(new s, speed) after ``duration`` s, integrated in control-period sub-steps."""
+        dt = self.config.dt
+        speed = 0.0
+        remaining_t = duration
+        while remaining_t > 1e-12:
+            h = min(dt, remaining_t)
+            speed = self._profile_speed(s, lag_m)
+            s = min(self.length, s + speed * h)
+            remaining_t -= h
+        return s, speed
+
+    def state(self) -> np.ndarray:
+        """Current x_r (4,)."""
+        p, heading = self._point(self.s)
+        return np.array([p[0], p[1], heading, self.speed])
+
+    def update(self, t: float, tracker_position: np.ndarray | None = None) -> np.ndarray:
+        """Advance to time t s (the first call only anchors time) and return x_r (4,).
+
+        ``tracker_position``: the position (world m) of the robot tracking the reference;
+        the reference waits when it is too far ahead of it.
+        """
+        lag = 0.0
+        if tracker_position is not None and np.all(np.isfinite(tracker_position)):
+            lag = float(np.linalg.norm(self._point(self.s)[0] - np.asarray(tracker_position)[:2]))
+        if self.t_last is not None:
+            # Bound the catch-up after a pause so a long gap does not teleport the reference.
+            elapsed = float(np.clip(t - self.t_last, 0.0, 5.0 * self.config.dt))
+            self.s, self.speed = self._advance(self.s, lag, elapsed)
+        else:
+            self.speed = self._profile_speed(self.s, lag)
+        self.t_last = float(t)
+        return self.state()
+
+    def predict(self, steps: int, dt: float, tracker_position: np.ndarray | None = None) -> np.ndarray:
+        """x_r at t + k*dt, k = 0..steps (steps+1, 4), assuming the lag stays as now."""
+        lag = 0.0
+        if tracker_position is not None and np.all(np.isfinite(tracker_position)):
+            lag = float(np.linalg.norm(self._point(self.s)[0] - np.asarray(tracker_position)[:2]))
+        out = np.empty((steps + 1, 4))
+        s, speed = self.s, self.speed
+        for k in range(steps + 1):
+            p, heading = self._point(s)
+            out[k] = (p[0], p[1], heading, speed)
+            speed = self._profile_speed(s, lag)
+            s = min(self.length, s + speed * dt)
+        return out

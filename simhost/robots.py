@@ -1,0 +1,128 @@
+"""Robot types of the simulated fleet: the XG (Go1 class) and the heavier XG Black.
+
+These are our own parameters, chosen to sit in the Go1 class (public spec sheet orders
+of magnitude), not taken from any third-party model file.
+
+Frames: body frame x forward, y left, z up, origin at the trunk centre. Leg order is
+FL, FR, RL, RR everywhere in simhost. Joint order per leg: hip abduction (about body x),
+thigh (about y), knee/calf (about y). Units: m, kg, rad, N·m, rad/s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+LEG_NAMES = ("FL", "FR", "RL", "RR")
+JOINT_NAMES = ("hip", "thigh", "calf")
+# +1 for legs on the robot's left (y > 0), -1 on the right.
+LEG_SIDE = (1.0, -1.0, 1.0, -1.0)
+# +1 for front legs, -1 for rear legs.
+LEG_FRONT = (1.0, 1.0, -1.0, -1.0)
+
+
+@dataclass(frozen=True)
+class RobotType:
+    """Mechanical and actuator parameters of one robot type.
+
+    Geometry (m): ``trunk_size`` full box size (x, y, z); ``hip_offset`` |x|, |y| of the
+    abduction axes from the trunk centre; ``abduction_length`` lateral offset from the
+    abduction axis to the thigh plane; ``thigh_length``/``calf_length`` link lengths;
+    ``foot_radius`` sphere foot. ``stand_height`` is the trunk-centre height above the
+    floor when standing (m).
+
+    Masses (kg) per body; ``joint_lower``/``joint_upper`` (rad) and ``torque_limit`` (N·m)
+    per joint kind (hip, thigh, calf); ``armature`` reflected rotor inertia (kg·m²);
+    ``joint_damping`` passive damping (N·m·s/rad); ``kp``/``kd`` default servo gains of the
+    walking controller (N·m/rad, N·m·s/rad); ``foot_friction`` sliding friction.
+    """
+
+    name: str
+    trunk_size: tuple[float, float, float]
+    trunk_mass: float
+    hip_offset: tuple[float, float]
+    abduction_length: float
+    thigh_length: float
+    calf_length: float
+    foot_radius: float
+    hip_mass: float
+    thigh_mass: float
+    calf_mass: float
+    stand_height: float
+    joint_lower: tuple[float, float, float]
+    joint_upper: tuple[float, float, float]
+    torque_limit: tuple[float, float, float]
+    armature: float
+    joint_damping: float
+    kp: tuple[float, float, float]
+    kd: tuple[float, float, float]
+    foot_friction: float = 0.9
+    # Lateral foot placement beyond the thigh plane when standing (m): a slightly wider
+    # stance resists roll during trotting.
+    stance_widen: float = 0.0
+
+    @property
+    def total_mass(self) -> float:
+        """Whole-robot mass (kg)."""
+        return self.trunk_mass + 4.0 * (self.hip_mass + self.thigh_mass + self.calf_mass)
+
+    @property
+    def leg_reach(self) -> float:
+        """Maximum hip-to-foot-centre distance in the sagittal plane (m)."""
+        return self.thigh_length + self.calf_length
+
+
+# Go1 class: about 13 kg, 0.38 x 0.19 x 0.11 m trunk, stands at 0.27 m.
+XG = RobotType(
+    name="xg",
+    trunk_size=(0.38, 0.19, 0.11),
+    trunk_mass=6.4,
+    hip_offset=(0.19, 0.05),
+    abduction_length=0.08,
+    thigh_length=0.213,
+    calf_length=0.213,
+    foot_radius=0.022,
+    hip_mass=0.65,
+    thigh_mass=0.95,
+    calf_mass=0.25,
+    stand_height=0.27,
+    joint_lower=(-0.86, -1.0, -2.7),
+    joint_upper=(0.86, 3.5, -0.9),
+    torque_limit=(23.7, 23.7, 35.5),
+    armature=0.01,
+    joint_damping=0.05,
+    kp=(50.0, 50.0, 50.0),
+    kd=(1.2, 1.2, 1.2),
+)
+
+# "XG Black" payload variant: about 50 % heavier, wider and lower, stronger motors.
+XG_BLACK = RobotType(
+    name="xg-black",
+    trunk_size=(0.42, 0.26, 0.10),
+    trunk_mass=10.4,
+    hip_offset=(0.21, 0.075),
+    abduction_length=0.09,
+    thigh_length=0.22,
+    calf_length=0.22,
+    foot_radius=0.025,
+    hip_mass=0.9,
+    thigh_mass=1.3,
+    calf_mass=0.35,
+    stand_height=0.25,
+    joint_lower=(-0.86, -1.0, -2.7),
+    joint_upper=(0.86, 3.5, -0.75),
+    torque_limit=(35.0, 35.0, 55.0),
+    armature=0.015,
+    joint_damping=0.08,
+    kp=(80.0, 80.0, 80.0),
+    kd=(2.0, 2.0, 2.0),
+)
+
+ROBOT_TYPES: dict[str, RobotType] = {XG.name: XG, XG_BLACK.name: XG_BLACK}
+
+
+def robot_type(name: str) -> RobotType:
+    """Look up a robot type by its scenario name ("xg" or "xg-black")."""
+    try:
+        return ROBOT_TYPES[name]
+    except KeyError:
+        raise KeyError(f"unknown robot type {name!r}; known: {sorted(ROBOT_TYPES)}") from None

@@ -1,0 +1,326 @@
+"""The simulated world: MuJoCo physics, every robot's gait controller, moving obstacles,
+scans and ground truth, built from a ``Scenario``.
+
+``World`` is a context manager and is single-threaded and deterministic: the same
+scenario, configuration and command sequence give the same trajectory bit for bit.
+
+Frames: positions in the world frame (m), orientations as quaternions (w, x, y, z) and
+roll/pitch/yaw (rad, ZYX); velocities in the body frame (m/s), yaw rate rad/s.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from deploy.scenario import MovingObstacle, Scenario
+from simhost.battery import BatteryBank, BatteryConfig, BatteryState
+from simhost.gait import BodyObservation, GaitConfig, GaitController, roll_pitch_yaw
+from simhost.ground_truth import GroundTruth, GroundTruthConfig, GroundTruthSummary
+from simhost.mjcf import PhysicsConfig, scenario_xml
+from simhost.robots import JOINT_NAMES, LEG_NAMES, robot_type
+from simhost.scan import Scan, ScanConfig, Scanner
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that configures a world besides the scenario."""
+
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    gait: GaitConfig = field(default_factory=GaitConfig)
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    ground_truth: GroundTruthConfig = field(default_factory=GroundTruthConfig)
+    battery: BatteryConfig = field(default_factory=BatteryConfig)
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """One robot's state, as its driver publishes it.
+
+    ``position`` world m; ``quaternion`` (w, x, y, z) body→world; ``rpy`` rad;
+    ``velocity`` body-frame linear velocity (vx, vy, vz) m/s; ``yaw_rate`` rad/s about world
+    z; ``angular_velocity`` body frame rad/s; ``foot_contacts`` FL, FR, RL, RR;
+    ``joint_positions``/``joint_velocities`` 12 values, legs FL, FR, RL, RR × hip, thigh,
+    calf (rad, rad/s); ``error`` "none", "fallen" or "not-upright".
+    """
+
+    robot_id: str
+    sim_time: float
+    mode: str
+    error: str
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float]
+    rpy: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    yaw_rate: float
+    angular_velocity: tuple[float, float, float]
+    foot_contacts: tuple[bool, bool, bool, bool]
+    joint_positions: tuple[float, ...]
+    joint_velocities: tuple[float, ...]
+    battery: BatteryState
+
+
+def quat_to_rot(quat: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N,3,3) body→world from unit quaternions (N,4) (w, x, y, z)."""
+    w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+    return np.stack(
+        (
+            np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)), -1),
+            np.stack((2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)), -1),
+            np.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1),
+        ),
+        axis=1,
+    )
+
+
+def moving_obstacle_xy(mob: MovingObstacle, t: float) -> tuple[float, float]:
+    """Position (m, world) of a moving obstacle at sim time t (s) along its waypoints."""
+    pts = np.asarray(mob.waypoints, dtype=float)
+    if mob.loop and len(pts) > 1:
+        pts = np.vstack((pts, pts[:1]))
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    total = float(seg.sum())
+    if len(pts) < 2 or total <= 0.0 or t <= mob.start_time_s:
+        return float(pts[0, 0]), float(pts[0, 1])
+    s = mob.speed * (t - mob.start_time_s)
+    s = s % total if mob.loop else min(s, total)
+    k = int(np.searchsorted(np.cumsum(seg), s, side="right"))
+    k = min(k, len(seg) - 1)
+    s0 = float(np.sum(seg[:k]))
+    a = (s - s0) / seg[k] if seg[k] > 0 else 0.0
+    p = pts[k] + (pts[k + 1] - pts[k]) * min(max(a, 0.0), 1.0)
+    return float(p[0]), float(p[1])
+
+
+class World:
+    """MuJoCo world of N legged robots driven by their gait controllers."""
+
+    def __init__(self, scenario: Scenario, config: WorldConfig | None = None):
+        self.scenario = scenario
+        self.cfg = config or WorldConfig()
+        self.robot_ids: tuple[str, ...] = scenario.robot_ids
+        self._index = {rid: i for i, rid in enumerate(self.robot_ids)}
+        self.types = [robot_type(s.type) for s in scenario.robots]
+        self.xml = scenario_xml(scenario, self.cfg.physics)
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        self.data = mujoco.MjData(self.model)
+        self._resolve_indices()
+        self.gait = GaitController(self.types, self.cfg.gait)
+        self.battery = BatteryBank(len(self.robot_ids), self.cfg.battery)
+        self.dt = float(self.model.opt.timestep)
+        self.steps_per_tick = max(1, round(1.0 / (self.cfg.gait.rate_hz * self.dt)))
+        self._steps = 0
+        self._place_robots()
+        self.scanner = Scanner(self.model, self.data, self._trunk_body, self.cfg.scan)
+        self.ground_truth = GroundTruth(self.model, scenario, self.cfg.ground_truth)
+        self._servo = None
+        self._obs = self._observe()
+        self._closed = False
+
+    # ------------------------------------------------------------- set-up
+    def _resolve_indices(self):
+        m = self.model
+        n = len(self.robot_ids)
+        self._root_qpos = np.zeros(n, dtype=int)
+        self._root_dof = np.zeros(n, dtype=int)
+        self._joint_qpos = np.zeros((n, 12), dtype=int)
+        self._joint_dof = np.zeros((n, 12), dtype=int)
+        self._act = np.zeros((n, 12), dtype=int)
+        self._trunk_body = np.zeros(n, dtype=int)
+        self._foot_of_geom = np.full(m.ngeom, -1, dtype=int)
+        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        self._floor_geom = floor
+        for i, rid in enumerate(self.robot_ids):
+            root = m.joint(f"{rid}/root")
+            self._root_qpos[i] = root.qposadr[0]
+            self._root_dof[i] = root.dofadr[0]
+            self._trunk_body[i] = m.body(f"{rid}/trunk").id
+            k = 0
+            for leg, lname in enumerate(LEG_NAMES):
+                self._foot_of_geom[m.geom(f"{rid}/{lname}_foot").id] = 4 * i + leg
+                for jname in JOINT_NAMES:
+                    j = m.joint(f"{rid}/{lname}_{jname}")
+                    self._joint_qpos[i, k] = j.qposadr[0]
+                    self._joint_dof[i, k] = j.dofadr[0]
+                    self._act[i, k] = m.actuator(f"{rid}/{lname}_{jname}").id
+                    k += 1
+        self._moving_mocap = [
+            m.body_mocapid[m.body(f"moving/{k}").id] for k in range(len(self.scenario.world.moving))
+        ]
+
+    def _place_robots(self):
+        """Start poses: standing joint angles, feet just touching the floor."""
+        q_stand = self.gait.standing_pose().reshape(len(self.robot_ids), 12)
+        for i, spec in enumerate(self.scenario.robots):
+            x, y, yaw = spec.start
+            a = self._root_qpos[i]
+            self.data.qpos[a : a + 3] = (x, y, self.types[i].stand_height + 0.002)
+            self.data.qpos[a + 3 : a + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            self.data.qpos[self._joint_qpos[i]] = q_stand[i]
+        self._move_obstacles(0.0)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ------------------------------------------------------------ context
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the MuJoCo model and data."""
+        if not self._closed:
+            self._closed = True
+            self.data = None  # type: ignore[assignment]
+            self.model = None  # type: ignore[assignment]
+
+    # ------------------------------------------------------------ control
+    @property
+    def time(self) -> float:
+        """Simulated time (s)."""
+        return self._steps * self.dt
+
+    def index(self, robot_id: str) -> int:
+        try:
+            return self._index[robot_id]
+        except KeyError:
+            raise KeyError(f"no robot {robot_id!r} in this world") from None
+
+    def set_command(self, robot_id: str, mode: str, vx: float = 0.0, vy: float = 0.0, wz: float = 0.0):
+        """Command robot ``robot_id``: mode name and body-frame vx, vy (m/s), yaw rate wz (rad/s).
+
+        Values are clamped to the gait's ``CommandLimits``; non-finite values become 0.
+        """
+        self.gait.set_command(self.index(robot_id), mode, vx, vy, wz)
+
+    def step(self, duration_s: float) -> None:
+        """Advance physics, gait controllers and moving obstacles by ``duration_s`` (s),
+        rounded to whole physics steps."""
+        n = max(0, int(round(duration_s / self.dt)))
+        m, d = self.model, self.data
+        has_moving = bool(self._moving_mocap)
+        for _ in range(n):
+            if self._steps % self.steps_per_tick == 0:
+                self._control_tick()
+            if has_moving:
+                self._move_obstacles((self._steps + 1) * self.dt)
+            mujoco.mj_step(m, d)
+            self._steps += 1
+            self.ground_truth.on_physics_step(self.time, d)
+
+    def _observe(self) -> BodyObservation:
+        d = self.data
+        n = len(self.robot_ids)
+        root = self._root_qpos[:, None] + np.arange(7)
+        qroot = d.qpos[root]
+        vroot = d.qvel[self._root_dof[:, None] + np.arange(6)]
+        contact = np.zeros(4 * n, dtype=bool)
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            feet = np.where(g[:, 0] == self._floor_geom, self._foot_of_geom[g[:, 1]],
+                            np.where(g[:, 1] == self._floor_geom, self._foot_of_geom[g[:, 0]], -1))
+            contact[feet[feet >= 0]] = True
+        return BodyObservation(
+            pos=qroot[:, :3].copy(),
+            rot=quat_to_rot(qroot[:, 3:7]),
+            vel=vroot[:, :3].copy(),
+            omega=vroot[:, 3:6].copy(),
+            q=d.qpos[self._joint_qpos].reshape(n, 4, 3),
+            dq=d.qvel[self._joint_dof].reshape(n, 4, 3),
+            contact=contact.reshape(n, 4),
+        )
+
+    def _control_tick(self):
+        m, d = self.model, self.data
+        tick_dt = self.steps_per_tick * self.dt
+        obs = self._observe()
+        self._obs = obs
+        self.battery.update(
+            d.actuator_force[self._act], d.qvel[self._joint_dof], tick_dt if self._steps else 0.0
+        )
+        cmd = self.gait.update(self.time, tick_dt, obs)
+        kp = cmd.kp.reshape(-1, 12)
+        kd = cmd.kd.reshape(-1, 12)
+        act = self._act
+        m.actuator_gainprm[act, 0] = kp
+        m.actuator_biasprm[act, 1] = -kp
+        m.actuator_biasprm[act, 2] = -kd
+        # force = kp·(ctrl − q) − kd·q̇  ⇒  fold the velocity target and feed-forward into ctrl.
+        extra = (cmd.tau + cmd.kd * cmd.dq).reshape(-1, 12)
+        ctrl = cmd.q.reshape(-1, 12) + np.divide(extra, kp, out=np.zeros_like(extra), where=kp > 0)
+        d.ctrl[act] = np.where(kp > 0, ctrl, 0.0)
+        self.ground_truth.on_tick(self.time, obs.pos, self.gait.fallen, self._moving_positions())
+
+    def _move_obstacles(self, t: float):
+        for k, mob in enumerate(self.scenario.world.moving):
+            x, y = moving_obstacle_xy(mob, t)
+            self.data.mocap_pos[self._moving_mocap[k]] = (x, y, mob.height / 2)
+
+    def _moving_positions(self) -> np.ndarray:
+        """Current (x, y) of every moving obstacle (K,2) m."""
+        if not self._moving_mocap:
+            return np.zeros((0, 2))
+        return self.data.mocap_pos[self._moving_mocap, :2].copy()
+
+    # ------------------------------------------------------------ queries
+    def robot_state(self, robot_id: str) -> RobotState:
+        """Current state of one robot (see ``RobotState``)."""
+        i = self.index(robot_id)
+        d = self.data
+        a = self._root_qpos[i]
+        quat = d.qpos[a + 3 : a + 7].copy()
+        rot = quat_to_rot(quat[None])[0]
+        rpy = roll_pitch_yaw(rot[None])[0]
+        dof = self._root_dof[i]
+        v_world = d.qvel[dof : dof + 3]
+        omega = d.qvel[dof + 3 : dof + 6]
+        contacts = self._observe_contacts(i)
+        return RobotState(
+            robot_id=robot_id,
+            sim_time=self.time,
+            mode=self.gait.mode_name(i),
+            error=self.gait.error[i],
+            position=tuple(float(v) for v in d.qpos[a : a + 3]),
+            quaternion=tuple(float(v) for v in quat),
+            rpy=tuple(float(v) for v in rpy),
+            velocity=tuple(float(v) for v in rot.T @ v_world),
+            yaw_rate=float(rot[2] @ omega),
+            angular_velocity=tuple(float(v) for v in omega),
+            foot_contacts=contacts,
+            joint_positions=tuple(float(v) for v in d.qpos[self._joint_qpos[i]]),
+            joint_velocities=tuple(float(v) for v in d.qvel[self._joint_dof[i]]),
+            battery=self.battery.state(i),
+        )
+
+    def _observe_contacts(self, i: int) -> tuple[bool, bool, bool, bool]:
+        d = self.data
+        flags = [False] * 4
+        for c in range(d.ncon):
+            g1, g2 = d.contact.geom[c]
+            other = g2 if g1 == self._floor_geom else g1 if g2 == self._floor_geom else -1
+            if other >= 0:
+                f = self._foot_of_geom[other]
+                if f // 4 == i and f >= 0:
+                    flags[f % 4] = True
+        return tuple(flags)  # type: ignore[return-value]
+
+    def poses(self) -> np.ndarray:
+        """(N,3) array of (x m, y m, yaw rad) of every robot, world frame."""
+        q = self.data.qpos[self._root_qpos[:, None] + np.arange(7)]
+        yaw = roll_pitch_yaw(quat_to_rot(q[:, 3:7]))[:, 2]
+        return np.column_stack((q[:, 0], q[:, 1], yaw))
+
+    def scan(self, robot_id: str) -> Scan:
+        """LiDAR-like 360° scan of one robot (see ``simhost.scan``)."""
+        i = self.index(robot_id)
+        return self.scanner.scan(i, self.time)
+
+    def ground_truth_summary(self) -> GroundTruthSummary:
+        """What the benchmarks score, from the start until now."""
+        return self.ground_truth.summary(self.time)

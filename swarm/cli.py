@@ -1,0 +1,128 @@
+"""The ``swarm`` command line. It only parses arguments and calls each part's ``main``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+log = logging.getLogger("swarm")
+
+
+# ---------------------------------------------------------------- shared flags
+def add_connection_flags(parser: argparse.ArgumentParser) -> None:
+    """The connection flags every networked verb takes (precedence: file < env < flags)."""
+    group = parser.add_argument_group("connection")
+    group.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode (default peer)")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
+    group.add_argument("--config", type=Path, metavar="FILE", help="Zenoh json5 config file (env SWARM_ZENOH_CONFIG)")
+    group.add_argument("--no-multicast", action="store_true", help="disable multicast scouting")
+    group.add_argument("--fleet", help="fleet namespace (env SWARM_FLEET, default 'default')")
+
+
+def link_config_from(args: argparse.Namespace):
+    """defaults < environment < command line."""
+    from swarmlink.config import LinkConfig
+
+    config = LinkConfig.from_env()
+    return config.with_overrides(
+        mode=args.mode,
+        connect=tuple(args.connect) if args.connect else None,
+        listen=tuple(args.listen) if args.listen else None,
+        config_file=args.config,
+        multicast=False if args.no_multicast else None,
+        fleet=args.fleet,
+    )
+
+
+def _print_json(report: dict) -> None:
+    print(json.dumps(report, indent=2))
+
+
+# ---------------------------------------------------------------- verbs
+def _bench_link(args: argparse.Namespace) -> int:
+    from swarmlink.bench import LinkBenchConfig, main
+
+    report = main(LinkBenchConfig(pings=args.pings, messages=args.messages, rounds=args.rounds, json_out=args.json))
+    _print_json({k: v for k, v in report.items() if k != "config"})
+    return 0
+
+
+def _bench_mesh(args: argparse.Namespace) -> int:
+    from swarmlink.bench import MeshBenchConfig, mesh_main
+
+    report = mesh_main(
+        MeshBenchConfig(peers=args.peers, rate_hz=args.rate, duration_s=args.duration, json_out=args.json)
+    )
+    _print_json(report)
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    from swarmlink.router import main
+
+    config = link_config_from(args).with_overrides(mode="router")
+    return main(config)
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    bench = sub.add_parser("bench", help="benchmarks that write JSON")
+    kinds = bench.add_subparsers(dest="bench", required=True, metavar="KIND")
+    link = kinds.add_parser("link", help="swarmlink vs raw zenoh: RTT and throughput ratios")
+    link.add_argument("--pings", type=int, default=2000)
+    link.add_argument("--messages", type=int, default=50000)
+    link.add_argument("--rounds", type=int, default=3)
+    link.add_argument("--json", type=Path, metavar="OUT")
+    link.set_defaults(run=_bench_link)
+    mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")
+    mesh.add_argument("--peers", type=int, default=20)
+    mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")
+    mesh.add_argument("--duration", type=float, default=10.0, help="s")
+    mesh.add_argument("--json", type=Path, metavar="OUT")
+    mesh.set_defaults(run=_bench_mesh)
+
+
+def _add_router(sub: argparse._SubParsersAction) -> None:
+    router = sub.add_parser("router", help="run a Zenoh router (for routed / cross-subnet fleets)")
+    add_connection_flags(router)
+    router.set_defaults(run=_router)
+
+
+VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_bench, _add_router]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+    for add in VERB_BUILDERS:
+        add(sub)
+    return parser
+
+
+def setup_logging(verbosity: int) -> None:
+    from rich.logging import RichHandler
+
+    level = logging.WARNING - 10 * min(verbosity, 2) if verbosity else logging.INFO
+    logging.basicConfig(level=level, format="%(message)s", datefmt="[%X]", handlers=[RichHandler(show_path=False)])
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        return int(args.run(args) or 0)
+    except KeyboardInterrupt:
+        log.warning("interrupted")
+        return 130
+    except (ValueError, FileNotFoundError) as exc:  # configuration errors: say what, not a traceback
+        log.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,454 @@
+"""Sessions, typed publishers and subscriptions, liveliness: the only code importing zenoh."""
+
+from __future__ import annotations
+
+import atexit
+import json
+import logging
+import random
+import threading
+import time
+import weakref
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Callable, Generic, TypeVar
+
+import zenoh
+import zenoh.ext
+
+from swarmlink import codec
+from swarmlink.config import LinkConfig, check_name
+from swarmlink.keys import Keys
+from swarmlink.qos import STATE, Congestion, Priority, QoS
+from swarmlink.ratelog import RateLimitedLog
+
+log = logging.getLogger(__name__)
+_ratelog = RateLimitedLog(log)
+
+M = TypeVar("M")
+
+_PRIORITY = {
+    Priority.REAL_TIME: zenoh.Priority.REAL_TIME,
+    Priority.INTERACTIVE: zenoh.Priority.INTERACTIVE_HIGH,
+    Priority.DATA: zenoh.Priority.DATA,
+    Priority.BACKGROUND: zenoh.Priority.BACKGROUND,
+}
+_CONGESTION = {Congestion.DROP: zenoh.CongestionControl.DROP, Congestion.BLOCK: zenoh.CongestionControl.BLOCK}
+_SCHEMAS: dict[type, codec.Schema] = {}
+_OPEN_SESSIONS: "weakref.WeakSet[Session]" = weakref.WeakSet()
+
+
+def schema_of(message_type: type) -> codec.Schema:
+    """The compiled wire schema of a message class (compiled once)."""
+    schema = _SCHEMAS.get(message_type)
+    if schema is None:
+        schema = _SCHEMAS[message_type] = codec.compile_schema(message_type)
+    return schema
+
+
+def zenoh_config(config: LinkConfig) -> zenoh.Config:
+    """Translate a LinkConfig into a zenoh.Config (file first, then our fields over it)."""
+    zconfig = zenoh.Config.from_file(str(config.config_file)) if config.config_file else zenoh.Config()
+    for path, value in config.to_json5_entries().items():
+        zconfig.insert_json5(path, value)
+    return zconfig
+
+
+@dataclass(frozen=True)
+class Received(Generic[M]):
+    """One accepted sample. ``received_at``: local monotonic clock, s (for staleness:
+    never compare the sender's ``header.stamp`` with the local clock)."""
+
+    key: str
+    message: M
+    header: codec.Header
+    received_at: float
+
+    def age(self, now: float | None = None) -> float:
+        return (time.monotonic() if now is None else now) - self.received_at
+
+
+class Stats:
+    """Thread-safe counters of accepted and rejected samples by reason."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.accepted = 0
+        self.rejected: Counter[str] = Counter()
+
+    def accept(self) -> None:
+        with self._lock:
+            self.accepted += 1
+
+    def reject(self, reason: str) -> None:
+        with self._lock:
+            self.rejected[reason] += 1
+
+    @property
+    def rejected_total(self) -> int:
+        with self._lock:
+            return sum(self.rejected.values())
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.rejected)
+
+
+class Publisher(Generic[M]):
+    """Publishes one message type on one key; numbers samples and stamps them."""
+
+    def __init__(self, session: "Session", key: str, message_type: type[M], qos: QoS) -> None:
+        self._schema = schema_of(message_type)
+        self._type = message_type
+        self._source = session.name
+        self._incarnation = random.getrandbits(31)
+        self._seq = 0
+        self._lock = threading.Lock()
+        self.key = key
+        self.qos = qos
+        options = dict(
+            congestion_control=_CONGESTION[qos.congestion],
+            priority=_PRIORITY[qos.priority],
+            express=qos.express,
+            reliability=zenoh.Reliability.RELIABLE if qos.reliable else zenoh.Reliability.BEST_EFFORT,
+        )
+        if qos.keep_last:
+            self._zpub = zenoh.ext.declare_advanced_publisher(
+                session._z, key, cache=zenoh.ext.CacheConfig(max_samples=1), **options
+            )
+        else:
+            self._zpub = session._z.declare_publisher(key, **options)
+
+    def publish(self, message: M, stamp: float | None = None) -> int:
+        """Send ``message``; returns its sequence number. ``stamp``: sender clock, s."""
+        if type(message) is not self._type:
+            raise TypeError(f"publisher on {self.key} sends {self._type.__name__}, not {type(message).__name__}")
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        payload = codec.encode(
+            self._schema, message, seq, time.time() if stamp is None else stamp, self._source, self._incarnation
+        )
+        self._zpub.put(payload)
+        return seq
+
+    def close(self) -> None:
+        try:
+            self._zpub.undeclare()
+        except Exception:  # already undeclared with its session
+            pass
+
+
+class Subscription(Generic[M]):
+    """Receives one message type on a key expression (wildcards allowed).
+
+    Keeps the latest accepted sample per concrete key, counts rejections by reason, drops
+    replayed or out-of-order samples per (key, source, incarnation), and calls ``callback``
+    (if any) on the Zenoh thread with every exception caught. ``deadline_s``: a key with no
+    sample for longer is *stale*.
+    """
+
+    def __init__(
+        self,
+        session: "Session",
+        key_expr: str,
+        message_type: type[M],
+        callback: Callable[[Received[M]], None] | None,
+        history: bool,
+        deadline_s: float | None,
+    ) -> None:
+        self._schema = schema_of(message_type)
+        self._callback = callback
+        self._latest: dict[str, Received[M]] = {}
+        self._last_seq: dict[tuple[str, str, int], int] = {}
+        self._cond = threading.Condition()
+        self.key_expr = key_expr
+        self.deadline_s = deadline_s
+        self.stats = Stats()
+        self._closed = False
+        if history:
+            self._zsub = zenoh.ext.declare_advanced_subscriber(
+                session._z,
+                key_expr,
+                self._on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+            )
+        else:
+            self._zsub = session._z.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh thread: nothing may escape, zenoh would swallow it silently.
+        try:
+            self._handle(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:
+            log.exception("unexpected error handling a sample on %s", self.key_expr)
+            self.stats.reject("handler_error")
+
+    def _handle(self, key: str, payload: bytes) -> None:
+        if self._closed:
+            return
+        try:
+            header, message = codec.decode(self._schema, payload)
+        except codec.DecodeError as exc:
+            self.stats.reject(exc.reason)
+            _ratelog.warning(f"{self.key_expr}:{exc.reason}", "dropped sample on %s: %s", key, exc)
+            return
+        stream = (key, header.source, header.incarnation)
+        with self._cond:
+            last = self._last_seq.get(stream)
+            if last is not None and header.seq <= last:
+                replayed = True
+            else:
+                replayed = False
+                self._last_seq[stream] = header.seq
+                received = Received(key, message, header, time.monotonic())
+                self._latest[key] = received
+                self._cond.notify_all()
+        if replayed:
+            self.stats.reject("replayed")
+            _ratelog.warning(f"{self.key_expr}:replayed", "dropped replayed/out-of-order sample on %s", key)
+            return
+        self.stats.accept()
+        if self._callback is not None:
+            try:
+                self._callback(received)
+            except Exception:
+                log.exception("subscriber callback failed on %s", key)
+                self.stats.reject("callback_error")
+
+    def latest(self, key: str | None = None) -> Received[M] | None:
+        """The newest sample on ``key`` (or on any key, if None)."""
+        with self._cond:
+            if key is not None:
+                return self._latest.get(key)
+            if not self._latest:
+                return None
+            return max(self._latest.values(), key=lambda r: r.received_at)
+
+    def all_latest(self) -> dict[str, Received[M]]:
+        with self._cond:
+            return dict(self._latest)
+
+    def is_stale(self, key: str, now: float | None = None) -> bool:
+        """True when ``key`` never arrived or its last sample is older than the deadline."""
+        received = self.latest(key)
+        if received is None:
+            return True
+        return self.deadline_s is not None and received.age(now) > self.deadline_s
+
+    def forget(self, key: str) -> None:
+        with self._cond:
+            self._latest.pop(key, None)
+
+    def wait_for(self, predicate: Callable[[dict[str, Received[M]]], bool], timeout_s: float) -> bool:
+        """Block until ``predicate(latest samples by key)`` holds or the timeout passes."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not predicate(self._latest):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+            return True
+
+    def close(self) -> None:
+        self._closed = True
+        try:
+            self._zsub.undeclare()
+        except Exception:
+            pass
+
+
+class Membership:
+    """Who is alive, from liveliness tokens under ``alive/<role>/*``.
+
+    A peer that exits or is SIGKILLed loses its token at once; across a partition it goes
+    after Zenoh's lease. ``on_join(role, id)`` / ``on_leave(role, id)`` run on a Zenoh
+    thread with exceptions caught.
+    """
+
+    def __init__(
+        self,
+        session: "Session",
+        role: str | None,
+        on_join: Callable[[str, str], None] | None,
+        on_leave: Callable[[str, str], None] | None,
+    ) -> None:
+        self._keys = session.keys
+        self._members: dict[tuple[str, str], float] = {}
+        self._cond = threading.Condition()
+        self._on_join = on_join
+        self._on_leave = on_leave
+        self._zsub = session._z.liveliness().declare_subscriber(
+            self._keys.alive_all(role), self._on_sample, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            member = self._keys.parse_alive(str(sample.key_expr))
+            if member is None:
+                return
+            joined = sample.kind == zenoh.SampleKind.PUT
+            with self._cond:
+                if joined:
+                    self._members[member] = time.monotonic()
+                else:
+                    self._members.pop(member, None)
+                self._cond.notify_all()
+            callback = self._on_join if joined else self._on_leave
+            if callback is not None:
+                callback(*member)
+        except Exception:
+            log.exception("membership callback failed")
+
+    def members(self, role: str | None = None) -> set[str]:
+        with self._cond:
+            return {mid for (r, mid) in self._members if role is None or r == role}
+
+    def wait_for(self, predicate: Callable[[set[tuple[str, str]]], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not predicate(set(self._members)):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+            return True
+
+    def close(self) -> None:
+        try:
+            self._zsub.undeclare()
+        except Exception:
+            pass
+
+
+class Session:
+    """A connection to the fleet network; a context manager.
+
+    ``name`` identifies this process in message headers (e.g. ``agent-r1``). Closing
+    undeclares every entity first, so no callback runs during interpreter shutdown.
+    """
+
+    def __init__(self, config: LinkConfig, name: str = "swarm") -> None:
+        self.config = config
+        self.name = name
+        self.keys = Keys(config.fleet)
+        self._entities: list[Any] = []
+        self._lock = threading.Lock()
+        self._closed = False
+        self._z = zenoh.open(zenoh_config(config))
+        _OPEN_SESSIONS.add(self)
+        log.debug("zenoh session %s open (%s)", self._z.zid(), config.mode)
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("session is closed")
+
+    def _track(self, entity):
+        with self._lock:
+            if self._closed:
+                entity.close()
+                raise RuntimeError("session is closed")
+            self._entities.append(entity)
+        return entity
+
+    def publisher(self, key: str, message_type: type[M], qos: QoS = STATE) -> Publisher[M]:
+        self._check_open()
+        return self._track(Publisher(self, key, message_type, qos))
+
+    def subscribe(
+        self,
+        key_expr: str,
+        message_type: type[M],
+        callback: Callable[[Received[M]], None] | None = None,
+        *,
+        history: bool = False,
+        deadline_s: float | None = None,
+    ) -> Subscription[M]:
+        """Subscribe; ``history`` also fetches the latest sample of keep-last publishers."""
+        self._check_open()
+        return self._track(Subscription(self, key_expr, message_type, callback, history, deadline_s))
+
+    def announce(self, role: str, member_id: str) -> "Token":
+        """Declare this process alive as ``role``/``member_id`` until closed."""
+        check_name("id", member_id)
+        self._check_open()
+        return self._track(Token(self._z.liveliness().declare_token(self.keys.alive(role, member_id))))
+
+    def membership(
+        self,
+        role: str | None = None,
+        on_join: Callable[[str, str], None] | None = None,
+        on_leave: Callable[[str, str], None] | None = None,
+    ) -> Membership:
+        self._check_open()
+        return self._track(Membership(self, role, on_join, on_leave))
+
+    def put_bytes(self, key: str, payload: bytes) -> None:
+        """Send raw bytes on ``key``, bypassing the codec: for diagnostics and fault
+        injection (fuzzing, replay and flood tests), never for normal traffic."""
+        self._z.put(key, payload)
+
+    def rejected(self) -> dict[str, int]:
+        """Rejected-sample counts by reason over all subscriptions of this session."""
+        total: Counter[str] = Counter()
+        with self._lock:
+            entities = list(self._entities)
+        for entity in entities:
+            if isinstance(entity, Subscription):
+                total.update(entity.stats.snapshot())
+        return dict(total)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities, self._entities = self._entities, []
+        for entity in reversed(entities):
+            entity.close()
+        try:
+            self._z.close()
+        except Exception:
+            log.debug("zenoh close raised", exc_info=True)
+        _OPEN_SESSIONS.discard(self)
+
+
+class Token:
+    """A liveliness token; undeclared on close."""
+
+    def __init__(self, ztoken: zenoh.LivelinessToken) -> None:
+        self._ztoken = ztoken
+
+    def close(self) -> None:
+        try:
+            self._ztoken.undeclare()
+        except Exception:
+            pass
+
+
+@atexit.register
+def _close_open_sessions() -> None:
+    # An open session with callback subscribers can hang the interpreter at exit.
+    for session in list(_OPEN_SESSIONS):
+        session.close()
+
+
+def open_session(config: LinkConfig, name: str = "swarm") -> Session:
+    """Open a session (same as ``Session(config, name)``)."""
+    return Session(config, name)
+
+
+def raw_json(config: LinkConfig) -> str:
+    """The effective Zenoh configuration as JSON (for ``--print-config`` and debugging)."""
+    return json.dumps(json.loads(zenoh_config(config).get_json("")), indent=2)

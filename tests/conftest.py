@@ -1,0 +1,67 @@
+"""Shared fixtures: free loopback ports and subprocess helpers for real multi-process tests."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parent
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def fleet() -> str:
+    """A fleet name unique to the test, so concurrent runs never hear each other."""
+    return "t" + uuid.uuid4().hex[:10]
+
+
+class Workers:
+    """Starts helper processes (python scripts in tests/) and always reaps them."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, script: str, *args: str, **kwargs) -> subprocess.Popen:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            [sys.executable, str(TESTS / script), *map(str, args)],
+            env=env,
+            stdout=kwargs.pop("stdout", subprocess.PIPE),
+            stderr=kwargs.pop("stderr", subprocess.PIPE),
+            text=True,
+            **kwargs,
+        )
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.kill()
+            try:
+                proc.communicate(timeout=5)
+            except Exception:
+                pass
+
+
+@pytest.fixture
+def workers():
+    w = Workers()
+    yield w
+    w.close()
