@@ -86,6 +86,9 @@ class ControllerConfig:
     plan_max_age_s: float = 0.5
     """A neighbour's published plan older than this is ignored (constant velocity used), s."""
 
+    safety_filter: str = "analytic"
+    """Safety filter by name: "analytic", "sapie" or "nominal" (none)."""
+
     # --- radii / safety -------------------------------------------------------------------
     sensing_radius_m: float = 3.0
     """Neighbours and scan points beyond this distance are ignored, m."""
@@ -96,11 +99,14 @@ class ControllerConfig:
     cbf_margin_m: float = 0.05
     """Extra distance the filter keeps to cover the sampled-data (zero-order hold) gap, m."""
     cbf_alpha: float = 2.0
-    """Class-K gain alpha(h) = cbf_alpha*h of the CBF condition, 1/s."""
+    """CBF gain: the discrete condition is h(x_{k+1}) >= (1 - cbf_alpha*dt) h(x_k), i.e.
+    the sampled form of h_dot + cbf_alpha*h >= 0, 1/s (cbf_alpha*dt in (0, 1])."""
     cbf_brake_decel: float = 1.0
     """Deceleration assumed in the braking-distance barrier, m/s^2 (<= -a_min)."""
     filter_max_constraints: int = 12
     """Most binding CBF constraints kept in the filter QP (nearest first)."""
+    filter_iterations: int = 3
+    """Re-linearisations of the discrete CBF condition per filter call."""
     filter_weight_omega: float = 0.25
     """Relative weight of omega vs a in the filter's ||u - u_nom||^2 (s^2/rad^2 per s^4/m^2)."""
 
@@ -113,6 +119,8 @@ class ControllerConfig:
     """Most obstacle points handed to the filter (nearest kept)."""
     cluster_gap_m: float = 0.3
     """Points closer than this belong to one cluster, m."""
+    cluster_max_extent_m: float = 1.2
+    """Clusters larger than this (walls) are not tracked and count as static, m."""
     cluster_match_m: float = 0.5
     """Largest centroid jump between scans for a cluster to be the same object, m."""
     obstacle_speed_max: float = 2.0
@@ -133,7 +141,7 @@ class ControllerConfig:
     """'Wants to move, cannot' must last this long to count as a deadlock, s."""
     deadlock_hold_s: float = 2.0
     """The rotated nominal state is held this long, s."""
-    deadlock_rotation_rad: float = math.pi / 3.0
+    deadlock_rotation_rad: float = 2.0 * math.pi / 3.0
     """Rotation angle of T (positive: counter-clockwise on every robot), rad."""
     deadlock_resolve_speed_m_s: float = 0.15
     """Moving again faster than this counts as resolved, m/s."""
@@ -154,8 +162,12 @@ class ControllerConfig:
             problems.append("omega_max must be > 0")
         if not 0 < self.beta * self.dt < 1:
             problems.append("need 0 < beta*dt < 1")
+        if not 0 < self.cbf_alpha * self.dt <= 1:
+            problems.append("need 0 < cbf_alpha*dt <= 1")
         if self.cbf_brake_decel <= 0 or self.cbf_brake_decel > -self.a_min + 1e-9:
             problems.append("need 0 < cbf_brake_decel <= -a_min")
+        if self.safety_filter not in ("analytic", "sapie", "nominal"):
+            problems.append('safety_filter must be "analytic", "sapie" or "nominal"')
         if self.solver not in SOLVERS:
             problems.append(f"solver must be one of {SOLVERS}")
         if problems:
@@ -203,3 +215,19 @@ def _coerce(key: str, value: Any, kind: type) -> Any:
             raise ValueError(f"controller key {key!r} needs a string, got {value!r}")
         return value
     return value
+
+
+def config_for_scenario(scenario: Any, overrides: Mapping[str, Any] | None = None) -> ControllerConfig:
+    """The controller configuration of a run.
+
+    Defaults, then the scenario's safety radii (``safety_distance_m``,
+    ``obstacle_clearance_m``), then its ``controller`` table, then ``overrides`` (e.g.
+    command-line flags). Unknown keys raise ``ValueError``.
+    """
+    merged: dict[str, Any] = {
+        "safety_distance_m": float(scenario.safety_distance_m),
+        "obstacle_clearance_m": float(scenario.obstacle_clearance_m),
+    }
+    merged.update(dict(scenario.controller or {}))
+    merged.update(dict(overrides or {}))
+    return ControllerConfig.from_overrides(merged)

@@ -131,9 +131,9 @@ class ObstacleTracker:
             extent = float(np.linalg.norm(cluster.max(axis=0) - cluster.min(axis=0)))
             if extent > cfg.cluster_max_extent_m:
                 continue  # walls and large static structure
-            vel = self._match(centroid, t)
-            tracks.append(_Track(centroid, vel, t))
-            velocities[members] = vel
+            smoothed, reported = self._match(centroid, t)
+            tracks.append(_Track(centroid, smoothed, t))
+            velocities[members] = reported
         self._tracks = tracks
         keep = downsample(points, pose, cfg.scan_voxel_m)
         points, velocities = points[keep], velocities[keep]
@@ -142,23 +142,25 @@ class ObstacleTracker:
             points, velocities = points[nearest], velocities[nearest]
         return Obstacles(points=points, velocities=velocities)
 
-    def _match(self, centroid: np.ndarray, t: float) -> np.ndarray:
-        """Velocity (2,) m/s of the cluster at ``centroid`` from the nearest previous track."""
+    def _match(self, centroid: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(smoothed, reported) velocity (2,) m/s of the cluster at ``centroid``.
+
+        Matched to the nearest previous track; the smoothed estimate is kept in the track
+        so slow motion builds up, the reported one is zero below ``static_speed_m_s``.
+        """
         cfg = self.config
+        zero = np.zeros(2)
         if not self._tracks:
-            return np.zeros(2)
-        dists = [np.linalg.norm(tr.centroid - centroid) for tr in self._tracks]
+            return zero, zero
+        dists = [float(np.linalg.norm(tr.centroid - centroid)) for tr in self._tracks]
         best = int(np.argmin(dists))
         track = self._tracks[best]
         elapsed = t - track.time_s
         if dists[best] > cfg.cluster_match_m or elapsed <= 0:
-            return np.zeros(2)
+            return zero, zero
         raw = (centroid - track.centroid) / elapsed
         if np.linalg.norm(raw) > cfg.obstacle_speed_max:
-            return np.zeros(2)  # a mismatch, not a real motion
-        vel = cfg.velocity_smoothing * track.velocity + (1.0 - cfg.velocity_smoothing) * raw
-        if np.linalg.norm(vel) < cfg.static_speed_m_s:
-            # Keep the unthresholded estimate in the track so slow motion can build up.
-            self._last_raw = vel
-            return vel * 0.0 if np.linalg.norm(raw) < cfg.static_speed_m_s else vel
-        return vel
+            return zero, zero  # a mismatch, not a real motion
+        smoothed = cfg.velocity_smoothing * track.velocity + (1.0 - cfg.velocity_smoothing) * raw
+        reported = smoothed if np.linalg.norm(smoothed) >= cfg.static_speed_m_s else zero
+        return smoothed, reported

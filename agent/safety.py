@@ -170,33 +170,53 @@ def _others(obs: Observation, config: ControllerConfig):
     return pos[finite], vel[finite], D[finite]
 
 
-def braking_barrier(obs: Observation, config: ControllerConfig):
-    """Per-other barrier rows of the analytic CBF.
+def _relative(state: np.ndarray, pos: np.ndarray, vel: np.ndarray):
+    """Distance (N,), unit vector other->me (N,2), d_dot (N,) for one robot state."""
+    delta = state[:2] - pos
+    dist = np.maximum(np.linalg.norm(delta, axis=-1), 1e-9)
+    n = delta / dist[..., None]
+    v_me = state[3] * np.array([np.cos(state[2]), np.sin(state[2])])
+    d_dot = np.einsum("...j,...j->...", n, v_me - vel)
+    return dist, n, d_dot
 
-    Returns (h (N,), G (N,2), c (N,)) such that the CBF condition
-    h_dot + alpha*h >= 0 reads G @ u >= c, for every neighbour / obstacle point inside
-    the sensing radius. World frame; u = (a m/s^2, omega rad/s).
-    """
-    px, py, theta, v = (float(s) for s in obs.state)
+
+def _barrier(dist: np.ndarray, d_dot: np.ndarray, D: np.ndarray, config: ControllerConfig) -> np.ndarray:
+    """h = d - D - max(0, -d_dot)^2 / (2 b): distance left after braking the closing speed."""
+    closing = np.maximum(0.0, -d_dot)
+    return dist - D - closing**2 / (2.0 * config.cbf_brake_decel)
+
+
+def barrier_now(obs: Observation, config: ControllerConfig) -> tuple[np.ndarray, tuple]:
+    """h (N,) for every neighbour / obstacle point within the sensing radius, and the
+    (positions, velocities, D) of those others."""
+    state = np.asarray(obs.state, dtype=float)
     pos, vel, D = _others(obs, config)
-    delta = np.array([px, py]) - pos
-    dist = np.linalg.norm(delta, axis=1)
-    near = dist < config.sensing_radius_m
-    delta, dist, vel, D = delta[near], np.maximum(dist[near], 1e-6), vel[near], D[near]
-    n = delta / dist[:, None]  # unit vector other -> me
-    e_t = np.array([np.cos(theta), np.sin(theta)])
-    e_n = np.array([-np.sin(theta), np.cos(theta)])
-    v_rel = v * e_t - vel
-    d_dot = np.einsum("ij,ij->i", n, v_rel)
-    r = np.maximum(0.0, -d_dot)
-    b = config.cbf_brake_decel
-    h = dist - D - r**2 / (2.0 * b)
-    # d_ddot = n.(a e_t + v omega e_n) + (|v_rel|^2 - d_dot^2)/d ; other's acceleration ~ 0
-    k = r / b
-    G = np.stack([k * (n @ e_t), k * v * (n @ e_n)], axis=1)
-    curv = (np.einsum("ij,ij->i", v_rel, v_rel) - d_dot**2) / dist
-    c = -config.cbf_alpha * h - d_dot - k * curv
-    return h, G, c
+    near = np.linalg.norm(pos - state[:2], axis=1) <= config.sensing_radius_m
+    pos, vel, D = pos[near], vel[near], D[near]
+    dist, _, d_dot = _relative(state, pos, vel)
+    return _barrier(dist, d_dot, D, config), (pos, vel, D)
+
+
+def barrier_next(
+    state: np.ndarray, inputs: np.ndarray, others: tuple, config: ControllerConfig
+) -> np.ndarray:
+    """h after one step dt (C, N) for candidate inputs (C, 2): the robot moves with the
+    planning model (agent.dynamics.step), the others at constant velocity."""
+    pos, vel, D = others
+    dt = config.dt
+    a, w = inputs[:, 0:1], inputs[:, 1:2]  # (C, 1)
+    theta_mid = state[2] + 0.5 * dt * w
+    theta_next = state[2] + dt * w
+    v_next = state[3] + dt * a
+    step_len = dt * 0.5 * (state[3] + v_next)
+    # Relative position and velocity after the step, (C, N) per axis.
+    dx = state[0] + step_len * np.cos(theta_mid) - (pos[:, 0] + dt * vel[:, 0])
+    dy = state[1] + step_len * np.sin(theta_mid) - (pos[:, 1] + dt * vel[:, 1])
+    rvx = v_next * np.cos(theta_next) - vel[:, 0]
+    rvy = v_next * np.sin(theta_next) - vel[:, 1]
+    dist = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
+    d_dot = (dx * rvx + dy * rvy) / dist
+    return _barrier(dist, d_dot, D[None, :], config)
 
 
 def _neutral_h(config: ControllerConfig) -> float:
@@ -219,8 +239,11 @@ class NominalFilter(SafetyFilter):
         u_in = _sanitise(u_nom, obs.state, self.config)
         lo, hi = input_bounds(obs.state, self.config)
         u = np.clip(u_in, lo, hi)
-        h, _, _ = braking_barrier(obs, self.config)
-        h_min = float(np.min(h)) if h.size else _neutral_h(self.config)
+        state = np.asarray(obs.state, dtype=float)
+        h_min = _neutral_h(self.config)
+        if state.shape == (4,) and np.all(np.isfinite(state)):
+            h, _ = barrier_now(obs, self.config)
+            h_min = float(np.min(h)) if h.size else h_min
         return FilterResult(
             u=u,
             h=h_min,
@@ -231,9 +254,18 @@ class NominalFilter(SafetyFilter):
 
 
 class AnalyticFilter(SafetyFilter):
-    """Hand-written braking-distance CBF on neighbours and scan points (classical baseline)."""
+    """Hand-written braking-distance CBF on neighbours and scan points (classical baseline).
+
+    Sampled-data form: h(x_{k+1}) >= (1 - alpha dt) h(x_k) with x_{k+1} from the planning
+    model under the held input, the others moving at constant velocity. (The continuous
+    condition lets a stopped robot creep into the boundary one zero-order-hold step at a
+    time, because at zero closing speed h_dot does not depend on u.) The condition is
+    linearised in u and re-linearised ``filter_iterations`` times; each linearisation is
+    a 2-variable QP solved exactly (``solve_filter_qp``).
+    """
 
     name = "analytic"
+    _EPS = np.array([[1e-4, 0.0], [0.0, 1e-4]])
 
     def __init__(self, config: ControllerConfig) -> None:
         self.config = config
@@ -248,21 +280,34 @@ class AnalyticFilter(SafetyFilter):
         u_in = _sanitise(u_nom, state, cfg)
         lo, hi = input_bounds(state, cfg)
         u_box = np.clip(u_in, lo, hi)
-        h, G, c = braking_barrier(obs, cfg)
+        h, others = barrier_now(obs, cfg)
         h_min = float(np.min(h)) if h.size else _neutral_h(cfg)
-        # Only constraints that u can influence matter; keep the most binding ones.
-        influencable = np.any(np.abs(G) > 1e-12, axis=1)
-        idx = np.flatnonzero(influencable)
-        if idx.size > cfg.filter_max_constraints:
-            idx = idx[np.argsort(h[idx])[: cfg.filter_max_constraints]]
-        G, c = G[idx], c[idx]
-        if np.all(G @ u_box >= c):
-            u = u_box
-        else:
-            u = solve_filter_qp(u_box, G, c, lo, hi, cfg.filter_weight_omega)
-        braking = u is None
+        if h.size == 0:
+            return FilterResult(u=u_box, h=h_min, active=False, correction=float(np.linalg.norm(u_box - u_in)), braking=False)
+        # Inside the unsafe set a robot may be unable to recover at once (nonholonomic):
+        # there the condition only forbids getting worse.
+        target = np.where(h >= 0.0, (1.0 - cfg.cbf_alpha * cfg.dt) * h, h)
+        tol = 1e-6
+        u = u_box
+        solved = True
+        for iteration in range(cfg.filter_iterations):
+            cand = np.vstack([u, u + self._EPS])
+            hn = barrier_next(state, cand, others, cfg)
+            margin = hn[0] - target
+            if np.all(margin >= -tol):
+                break
+            G = (hn[1:] - hn[0]).T / self._EPS.diagonal()  # (N, 2) d h_next / d u
+            rows = np.argsort(margin)[: cfg.filter_max_constraints]
+            c = target[rows] - hn[0, rows] + G[rows] @ u
+            u_new = solve_filter_qp(u_box, G[rows], c, lo, hi, cfg.filter_weight_omega)
+            if u_new is None:
+                solved = False
+                break
+            u = u_new
+        margin = barrier_next(state, u[None, :], others, cfg)[0] - target
+        braking = not solved or bool(np.any(margin < -1e-4))
         if braking:
-            u = braking_input(state, cfg)
+            u = self._least_violating_brake(state, u_box, others, target, lo)
         changed = float(np.linalg.norm(u - u_box)) > 1e-9
         return FilterResult(
             u=u,
@@ -271,3 +316,12 @@ class AnalyticFilter(SafetyFilter):
             correction=float(np.linalg.norm(u - u_in)),
             braking=bool(braking),
         )
+
+    def _least_violating_brake(
+        self, state: np.ndarray, u_box: np.ndarray, others: tuple, target: np.ndarray, lo: np.ndarray
+    ) -> np.ndarray:
+        """Strongest allowed deceleration, turning as û asks or not at all, whichever leaves
+        the worst barrier margin larger (turning in place while stopped is harmless)."""
+        cand = np.array([[lo[0], u_box[1]], [lo[0], 0.0]])
+        worst = np.min(barrier_next(state, cand, others, self.config) - target[None, :], axis=1)
+        return cand[0] if worst[0] >= worst[1] - 1e-9 else cand[1]

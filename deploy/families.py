@@ -360,8 +360,10 @@ class Param:
 
     def describe_range(self) -> str:
         if self.choices:
-            return " | ".join(self.choices)
+            return "one of " + ", ".join(self.choices)
         if self.minimum is not None and self.maximum is not None:
+            if self.kind is int:
+                return f"[{int(self.minimum)}, {int(self.maximum)}]"
             return f"[{self.minimum:g}, {self.maximum:g}]"
         return "any"
 

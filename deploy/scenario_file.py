@@ -49,6 +49,7 @@ __all__ = [
     "formation_slots",
     "goal_positions",
     "point_clearance",
+    "moving_segments",
     "MOVING_SHAPES",
     "FIELD_SHAPES",
 ]
@@ -429,7 +430,8 @@ class RandomField:
     contains every obstacle. ``count`` obstacles; each picks a shape from ``shapes``
     uniformly; cylinders draw a radius in ``radius`` (m), boxes two edge lengths in
     ``box_size`` (m) and a yaw in [0, pi/2). Obstacles keep ``min_gap_m`` between their
-    bounding circles and ``clear_radius_m`` between their surface and every robot start,
+    bounding circles (and from the swept paths of moving obstacles), and
+    ``clear_radius_m`` between their surface and every robot start,
     goal, formation waypoint and formation goal slot. ``seed`` pins the layout; None means
     the scenario's seed decides it.
     """
@@ -446,8 +448,10 @@ class RandomField:
     seed: int | None = None
 
 
-# Placement tries per requested obstacle before giving up (bounds the loop).
+# Placement tries per requested obstacle, and in all, before giving up (bounds the loop).
 FIELD_ATTEMPTS_PER_OBSTACLE = 400
+FIELD_MAX_ATTEMPTS = 40_000
+FIELD_MAX_COUNT = 500
 
 
 def _uniform(rng: random.Random, lo: float, hi: float) -> float:
@@ -468,6 +472,7 @@ def resolve_random_field(
     index: int,
     keep_clear: Iterable[tuple[float, float]],
     existing: Iterable[Box | Cylinder] = (),
+    moving: Iterable[MovingObstacle] = (),
     path: Path_ = ("world", "random_fields", 0),
 ) -> tuple[tuple[Box, ...], tuple[Cylinder, ...]]:
     """Place ``spec.count`` obstacles deterministically from (``spec.seed`` or ``seed``, ``index``).
@@ -479,10 +484,12 @@ def resolve_random_field(
     field_seed = seed if spec.seed is None else spec.seed
     rng = random.Random(f"swarm-random-field:{field_seed}:{index}")
     clear = [tuple(p) for p in keep_clear]
+    # Swept paths of moving obstacles: (segment start, end, obstacle bounding radius).
+    swept = [(a, b, _moving_radius(m)) for m in moving for a, b in moving_segments(m)]
     placed: list[Box | Cylinder] = list(existing)
     n_existing = len(placed)
     (x0, y0), (x1, y1) = spec.region_min, spec.region_max
-    attempts = FIELD_ATTEMPTS_PER_OBSTACLE * max(spec.count, 1)
+    attempts = min(FIELD_ATTEMPTS_PER_OBSTACLE * max(spec.count, 1), FIELD_MAX_ATTEMPTS)
     for _ in range(attempts):
         if len(placed) - n_existing >= spec.count:
             break
@@ -507,6 +514,8 @@ def resolve_random_field(
             math.dist(centre, other.centre) - bound - _bounding_radius(other) < spec.min_gap_m
             for other in placed
         ):
+            continue
+        if any(_segment_distance(centre, a, b) - bound - r < spec.min_gap_m for a, b, r in swept):
             continue
         placed.append(candidate)
     new = placed[n_existing:]
@@ -533,6 +542,42 @@ def _clearance_to(point: tuple[float, float], obstacle: Box | Cylinder) -> float
     lx, ly = c * dx + s * dy, -s * dx + c * dy  # into the box frame
     qx, qy = abs(lx) - obstacle.half_size[0], abs(ly) - obstacle.half_size[1]
     return math.hypot(max(qx, 0.0), max(qy, 0.0)) + min(max(qx, qy), 0.0)
+
+
+def _segment_distance(p: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Distance (m) from point ``p`` to the segment a-b."""
+    ax, ay = b[0] - a[0], b[1] - a[1]
+    length2 = ax * ax + ay * ay
+    t = 0.0 if length2 == 0 else max(0.0, min(1.0, ((p[0] - a[0]) * ax + (p[1] - a[1]) * ay) / length2))
+    return math.hypot(p[0] - a[0] - t * ax, p[1] - a[1] - t * ay)
+
+
+# Step (m) and most samples per segment when measuring a path's clearance to an obstacle.
+PATH_SAMPLE_STEP_M = 0.05
+PATH_MAX_SAMPLES = 2000
+
+
+def _segment_clearance(a: tuple[float, float], b: tuple[float, float], obstacle: Box | Cylinder) -> float:
+    """Smallest surface distance (m) from points along a-b to ``obstacle`` (sampled)."""
+    if _segment_distance(obstacle.centre, a, b) > _bounding_radius(obstacle) + 10.0:
+        return math.inf  # far away: skip the sampling
+    n = min(max(1, math.ceil(math.dist(a, b) / PATH_SAMPLE_STEP_M)), PATH_MAX_SAMPLES)
+    return min(
+        _clearance_to((a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n), obstacle)
+        for k in range(n + 1)
+    )
+
+
+def moving_segments(obstacle: MovingObstacle) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+    """The straight pieces of a moving obstacle's path (closed when it loops)."""
+    points = list(obstacle.waypoints)
+    if obstacle.loop and len(points) > 2:
+        points.append(points[0])
+    return list(zip(points, points[1:]))
+
+
+def _moving_radius(obstacle: MovingObstacle) -> float:
+    return obstacle.radius if obstacle.shape == "cylinder" else math.hypot(*obstacle.half_size)
 
 
 def _moving_footprint(obstacle: MovingObstacle, position: tuple[float, float]) -> Box | Cylinder:
@@ -642,6 +687,14 @@ def _check_world(world: World) -> None:
             _check_positive(v, path)
         if not (math.isfinite(moving.start_time_s) and moving.start_time_s >= 0):
             raise ScenarioError("must be >= 0", path=path + ("start_time_s",))
+        reach = _moving_radius(moving)
+        for other_path, obstacle in _static_obstacles(world):
+            for a, b in moving_segments(moving):
+                if _segment_clearance(a, b, obstacle) < reach:
+                    raise ScenarioError(
+                        f"its path {a} -> {b} runs through obstacle {format_field(other_path)}",
+                        path=path + ("waypoints",),
+                    )
 
 
 def _check_spacing(points: dict[int, tuple[float, float]], minimum: float, what: str, key: str) -> None:
@@ -827,7 +880,7 @@ def check_scenario(scenario: Scenario) -> None:
     for k, robot in enumerate(scenario.robots):
         if robot.goal is None:
             raise ScenarioError(
-                "has no goal (without a [formation], every robot needs one)", path=("robots", k)
+                "missing (without a [formation], every robot needs a goal)", path=("robots", k, "goal")
             )
         _check_point_free(scenario, robot.goal, ("robots", k, "goal"), "goal", moving_at="end")
     _check_spacing({k: r.goal for k, r in enumerate(scenario.robots)},
@@ -896,7 +949,7 @@ def _read_world(t: _Table) -> tuple[World, list[RandomField]]:
         fields.append(RandomField(
             region_min=lo,
             region_max=hi,
-            count=f.integer("count", minimum=0),
+            count=_count(f),
             shapes=shapes,
             radius=f.range_("radius", [0.2, 0.4]),
             box_size=f.range_("box_size", [0.4, 0.8]),
@@ -912,6 +965,13 @@ def _read_world(t: _Table) -> tuple[World, list[RandomField]]:
         wall_height=wall_height, boxes=tuple(boxes), cylinders=tuple(cylinders), moving=tuple(moving),
     )
     return world, fields
+
+
+def _count(f: _Table) -> int:
+    count = f.integer("count", minimum=0)
+    if count > FIELD_MAX_COUNT:
+        raise ScenarioError(f"at most {FIELD_MAX_COUNT} obstacles per field, got {count}", path=f.path + ("count",))
+    return count
 
 
 def _read_robot(t: _Table) -> RobotSpec:
@@ -981,7 +1041,7 @@ def add_random_fields(
         clear = replace(spec, clear_radius_m=max(spec.clear_radius_m, scenario.obstacle_clearance_m))
         new_boxes, new_cyls = resolve_random_field(
             clear, seed=scenario.seed, index=k, keep_clear=keep_clear,
-            existing=boxes + cylinders, path=("world", "random_fields", k),
+            existing=boxes + cylinders, moving=world.moving, path=("world", "random_fields", k),
         )
         for b in new_boxes:
             origin[("world", "boxes", len(boxes))] = ("world", "random_fields", k)

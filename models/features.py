@@ -136,6 +136,7 @@ def element_features(
     mask: Any,
     spec: FeatureSpec,
     heading: Any = None,
+    with_jacobian: bool = True,
 ) -> tuple[Any, Any]:
     """Body-frame features of elements and their partials.
 
@@ -144,8 +145,9 @@ def element_features(
     theta, v: (..., 1) robot heading rad and speed m/s (broadcast over E).
     mask: (..., E) 1 for a real element, 0 for a padded slot.
     heading: (..., E) element heading rad (neighbours) or None (obstacle points).
-    Returns features (..., E, F) and jacobian (..., E, F, 4) w.r.t. (rx, ry, theta, v);
-    both are exactly 0 for padded slots and for elements at/after the sensing radius.
+    Returns features (..., E, F) and jacobian (..., E, F, 4) w.r.t. (rx, ry, theta, v)
+    (None when with_jacobian is False); both are exactly 0 for padded slots and for
+    elements at/after the sensing radius.
     """
     rx, ry = rel[..., 0], rel[..., 1]
     wx, wy = vel[..., 0], vel[..., 1]
@@ -181,6 +183,8 @@ def element_features(
     zero = 0.0 * rx
     m = mask * 1.0
     feats = xp.stack([q.v * m for q in faded], -1)
+    if not with_jacobian:
+        return feats, None
     jac = xp.stack(
         [xp.stack([(p + zero) * m for p in q.d], -1) for q in faded], -2
     )

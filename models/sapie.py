@@ -118,8 +118,9 @@ class SapieCBF(nn.Module):
         nb_rel = nb_state[..., :2] - p
         ob_rel = ob_pos - p
         fn, jn = element_features(torch, nb_rel, nb_vel, theta, v, nb_mask, spec,
-                                  heading=nb_state[..., 2])
-        fo, jo = element_features(torch, ob_rel, ob_vel, theta, v, ob_mask, spec)
+                                  heading=nb_state[..., 2], with_jacobian=with_grad)
+        fo, jo = element_features(torch, ob_rel, ob_vel, theta, v, ob_mask, spec,
+                                  with_jacobian=with_grad)
         own = own_features(v, spec)
         pn, pre_n, share_n = self._channel(self.nb_encoder, fn)
         po, pre_o, share_o = self._channel(self.ob_encoder, fo)

@@ -88,10 +88,13 @@ class GaitConfig:
 
     ``rate_hz`` control rate (the physics dt is separate, in ``PhysicsConfig``);
     ``period_s`` trot cycle; ``duty`` stance fraction; ``swing_height`` m;
-    ``raibert_gain`` s (touchdown shift per m/s of velocity error); ``trim_gain`` 1/s and
+    ``raibert_gain`` s (touchdown shift per m/s of velocity error); ``centripetal_gain``
+    scales the turning shift k·(h/g)·(v × ω) of the touchdown point (leans into turns); ``trim_gain`` 1/s and
     ``trim_limit`` (m/s, m/s, rad/s) of the integral velocity trim; ``velocity_filter_s``
-    low-pass time constant of the measured velocity; ``level_gain`` m/m/rad-ish (1 = the
-    geometric correction) and ``level_rate_gain`` s on roll/pitch rates; ``height_gain``
+    low-pass time constant of the measured velocity for the trim, ``raibert_filter_s`` the
+    (short) one for foot placement; ``level_gain`` m/m/rad-ish (1 = the
+    geometric correction) and ``level_rate_gain`` s on roll/pitch rates, ``level_integral_gain`` 1/s
+    and ``level_integral_limit`` rad of their integral (removes steady lean in turns); ``height_gain``
     on the trunk height error; ``max_joint_speed`` rad/s clip of velocity targets.
     Fall detection: tilt above ``fall_tilt`` rad or trunk below ``fall_height_fraction`` of
     the standing height for ``fall_confirm_s``. Transitions: ``stand_up_s``, ``fold_s``,
@@ -105,11 +108,15 @@ class GaitConfig:
     duty: float = 0.5
     swing_height: float = 0.07
     raibert_gain: float = 0.06
+    centripetal_gain: float = 0.5
     trim_gain: float = 1.5
     trim_limit: tuple[float, float, float] = (0.35, 0.2, 0.6)
     velocity_filter_s: float = 0.3
-    level_gain: float = 1.0
+    raibert_filter_s: float = 0.03
+    level_gain: float = 0.3
     level_rate_gain: float = 0.05
+    level_integral_gain: float = 2.0
+    level_integral_limit: float = 0.3
     height_gain: float = 0.5
     max_joint_speed: float = 25.0
     fall_tilt: float = 0.9
@@ -202,6 +209,8 @@ class GaitController:
         self.v_ref = np.zeros((n, 3))
         self.trim = np.zeros((n, 3))
         self.v_filt = np.zeros((n, 3))
+        self.v_fast = np.zeros((n, 3))
+        self.att_int = np.zeros((n, 2))
         self.phase = np.zeros(n)
         self.stepping = np.zeros(n, dtype=bool)
         self.in_swing = np.zeros((n, 4), dtype=bool)
@@ -286,9 +295,9 @@ class GaitController:
         rpy = roll_pitch_yaw(obs.rot)
         self._detect_falls(obs, rpy, dt)
         v_head, wz = self._measure(obs, rpy)
-        self.v_filt += (np.concatenate((v_head, wz[:, None]), axis=1) - self.v_filt) * min(
-            1.0, dt / self.cfg.velocity_filter_s
-        )
+        v_meas = np.concatenate((v_head, wz[:, None]), axis=1)
+        self.v_filt += (v_meas - self.v_filt) * min(1.0, dt / self.cfg.velocity_filter_s)
+        self.v_fast += (v_meas - self.v_fast) * min(1.0, dt / self.cfg.raibert_filter_s)
 
         q_des = self.q_stand.copy()
         kp = self.kp.copy()
@@ -391,9 +400,12 @@ class GaitController:
         ang = v_gait[:, 2] * t_stance / 2.0
         ca, sa = np.cos(ang)[:, None], np.sin(ang)[:, None]
         nx, ny = self.nominal_xy[..., 0], self.nominal_xy[..., 1]
-        v_err = self.v_filt[:, :2] - self.v_ref[:, :2]
-        tx = ca * nx - sa * ny + (v_gait[:, 0:1] * t_stance / 2.0) + cfg.raibert_gain * v_err[:, 0:1]
-        ty = sa * nx + ca * ny + (v_gait[:, 1:2] * t_stance / 2.0) + cfg.raibert_gain * v_err[:, 1:2]
+        v_err = self.v_fast[:, :2] - self.v_ref[:, :2]
+        turn = cfg.centripetal_gain * (self.stand_height / GRAVITY)[:, None] * self.v_ref[:, 2:3]
+        tx = (ca * nx - sa * ny + v_gait[:, 0:1] * t_stance / 2.0
+              + cfg.raibert_gain * v_err[:, 0:1] + turn * self.v_ref[:, 1:2])
+        ty = (sa * nx + ca * ny + v_gait[:, 1:2] * t_stance / 2.0
+              + cfg.raibert_gain * v_err[:, 1:2] - turn * self.v_ref[:, 0:1])
         s = np.clip((psi - cfg.duty) / (1.0 - cfg.duty), 0.0, 1.0)
         blend = _smoothstep(np.clip(s * 1.25, 0.0, 1.0))  # arrive a little before touchdown
         target = np.stack((tx, ty), axis=-1)
@@ -402,9 +414,13 @@ class GaitController:
         bump = np.where(swing, cfg.swing_height * np.sin(np.pi * s), 0.0)
 
         # Heights with levelling and height feedback.
-        roll, pitch = rpy[:, 0:1], rpy[:, 1:2]
+        lim = cfg.level_integral_limit
+        self.att_int[loco] = np.clip(self.att_int[loco] + cfg.level_integral_gain * rpy[loco, :2] * dt, -lim, lim)
+        self.att_int[~loco] = 0.0
+        roll = cfg.level_gain * rpy[:, 0:1] + self.att_int[:, 0:1]
+        pitch = cfg.level_gain * rpy[:, 1:2] + self.att_int[:, 1:2]
         x, y = self.foot_xy[..., 0], self.foot_xy[..., 1]
-        level = cfg.level_gain * (roll * y - pitch * x) + cfg.level_rate_gain * (
+        level = (roll * y - pitch * x) + cfg.level_rate_gain * (
             obs.omega[:, 0:1] * y - obs.omega[:, 1:2] * x
         )
         h = self.stand_height[:, None]

@@ -39,6 +39,29 @@ def link_config_from(args: argparse.Namespace):
     )
 
 
+def add_scenario_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenario", metavar="SCENARIO", help="a TOML file, a shipped scenario or a family name")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
+                        help="family parameter (repeatable)")
+    parser.add_argument("--seed", type=int, help="random seed (obstacle fields, noise)")
+
+
+def parse_params(items: list[str]) -> dict[str, str]:
+    params = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"-p expects KEY=VALUE, got {item!r}")
+        params[key.strip()] = value.strip()
+    return params
+
+
+def load_scenario_from(args: argparse.Namespace):
+    from deploy.load import load_scenario
+
+    return load_scenario(args.scenario, parse_params(args.param), args.seed)
+
+
 def _print_json(report: dict) -> None:
     print(json.dumps(report, indent=2))
 
@@ -69,6 +92,87 @@ def _router(args: argparse.Namespace) -> int:
     return main(config)
 
 
+def _sim(args: argparse.Namespace) -> int:
+    from simhost.host import SimConfig, main
+
+    config = SimConfig(
+        scenario=load_scenario_from(args),
+        link=link_config_from(args),
+        lockstep=args.lockstep,
+        duration_s=args.duration,
+        results_path=args.results,
+    )
+    results = main(config)
+    gt = results["ground_truth"]
+    log.info("sim done: %.1f s, %d collisions, %d falls, %d/%d at goal", results["sim_time_s"],
+             gt["collisions"], gt["falls"], results["reached"], results["robots"])
+    return 0
+
+
+def _agent(args: argparse.Namespace) -> int:
+    from agent.config import config_for_scenario
+    from agent.process import AgentConfig, main
+
+    scenario = load_scenario_from(args)
+    overrides = {}
+    if args.controller:
+        overrides["safety_filter"] = args.controller
+    if args.no_deadlock_resolution:
+        overrides["deadlock_resolution"] = False
+    config = AgentConfig(
+        scenario=scenario,
+        robot_id=args.robot,
+        link=link_config_from(args),
+        controller=config_for_scenario(scenario, overrides),
+        lockstep=args.lockstep,
+    )
+    scenario.robot(args.robot)  # a clear error for an unknown robot id
+    return main(config)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from deploy.evaluate import EvalConfig, main
+
+    report = main(EvalConfig(
+        scenario=args.scenario,
+        params=parse_params(args.param),
+        seed=args.seed,
+        controller=args.controller,
+        deadlock_resolution=not args.no_deadlock_resolution,
+        json_out=args.json,
+        log_dir=args.logs,
+    ))
+    _print_json({k: v for k, v in report.items() if k not in ("formation_series", "final_poses")})
+    return 0
+
+
+def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
+    sim = sub.add_parser("sim", help="run the MuJoCo world behind the robot-driver interface")
+    add_scenario_args(sim)
+    sim.add_argument("--lockstep", action="store_true", help="advance only when every agent answered a tick")
+    sim.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's time limit)")
+    sim.add_argument("--results", type=Path, metavar="OUT", help="write ground truth and scores as JSON")
+    add_connection_flags(sim)
+    sim.set_defaults(run=_sim)
+
+    agent = sub.add_parser("agent", help="run one robot's controller")
+    add_scenario_args(agent)
+    agent.add_argument("--robot", required=True, metavar="ID")
+    agent.add_argument("--controller", choices=("sapie", "analytic", "nominal"), help="safety filter")
+    agent.add_argument("--no-deadlock-resolution", action="store_true")
+    agent.add_argument("--lockstep", action="store_true", help="follow the simulator's ticks")
+    add_connection_flags(agent)
+    agent.set_defaults(run=_agent)
+
+    ev = sub.add_parser("eval", help="headless lockstep run with real agent processes; JSON out")
+    add_scenario_args(ev)
+    ev.add_argument("--controller", choices=("sapie", "analytic", "nominal"))
+    ev.add_argument("--no-deadlock-resolution", action="store_true")
+    ev.add_argument("--json", type=Path, metavar="OUT")
+    ev.add_argument("--logs", type=Path, metavar="DIR", help="keep every process's log here")
+    ev.set_defaults(run=_eval)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks that write JSON")
     kinds = bench.add_subparsers(dest="bench", required=True, metavar="KIND")
@@ -92,7 +196,7 @@ def _add_router(sub: argparse._SubParsersAction) -> None:
     router.set_defaults(run=_router)
 
 
-VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_bench, _add_router]
+VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_bench, _add_router]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -106,6 +106,7 @@ class AgentState:
     state: (px m, py m, θ rad, v m/s) world frame. velocity: world-frame m/s.
     reference: the formation reference x_r the leader tracks (px, py, θ, v), only set by
     the leader. stale: the agent's own robot data is stale (it is commanding a stop).
+    tick: the lockstep tick this state belongs to (-1 in real time).
     """
 
     SCHEMA = "swarm.AgentState"
@@ -117,6 +118,7 @@ class AgentState:
     velocity: tuple[float, float]
     reference: tuple[float, float, float, float] | None = None
     stale: bool = False
+    tick: int = -1
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,7 @@ class Plan:
     sim_time_s: float
     dt: float
     states: tuple[tuple[float, ...], ...]
+    tick: int = -1
 
     def __post_init__(self) -> None:
         _require(self.dt > 0, "dt must be positive")

@@ -1,0 +1,295 @@
+"""One robot's control step: nominal state -> deadlock -> MPC-CLF -> safety filter -> command.
+
+Pure computation (no networking): the agent process feeds it its robot's state, its
+neighbours' published states/plans and the obstacles from the scan, and publishes what
+it returns. World frame, SI units; the command is the robot's velocity command (forward
+speed m/s, yaw rate rad/s), integrated from the filtered plan's first input.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from agent import dynamics
+from agent.config import ControllerConfig
+from agent.deadlock import DeadlockResolver
+from agent.mpc import MpcClf, clf_value
+from agent.neighbours import NeighbourInfo, constant_velocity, predict
+from agent.nominal import Role, nominal_state, role_from_scenario
+from agent.perception import Obstacles
+from agent.reference import Reference
+from agent.safety import Observation, braking_input, make_filter
+from deploy.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ControlStatus:
+    """Health of one control step (published as the agent status).
+
+    formation_error_m: ||p - p̂|| to the (unperturbed) nominal state, m.
+    j_clf: the MPC's control-effort cost J_CLF of the plan. clf: V(e) now.
+    slack / slack_active: the largest CLF slack (units of V), and whether it exceeds the
+    tolerance. h: barrier value (>= 0 safe). filter_active / correction: the filter
+    changed u, by ||ǔ - û||. filter_braking: the filter found no safe input and braked.
+    mpc_fallback / mpc_status: the MPC result was replaced by braking, and why.
+    deadlock: the rotated nominal state is in use. deadlock_detected: detected this tick.
+    hold: there was no nominal state (no reference, no neighbour): the robot stops.
+    at_goal: the task's end is reached (leader/own goal within tolerance, or formation
+    reference finished and own formation error within tolerance).
+    Times are wall-clock milliseconds of this step.
+    """
+
+    formation_error_m: float
+    j_clf: float
+    clf: float
+    slack: float
+    slack_active: bool
+    h: float
+    filter_active: bool
+    correction: float
+    filter_braking: bool
+    mpc_fallback: bool
+    mpc_status: str
+    deadlock: bool
+    deadlock_detected: bool
+    deadlocks_detected: int
+    deadlocks_resolved: int
+    hold: bool
+    at_goal: bool
+    neighbours: int
+    mpc_solve_ms: float
+    filter_ms: float
+    control_step_ms: float
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """What one step returns.
+
+    forward_speed m/s, yaw_rate rad/s: the robot's velocity command (body frame vx, wz).
+    u: filtered input ǔ = (a m/s^2, omega rad/s); u_nominal: the MPC's û.
+    plan: (N+1, 4) predicted states at t + k*dt starting from the current state (publish on
+    agents/<id>/plan); empty (0, 4) when the own state was unusable (publish nothing). reference: the formation reference x_r (4,) when this robot is the
+    leader (publish in AgentState.reference), else None.
+    """
+
+    forward_speed: float
+    yaw_rate: float
+    u: np.ndarray
+    u_nominal: np.ndarray
+    plan: np.ndarray
+    reference: np.ndarray | None
+    status: ControlStatus
+
+
+class Controller:
+    """The controller of robot ``robot_id`` in ``scenario``. Call ``step`` every dt s."""
+
+    def __init__(self, config: ControllerConfig, robot_id: str, scenario: Scenario) -> None:
+        self.config = config
+        self.robot_id = robot_id
+        self.scenario = scenario
+        self.role: Role = role_from_scenario(scenario, robot_id, config)
+        self.reference: Reference | None = None
+        if self.role.is_leader:
+            self.reference = Reference(self.role.start, self.role.waypoints, self.role.cruise_speed, config)
+        self.mpc = MpcClf(config)
+        self.filter = make_filter(config.safety_filter, config)
+        self.deadlock = DeadlockResolver(config)
+        self.goal_tolerance_m = scenario.goal_tolerance_m
+
+    # --- the step ------------------------------------------------------------------------------
+    def step(
+        self,
+        own_state: np.ndarray,
+        neighbours: Mapping[str, NeighbourInfo],
+        obstacles: Obstacles | None,
+        t: float,
+    ) -> ControlOutput:
+        """One control tick at time t s.
+
+        own_state: (px m, py m, theta rad, v m/s) of this robot, world frame.
+        neighbours: every other agent heard, by id (states, velocities, optional plans).
+            Those in this robot's topology (c_ij = 1) and the leader's reference enter the
+            nominal state; all within the sensing radius enter the safety filter.
+        obstacles: scan obstacles (agent.perception), None for none.
+        Always returns finite numbers; a non-finite own state gives a stop command.
+        """
+        t0 = time.perf_counter()
+        cfg, N = self.config, self.config.horizon
+        x = np.asarray(own_state, dtype=float).reshape(-1)
+        if x.shape != (4,) or not np.all(np.isfinite(x)) or not np.isfinite(t):
+            return self._stop_output("non-finite state", t0)
+        x = x.copy()
+        x[2] = float(dynamics.wrap_angle(x[2]))
+        valid = {k: v for k, v in neighbours.items() if k != self.robot_id and v.is_finite()}
+
+        xhat, reference_now, at_goal_ref = self._nominal(x, valid, t)
+        hold = xhat is None
+        if hold:
+            xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
+        clf_now = float(clf_value(x, xhat[0], cfg))
+        formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
+        dl = self.deadlock.update(t, x[3], clf_now)
+        if dl.active:
+            xhat = self.deadlock.perturb(x, xhat)
+
+        plan = self.mpc.solve(x, xhat)
+        t_filter = time.perf_counter()
+        result = self.filter.filter(self._observation(x, valid, obstacles), plan.u)
+        filter_ms = (time.perf_counter() - t_filter) * 1e3
+        u = np.asarray(result.u, dtype=float)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            log.warning("filter %s returned a non-finite input; braking", self.filter.name)
+            u = braking_input(x, cfg)
+        forward_speed, yaw_rate = self._command(x, u)
+        inputs = np.vstack([u[None, :], plan.inputs[1:]])
+        states = dynamics.rollout(x, inputs, cfg.dt)
+        states[:, 3] = np.clip(states[:, 3], cfg.v_min, cfg.v_max)
+
+        at_goal = at_goal_ref and formation_error <= self.goal_tolerance_m
+        status = ControlStatus(
+            formation_error_m=formation_error,
+            j_clf=_finite(plan.effort),
+            clf=_finite(clf_now),
+            slack=_finite(plan.slack),
+            slack_active=bool(plan.slack_active),
+            h=_finite(result.h),
+            filter_active=bool(result.active),
+            correction=_finite(result.correction),
+            filter_braking=bool(result.braking),
+            mpc_fallback=bool(plan.fallback),
+            mpc_status=plan.status,
+            deadlock=dl.active,
+            deadlock_detected=dl.detected,
+            deadlocks_detected=dl.detections,
+            deadlocks_resolved=dl.resolutions,
+            hold=hold,
+            at_goal=bool(at_goal),
+            neighbours=len(valid),
+            mpc_solve_ms=plan.solve_ms,
+            filter_ms=filter_ms,
+            control_step_ms=(time.perf_counter() - t0) * 1e3,
+        )
+        return ControlOutput(
+            forward_speed=forward_speed,
+            yaw_rate=yaw_rate,
+            u=u,
+            u_nominal=np.nan_to_num(plan.u),
+            plan=np.nan_to_num(states),
+            reference=reference_now,
+            status=status,
+        )
+
+    # --- parts -----------------------------------------------------------------------------------
+    def _nominal(
+        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], t: float
+    ) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
+        """(x̂ over the horizon (N+1, 4) or None, x_r now if leader, reference finished)."""
+        cfg, role, N = self.config, self.role, self.config.horizon
+        ref_future = None
+        reference_now = None
+        finished = False
+        if self.reference is not None:
+            reference_now = self.reference.update(t, x[:2])
+            ref_future = self.reference.predict(N, cfg.dt, x[:2])
+            finished = self.reference.finished
+        elif role.hears_leader and role.leader_id in neighbours:
+            leader = neighbours[role.leader_id]
+            if leader.reference is not None and np.all(np.isfinite(leader.reference)):
+                xr = np.asarray(leader.reference, dtype=float)
+                times = t + cfg.dt * np.arange(N + 1) - leader.time_s
+                ref_future = constant_velocity(xr, dynamics.velocity(xr), times)
+                finished = abs(float(xr[3])) < cfg.deadlock_speed_m_s
+        states, offsets = [], []
+        for j in role.neighbours:
+            if j in neighbours:
+                states.append(predict(neighbours[j], t, cfg.dt, N, cfg.plan_max_age_s))
+                offsets.append(role.offset_between(j))
+        if not role.hears_leader and states:
+            # Followers that do not hear the leader: done when the neighbours stand still.
+            finished = all(abs(float(s[0, 3])) < cfg.deadlock_speed_m_s for s in states)
+        xhat = nominal_state(
+            np.array(states) if states else np.zeros((0, N + 1, 4)),
+            np.array(offsets) if offsets else np.zeros((0, 2)),
+            np.full(len(states), cfg.neighbour_weight),
+            ref_future,
+            role.offset_between(role.leader_id),
+            cfg.leader_weight if ref_future is not None else 0.0,
+        )
+        if xhat is not None:
+            xhat[:, 2] = x[2] + dynamics.wrap_angle(xhat[:, 2] - x[2])  # nearest branch
+        return xhat, reference_now, finished
+
+    def _observation(
+        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], obstacles: Obstacles | None
+    ) -> Observation:
+        """The filter's view: neighbours within the sensing radius, and scan obstacles."""
+        states, vels = [], []
+        for info in neighbours.values():
+            s = np.asarray(info.state, dtype=float)
+            if np.linalg.norm(s[:2] - x[:2]) <= self.config.sensing_radius_m:
+                states.append(s)
+                vels.append(info.world_velocity())
+        obs = obstacles if obstacles is not None else Obstacles()
+        return Observation(
+            state=x,
+            neighbour_states=np.array(states).reshape(-1, 4),
+            neighbour_velocities=np.array(vels).reshape(-1, 2),
+            obstacle_points=np.asarray(obs.points, dtype=float).reshape(-1, 2),
+            obstacle_velocities=np.asarray(obs.velocities, dtype=float).reshape(-1, 2),
+        )
+
+    def _command(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
+        """Velocity command from the first input: v_cmd = v + a*dt (bounded), omega."""
+        cfg = self.config
+        v_cmd = float(np.clip(x[3] + u[0] * cfg.dt, cfg.v_min, cfg.v_max))
+        w_cmd = float(np.clip(u[1], -cfg.omega_max, cfg.omega_max))
+        return _finite(v_cmd), _finite(w_cmd)
+
+    def _stop_output(self, reason: str, t0: float) -> ControlOutput:
+        log.warning("controller %s: %s; commanding a stop", self.robot_id, reason)
+        status = ControlStatus(
+            formation_error_m=0.0,
+            j_clf=0.0,
+            clf=0.0,
+            slack=0.0,
+            slack_active=False,
+            h=0.0,
+            filter_active=False,
+            correction=0.0,
+            filter_braking=True,
+            mpc_fallback=True,
+            mpc_status=reason,
+            deadlock=False,
+            deadlock_detected=False,
+            deadlocks_detected=self.deadlock.detections,
+            deadlocks_resolved=self.deadlock.resolutions,
+            hold=True,
+            at_goal=False,
+            neighbours=0,
+            mpc_solve_ms=0.0,
+            filter_ms=0.0,
+            control_step_ms=(time.perf_counter() - t0) * 1e3,
+        )
+        return ControlOutput(
+            forward_speed=0.0,
+            yaw_rate=0.0,
+            u=np.array([self.config.a_min, 0.0]),
+            u_nominal=np.array([self.config.a_min, 0.0]),
+            plan=np.zeros((0, 4)),
+            reference=None,
+            status=status,
+        )
+
+
+def _finite(value: float, default: float = 0.0) -> float:
+    value = float(value)
+    return value if np.isfinite(value) else default

@@ -1,0 +1,173 @@
+"""``swarm eval``: one scenario, headless, in lockstep, with real agent processes over
+Zenoh on loopback; writes the contract JSON (see README, "Evaluation")."""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agent.config import config_for_scenario
+from deploy.launch import Fleet, FleetSpec
+from deploy.load import load_scenario
+from deploy.scoring import ideal_makespan
+from swarmlink import Received, Session
+from swarmlink.bench import percentiles
+from swarmlink.messages import AgentStatus
+
+log = logging.getLogger(__name__)
+
+CONTROLLERS = ("sapie", "analytic", "nominal")
+
+
+class EvalError(RuntimeError):
+    """The run could not be completed (a process crashed, nothing came up)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One evaluation run. ``controller`` None: the scenario's/default filter."""
+
+    scenario: str
+    params: dict[str, str] = field(default_factory=dict)
+    seed: int | None = None
+    controller: str | None = None
+    deadlock_resolution: bool = True
+    json_out: Path | None = None
+    log_dir: Path | None = None
+    wall_timeout_s: float = 1800.0
+
+
+class StatusCollector:
+    """Collects every agent's status samples (timings, deadlock counts) over the run."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.timings: dict[str, list[float]] = defaultdict(list)
+        self.last: dict[str, AgentStatus] = {}
+        self.samples = 0
+        self.slack_active = 0
+        self.filter_active = 0
+
+    def __call__(self, received: Received[AgentStatus]) -> None:
+        s = received.message
+        if s.robot_stale:
+            return
+        with self._lock:
+            self.samples += 1
+            self.slack_active += s.slack_active
+            self.filter_active += s.filter_active
+            self.timings["control_step_ms"].append(s.control_step_ms)
+            self.timings["mpc_solve_ms"].append(s.mpc_solve_ms)
+            self.timings["filter_ms"].append(s.filter_ms)
+            self.last[s.robot_id] = s
+
+
+def scenario_args(config: EvalConfig) -> tuple[str, ...]:
+    args = [config.scenario]
+    for key, value in config.params.items():
+        args += ["-p", f"{key}={value}"]
+    if config.seed is not None:
+        args += ["--seed", str(config.seed)]
+    return tuple(args)
+
+
+def main(config: EvalConfig) -> dict:
+    """Run the evaluation; returns (and writes) the result object."""
+    if config.controller is not None and config.controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {config.controller!r} (valid: {', '.join(CONTROLLERS)})")
+    scenario = load_scenario(config.scenario, config.params, config.seed)
+    overrides = {"safety_filter": config.controller} if config.controller else {}
+    controller_config = config_for_scenario(scenario, overrides)
+    agent_args = ["--controller", controller_config.safety_filter]
+    if not config.deadlock_resolution:
+        agent_args.append("--no-deadlock-resolution")
+    with tempfile.TemporaryDirectory(prefix="swarm-eval-") as tmp:
+        results_path = Path(tmp) / "sim.json"
+        spec = FleetSpec(
+            scenario=scenario,
+            scenario_args=scenario_args(config),
+            lockstep=True,
+            agent_args=tuple(agent_args),
+            sim_args=("--results", str(results_path)),
+            log_dir=config.log_dir,
+        )
+        collector = StatusCollector()
+        started = time.monotonic()
+        with Fleet(spec) as fleet, Session(fleet.link_for_tools, "eval") as session:
+            session.subscribe(session.keys.all_agents("status"), AgentStatus, collector)
+            fleet.start()
+            _wait_for_sim(fleet, config.wall_timeout_s)
+        wall = time.monotonic() - started
+        if not results_path.exists():
+            raise EvalError("the simulator ended without results" + _see_logs(config))
+        sim = json.loads(results_path.read_text())
+    report = build_report(scenario, controller_config, sim, collector, wall, config)
+    if config.json_out is not None:
+        Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(config.json_out).write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def _see_logs(config: EvalConfig) -> str:
+    return f" (logs in {config.log_dir})" if config.log_dir else " (rerun with --logs DIR to see why)"
+
+
+def _wait_for_sim(fleet: Fleet, timeout_s: float) -> None:
+    sim = fleet.procs["sim"]
+    deadline = time.monotonic() + timeout_s
+    while sim.poll() is None:
+        crashed = [name for name in fleet.crashed() if name != "sim"]
+        if crashed:
+            raise EvalError(f"process {crashed[0]} crashed (exit {fleet.procs[crashed[0]].returncode})")
+        if time.monotonic() > deadline:
+            raise EvalError(f"run did not finish within {timeout_s:.0f} s of wall time")
+        time.sleep(0.2)
+    if sim.returncode != 0:
+        raise EvalError(f"the simulator exited with code {sim.returncode}")
+
+
+def build_report(scenario, controller_config, sim: dict, collector: StatusCollector, wall: float,
+                 config: EvalConfig) -> dict:
+    gt = sim["ground_truth"]
+    last = collector.last.values()
+    reached = int(sim["reached"])
+    collisions, falls = int(gt["collisions"]), int(gt["falls"])
+    return {
+        "scenario": scenario.name,
+        "robots": len(scenario.robots),
+        "seed": scenario.seed,
+        "controller": controller_config.safety_filter,
+        "deadlock_resolution": config.deadlock_resolution,
+        "params": dict(config.params),
+        "sim_time_s": sim["sim_time_s"],
+        "wall_time_s": wall,
+        "collisions": collisions,
+        "robot_robot_collisions": int(gt["robot_robot_collisions"]),
+        "robot_obstacle_collisions": int(gt["robot_obstacle_collisions"]),
+        "falls": falls,
+        "min_separation_m": gt["min_separation_m"],
+        "min_clearance_m": gt["min_clearance_m"],
+        "safety_distance_m": scenario.safety_distance_m,
+        "reached": reached,
+        "success": reached == len(scenario.robots) and collisions == 0 and falls == 0,
+        "makespan_s": sim["makespan_s"],
+        "ideal_makespan_s": ideal_makespan(scenario, controller_config.v_max),
+        "formation_rmse_m": sim["formation_rmse_m"],
+        "deadlocks_detected": sum(s.deadlocks_detected for s in last),
+        "deadlocks_resolved": sum(s.deadlocks_resolved for s in last),
+        "control_step_ms": percentiles(collector.timings["control_step_ms"]),
+        "mpc_solve_ms": percentiles(collector.timings["mpc_solve_ms"]),
+        "filter_ms": percentiles(collector.timings["filter_ms"]),
+        "slack_active_fraction": collector.slack_active / max(collector.samples, 1),
+        "filter_active_fraction": collector.filter_active / max(collector.samples, 1),
+        "late_ticks": sim["late_ticks"],
+        "at_goal": sim["at_goal"],
+        "final_poses": sim["final_poses"],
+        "formation_series": sim["formation_series"],
+    }

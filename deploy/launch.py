@@ -1,0 +1,168 @@
+"""Start a whole fleet on this machine: the simulator and one agent process per robot,
+over real Zenoh on loopback, each process with its own listen port and multicast off.
+
+Children die with their parent (PR_SET_PDEATHSIG) and are always reaped on close, so
+Ctrl-C or a crash leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from deploy.scenario import Scenario
+from swarmlink import LinkConfig
+
+log = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def free_ports(count: int) -> list[int]:
+    """``count`` distinct free TCP ports on 127.0.0.1."""
+    sockets, ports = [], []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            sockets.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in sockets:
+            s.close()
+    return ports
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+@dataclass(frozen=True)
+class FleetSpec:
+    """What to start. ``scenario_args``: the SCENARIO [-p k=v]... [--seed N] arguments every
+    process gets, so each loads the identical scenario. ``agent_args``: extra agent flags."""
+
+    scenario: Scenario
+    scenario_args: tuple[str, ...]
+    lockstep: bool = True
+    agent_args: tuple[str, ...] = ()
+    sim_args: tuple[str, ...] = ()
+    fleet: str = field(default_factory=lambda: "run" + uuid.uuid4().hex[:8])
+    log_dir: Path | None = None
+
+
+class Fleet:
+    """The running processes; a context manager. ``link_for_tools``: a LinkConfig that
+    reaches every process (for the orchestrator's own session, dashboard, recorder)."""
+
+    def __init__(self, spec: FleetSpec) -> None:
+        self.spec = spec
+        ids = spec.scenario.robot_ids
+        ports = free_ports(len(ids) + 2)
+        self.sim_port, self.tool_port, agent_ports = ports[0], ports[1], ports[2:]
+        self.agent_ports = dict(zip(ids, agent_ports))
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+        self.link_for_tools = LinkConfig(
+            mode="peer",
+            listen=(endpoint(self.tool_port),),
+            connect=tuple(endpoint(p) for p in [self.sim_port, *agent_ports]),
+            multicast=False,
+            fleet=spec.fleet,
+        )
+
+    def _flags(self, port: int, connect: list[int]) -> list[str]:
+        flags = ["--listen", endpoint(port), "--no-multicast", "--fleet", self.spec.fleet]
+        for p in connect:
+            flags += ["--connect", endpoint(p)]
+        return flags
+
+    def _spawn(self, name: str, args: list[str]) -> subprocess.Popen:
+        if self.spec.log_dir is not None:
+            self.spec.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(self.spec.log_dir / f"{name}.log", "w")
+            self._logs.append(out)
+        else:
+            out = subprocess.DEVNULL
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "swarm", *args],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            preexec_fn=_die_with_parent,
+            start_new_session=True,  # Ctrl-C goes to us; we stop the children in order
+        )
+        self.procs[name] = proc
+        return proc
+
+    def start_sim(self) -> subprocess.Popen:
+        lock = ["--lockstep"] if self.spec.lockstep else []
+        return self._spawn(
+            "sim",
+            ["sim", *self.spec.scenario_args, *lock, *self.spec.sim_args,
+             *self._flags(self.sim_port, [self.tool_port])],
+        )
+
+    def start_agent(self, robot_id: str) -> subprocess.Popen:
+        ids = list(self.agent_ports)
+        earlier = [self.agent_ports[j] for j in ids[: ids.index(robot_id)]]
+        lock = ["--lockstep"] if self.spec.lockstep else []
+        return self._spawn(
+            f"agent-{robot_id}",
+            ["agent", *self.spec.scenario_args, "--robot", robot_id, *lock, *self.spec.agent_args,
+             *self._flags(self.agent_ports[robot_id], [self.sim_port, self.tool_port, *earlier])],
+        )
+
+    def start(self) -> "Fleet":
+        self.start_sim()
+        for rid in self.agent_ports:
+            self.start_agent(rid)
+        return self
+
+    def __enter__(self) -> "Fleet":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def crashed(self) -> list[str]:
+        """Names of processes that exited with an error."""
+        return [name for name, p in self.procs.items() if p.poll() not in (None, 0)]
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        self.procs[name].send_signal(sig)
+        self.procs[name].wait(10)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """SIGTERM everyone, then SIGKILL what is left after ``timeout_s``; reap all."""
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for proc in self.procs.values():
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        for f in self._logs:
+            f.close()
+        self._logs.clear()

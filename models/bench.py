@@ -1,0 +1,95 @@
+"""Latency benchmark of the SAPIE-CBF filter (``python3 -m models.bench [--json OUT]``).
+
+Times ``SapieFilter.filter`` (packing + one onnxruntime call + the closed-form QP) on
+random observations drawn like the training scenes but with up to the run-time slot
+counts, and writes {p50, p95, p99, max} in ms. A benchmark, never a test assertion.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.config import ControllerConfig
+from agent.safety import Observation
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """ticks: timed filter calls; warmup: untimed calls first; seed: scene stream."""
+
+    ticks: int = 5000
+    warmup: int = 200
+    seed: int = 0
+    model_path: Path | None = None
+    json_out: Path | None = None
+
+
+def _observations(n: int, seed: int, ctrl: ControllerConfig, max_nb: int, max_pts: int):
+    from models.data import SceneConfig, sample_scenes
+
+    scene = dataclasses.replace(SceneConfig(), max_neighbours=max_nb,
+                                max_obstacle_points=max_pts, max_primitives=4)
+    s = sample_scenes(np.random.default_rng(seed), n, scene, ctrl)
+    obs = []
+    for i in range(n):
+        nb, ob = s.nb_mask[i] > 0.5, s.ob_mask[i] > 0.5
+        obs.append(Observation(state=s.state[i], neighbour_states=s.nb_state[i][nb],
+                               neighbour_velocities=s.nb_vel[i][nb],
+                               obstacle_points=s.ob_pos[i][ob],
+                               obstacle_velocities=s.ob_vel[i][ob]))
+    return obs
+
+
+def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dict[str, Any]:
+    from models.runtime import SapieFilter
+
+    ctrl = controller or ControllerConfig()
+    filt = SapieFilter(ctrl, config.model_path)
+    spec = filt.model.spec
+    obs = _observations(min(config.ticks, 1000), config.seed, ctrl, spec.max_neighbours,
+                        ctrl.max_obstacle_points)
+    rng = np.random.default_rng(config.seed + 1)
+    u_nom = np.stack([rng.uniform(ctrl.a_min, ctrl.a_max, len(obs)),
+                      rng.uniform(-ctrl.omega_max, ctrl.omega_max, len(obs))], -1)
+    for i in range(config.warmup):
+        filt.filter(obs[i % len(obs)], u_nom[i % len(obs)])
+    times = np.empty(config.ticks)
+    active = 0
+    for i in range(config.ticks):
+        j = i % len(obs)
+        t0 = time.perf_counter()
+        res = filt.filter(obs[j], u_nom[j])
+        times[i] = time.perf_counter() - t0
+        active += res.active
+    ms = times * 1e3
+    out = {
+        "filter": "sapie",
+        "ticks": config.ticks,
+        "filter_ms": {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)),
+                      "p99": float(np.percentile(ms, 99)), "max": float(ms.max())},
+        "active_fraction": active / config.ticks,
+        "max_neighbours": spec.max_neighbours,
+        "max_obstacle_points_offered": ctrl.max_obstacle_points,
+        "max_obstacle_points_used": spec.max_obstacle_points,
+    }
+    if config.json_out:
+        Path(config.json_out).write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=BenchConfig.ticks)
+    ap.add_argument("--model", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    print(json.dumps(main(BenchConfig(ticks=a.ticks, model_path=a.model, json_out=a.json)),
+                     indent=2))

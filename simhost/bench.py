@@ -1,0 +1,155 @@
+"""``swarm bench sim``: real-time factor and velocity tracking of the legged simulation.
+
+N robots stand far apart on an open floor (they never touch) and each follows its own
+sequence of random body-frame commands, uniform within the command limits, each held for
+``segment_s``. Tracking is measured from actual displacement: over the part of every
+segment after ``settle_s`` (slew and trim transients excluded), the body-frame
+displacement is accumulated in short steps of ``sample_s`` (so turning is handled) and
+divided by the time; the error is that mean velocity minus the command.
+
+Reports (JSON): ``robots``, ``sim_time_s``, ``wall_time_s``, ``real_time_factor``
+(sim s per wall s, one process, legged physics + gait), ``tracking_error_mps`` (mean of
+the planar error norm ‖(vx, vy) − cmd‖), ``tracking_error_vx_mps``,
+``tracking_error_vy_mps``, ``tracking_error_radps`` (mean |yaw rate − cmd|),
+``tracking_samples``, ``falls``, ``collisions``, and the settings used.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from deploy.scenario import RobotSpec, Scenario
+from deploy.scenario import World as ArenaSpec
+from simhost.world import World, WorldConfig
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """``robots`` count; ``robot_type`` "xg" or "xg-black"; ``duration_s`` simulated time;
+    ``segment_s`` how long each random command is held; ``settle_s`` excluded start of each
+    segment; ``sample_s`` displacement sampling step; ``spacing_m`` grid spacing of start
+    positions (large enough that robots never meet); ``speed_scale`` scales the sampled
+    command ranges (1 = the full limits); ``seed``; ``json_out`` path or None."""
+
+    robots: int = 20
+    robot_type: str = "xg"
+    duration_s: float = 30.0
+    segment_s: float = 4.0
+    settle_s: float = 1.0
+    sample_s: float = 0.05
+    spacing_m: float = 40.0
+    speed_scale: float = 1.0
+    seed: int = 0
+    json_out: str | None = None
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+
+def bench_scenario(cfg: BenchConfig) -> Scenario:
+    """N robots on a square grid ``spacing_m`` apart on an open floor, random headings."""
+    rng = np.random.default_rng(cfg.seed)
+    cols = max(1, math.ceil(math.sqrt(cfg.robots)))
+    rows = max(1, math.ceil(cfg.robots / cols))
+    robots = []
+    for k in range(cfg.robots):
+        x = (k % cols - (cols - 1) / 2) * cfg.spacing_m
+        y = (k // cols - (rows - 1) / 2) * cfg.spacing_m
+        robots.append(RobotSpec(id=f"r{k}", type=cfg.robot_type, start=(x, y, float(rng.uniform(-math.pi, math.pi)))))
+    size = (cols * cfg.spacing_m, rows * cfg.spacing_m)
+    return Scenario(name="bench", robots=tuple(robots), world=ArenaSpec(size=size, walls=False), seed=cfg.seed)
+
+
+def _random_commands(rng: np.random.Generator, n: int, world: World, scale: float) -> np.ndarray:
+    """(n,3) commands uniform within the command limits times ``scale``."""
+    lim = world.cfg.gait.limits
+    lo = np.array([-lim.max_vx_back, -lim.max_vy, -lim.max_wz]) * scale
+    hi = np.array([lim.max_vx, lim.max_vy, lim.max_wz]) * scale
+    return rng.uniform(lo, hi, size=(n, 3))
+
+
+def main(config: BenchConfig) -> dict:
+    """Run the benchmark, write ``config.json_out`` if set, return the report."""
+    cfg = config
+    rng = np.random.default_rng(cfg.seed + 1)
+    scenario = bench_scenario(cfg)
+    n_seg = max(1, int(cfg.duration_s // cfg.segment_s))
+    n_sub = max(1, int(round(cfg.segment_s / cfg.sample_s)))
+    settle_sub = int(round(cfg.settle_s / cfg.sample_s))
+    lin_err, vx_err, vy_err, yaw_err = [], [], [], []
+    wall = 0.0
+    with World(scenario, cfg.world) as world:
+        ids = world.robot_ids
+        for _ in range(n_seg):
+            cmd = _random_commands(rng, len(ids), world, cfg.speed_scale)
+            for i, rid in enumerate(ids):
+                world.set_command(rid, "walk", *cmd[i])
+            target = np.array([world.gait.clamp(*c) for c in cmd])
+            disp = np.zeros((len(ids), 2))
+            turn = np.zeros(len(ids))
+            prev = world.poses()
+            t0 = time.perf_counter()
+            for k in range(n_sub):
+                world.step(cfg.sample_s)
+                pose = world.poses()
+                if k >= settle_sub:
+                    dth = (pose[:, 2] - prev[:, 2] + math.pi) % (2 * math.pi) - math.pi
+                    mid = prev[:, 2] + dth / 2
+                    d = pose[:, :2] - prev[:, :2]
+                    disp[:, 0] += np.cos(mid) * d[:, 0] + np.sin(mid) * d[:, 1]
+                    disp[:, 1] += -np.sin(mid) * d[:, 0] + np.cos(mid) * d[:, 1]
+                    turn += dth
+                prev = pose
+            wall += time.perf_counter() - t0
+            span = (n_sub - settle_sub) * cfg.sample_s
+            upright = ~world.gait.fallen
+            err = disp / span - target[:, :2]
+            lin_err += list(np.linalg.norm(err, axis=1)[upright])
+            vx_err += list(np.abs(err[:, 0])[upright])
+            vy_err += list(np.abs(err[:, 1])[upright])
+            yaw_err += list(np.abs(turn / span - target[:, 2])[upright])
+        gt = world.ground_truth_summary()
+        sim_time = world.time
+    report = {
+        "robots": cfg.robots,
+        "robot_type": cfg.robot_type,
+        "mode": "legged",
+        "sim_time_s": sim_time,
+        "wall_time_s": wall,
+        "real_time_factor": sim_time / wall if wall > 0 else None,
+        "tracking_error_mps": float(np.mean(lin_err)) if lin_err else None,
+        "tracking_error_vx_mps": float(np.mean(vx_err)) if vx_err else None,
+        "tracking_error_vy_mps": float(np.mean(vy_err)) if vy_err else None,
+        "tracking_error_radps": float(np.mean(yaw_err)) if yaw_err else None,
+        "tracking_error_p95_mps": float(np.percentile(lin_err, 95)) if lin_err else None,
+        "tracking_error_p95_radps": float(np.percentile(yaw_err, 95)) if yaw_err else None,
+        "tracking_samples": len(lin_err),
+        "falls": gt.falls,
+        "collisions": gt.collisions,
+        "physics_dt_s": world.dt,
+        "control_rate_hz": cfg.world.gait.rate_hz,
+        "segment_s": cfg.segment_s,
+        "settle_s": cfg.settle_s,
+        "speed_scale": cfg.speed_scale,
+        "seed": cfg.seed,
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+    }
+    if cfg.json_out:
+        Path(cfg.json_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.json_out).write_text(json.dumps(report, indent=2) + "\n")
+    logger.info("bench: %s", report)
+    return report
+
+
+def config_dict(cfg: BenchConfig) -> dict:
+    """The configuration as plain data (for logging)."""
+    return asdict(cfg)

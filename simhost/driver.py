@@ -1,0 +1,149 @@
+"""The robot interface, as every robot driver presents it (simulated or hardware).
+
+``RobotDriver`` holds the plumbing: it subscribes ``robots/<id>/cmd``, rejects and counts
+invalid commands, clamps to the robot's limits, runs the command watchdog, announces the
+robot's liveliness and publishes ``robots/<id>/state`` and ``robots/<id>/scan``. A driver
+for real hardware subclasses it and implements three methods: ``read_state``,
+``read_scan`` and ``send_velocity``. See docs/hardware-driver.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from abc import ABC, abstractmethod
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable
+
+from swarmlink import COMMAND, STATE, Received, Session
+from swarmlink.messages import ROBOT_MODES, Command, RobotState, Scan
+
+log = logging.getLogger(__name__)
+
+Clock = Callable[[], float]
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    """Body-frame command limits: |vx| m/s (forward ≤ vx_max, backward ≤ vx_min), |vy| m/s, |wz| rad/s."""
+
+    vx_max: float = 1.0
+    vx_min: float = -0.5
+    vy_max: float = 0.3
+    wz_max: float = 1.5
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """watchdog_s: with no fresh command for this long the robot stops walking and stands."""
+
+    watchdog_s: float = 0.5
+    limits: CommandLimits = CommandLimits()
+
+
+@dataclass(frozen=True)
+class AppliedCommand:
+    mode: str
+    vx: float
+    vy: float
+    wz: float
+    tick: int
+    received_at: float  # driver clock, s
+
+
+def clamp_command(cmd: Command, limits: CommandLimits) -> tuple[float, float, float, bool]:
+    """(vx, vy, wz, was_clamped) within ``limits``. Inputs are finite (the codec checks)."""
+    vx = min(max(cmd.vx, limits.vx_min), limits.vx_max)
+    vy = min(max(cmd.vy, -limits.vy_max), limits.vy_max)
+    wz = min(max(cmd.wz, -limits.wz_max), limits.wz_max)
+    return vx, vy, wz, (vx, vy, wz) != (cmd.vx, cmd.vy, cmd.wz)
+
+
+class RobotDriver(ABC):
+    """Base class of every robot driver. ``clock`` gives the driver's time in s (sim time
+    for the simulator, a monotonic clock on hardware): the watchdog runs on it."""
+
+    def __init__(self, session: Session, robot_id: str, clock: Clock, config: DriverConfig = DriverConfig()) -> None:
+        self.robot_id = robot_id
+        self.config = config
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._latest: AppliedCommand | None = None
+        self._watchdog_tripped = True  # no command yet: stand
+        self.rejected: Counter[str] = Counter()
+        self.clamped = 0
+        keys = session.keys
+        self._state_pub = session.publisher(keys.robot(robot_id, "state"), RobotState, STATE)
+        self._scan_pub = session.publisher(keys.robot(robot_id, "scan"), Scan, STATE)
+        self._cmd_sub = session.subscribe(keys.robot(robot_id, "cmd"), Command, self._on_command)
+        self._token = session.announce("robot", robot_id)
+
+    # ------------------------------------------------ what a hardware driver implements
+    @abstractmethod
+    def read_state(self) -> RobotState:
+        """The robot's current state as the message to publish."""
+
+    @abstractmethod
+    def read_scan(self) -> Scan | None:
+        """The newest range scan, or None if none is due/available."""
+
+    @abstractmethod
+    def send_velocity(self, mode: str, vx: float, vy: float, wz: float) -> None:
+        """Hand a validated, clamped body-frame command (m/s, m/s, rad/s) to the robot."""
+
+    # ------------------------------------------------ plumbing
+    def _on_command(self, received: Received[Command]) -> None:
+        cmd = received.message
+        if cmd.robot_id != self.robot_id:
+            self.rejected["wrong_robot"] += 1
+            return
+        if cmd.mode not in ROBOT_MODES or not all(math.isfinite(v) for v in (cmd.vx, cmd.vy, cmd.wz)):
+            self.rejected["invalid"] += 1  # the codec already drops these; belt and braces
+            return
+        vx, vy, wz, clamped = clamp_command(cmd, self.config.limits)
+        with self._lock:
+            self.clamped += clamped
+            self._latest = AppliedCommand(cmd.mode, vx, vy, wz, cmd.tick, self._clock())
+
+    def latest_command(self) -> AppliedCommand | None:
+        with self._lock:
+            return self._latest
+
+    def rejected_counts(self) -> dict[str, int]:
+        counts = Counter(self._cmd_sub.stats.snapshot())
+        counts.update(self.rejected)
+        return dict(counts)
+
+    def service(self) -> AppliedCommand | None:
+        """Apply the newest command, or stand if it is older than the watchdog allows.
+        Call once per driver cycle; returns what was applied (None: standing by watchdog)."""
+        now = self._clock()
+        latest = self.latest_command()
+        if latest is None or now - latest.received_at > self.config.watchdog_s:
+            if not self._watchdog_tripped:
+                log.warning("%s: no command for %.2f s, standing", self.robot_id, self.config.watchdog_s)
+            self._watchdog_tripped = True
+            self.send_velocity("stand", 0.0, 0.0, 0.0)
+            return None
+        if self._watchdog_tripped and latest is not None:
+            log.info("%s: commands resumed", self.robot_id)
+        self._watchdog_tripped = False
+        self.send_velocity(latest.mode, latest.vx, latest.vy, latest.wz)
+        return latest
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return self._watchdog_tripped
+
+    def publish_state(self) -> RobotState:
+        state = self.read_state()
+        self._state_pub.publish(state)
+        return state
+
+    def publish_scan(self) -> Scan | None:
+        scan = self.read_scan()
+        if scan is not None:
+            self._scan_pub.publish(scan)
+        return scan

@@ -1,0 +1,260 @@
+"""``swarm sim``: the MuJoCo world behind the robot-driver interface, one process.
+
+Real-time mode steps physics at wall-clock pace with catch-up and publishes state at
+``state_rate_hz`` and scans at ``scan_rate_hz``. Lockstep mode (evaluation) runs, per
+control tick k: publish every robot's state and scan, publish ``Tick(k)``, wait for every
+live agent's command for tick k (bounded; late ticks are counted), apply, advance physics
+by ``control_dt``. Lockstep is faster than real time and reproducible.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from deploy.scenario import Scenario
+from deploy.scoring import Scorer
+from simhost.driver import DriverConfig, RobotDriver
+from simhost.world import World, WorldConfig
+from swarmlink import EVENT, LinkConfig, Session
+from swarmlink.messages import ERROR_FALLEN, ERROR_NONE, RobotState, Scan, Tick, WorldStatus
+
+log = logging.getLogger(__name__)
+
+_ERROR_CODES = {"none": ERROR_NONE, "fallen": ERROR_FALLEN, "not-upright": ERROR_FALLEN}
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """control_dt: lockstep tick (s). tick_timeout_s: wall time to wait for a tick's commands.
+    startup_timeout_s: wall time to wait for all agents before the first lockstep tick.
+    duration_s: sim time to run (None: the scenario's time limit). stop_when_done: end
+    ``settle_s`` after every robot is at its goal."""
+
+    scenario: Scenario
+    link: LinkConfig
+    lockstep: bool = False
+    control_dt: float = 0.1
+    state_rate_hz: float = 50.0
+    scan_rate_hz: float = 10.0
+    status_rate_hz: float = 10.0
+    tick_timeout_s: float = 5.0
+    startup_timeout_s: float = 180.0
+    duration_s: float | None = None
+    stop_when_done: bool = True
+    settle_s: float = 3.0
+    results_path: Path | None = None
+    world: WorldConfig = field(default_factory=WorldConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+
+
+class SimRobotDriver(RobotDriver):
+    """One simulated robot behind the driver interface."""
+
+    def __init__(self, session: Session, world: World, robot_id: str, config: DriverConfig) -> None:
+        self._world = world
+        super().__init__(session, robot_id, lambda: world.time, config)
+
+    def read_state(self) -> RobotState:
+        s = self._world.robot_state(self.robot_id)
+        return RobotState(
+            robot_id=s.robot_id,
+            sim_time_s=s.sim_time,
+            mode=s.mode,
+            error=_ERROR_CODES.get(s.error, ERROR_FALLEN),
+            position=s.position,
+            quaternion=s.quaternion,
+            rpy=s.rpy,
+            body_velocity=s.velocity,
+            yaw_rate=s.yaw_rate,
+            foot_contacts=s.foot_contacts,
+            joint_positions=s.joint_positions,
+            joint_velocities=s.joint_velocities,
+            battery=float(s.battery.soc) if hasattr(s.battery, "soc") else 1.0,
+        )
+
+    def read_scan(self) -> Scan:
+        scan = self._world.scan(self.robot_id)
+        increment = float(scan.angles[1] - scan.angles[0]) if len(scan.angles) > 1 else 2 * math.pi
+        ranges = tuple(float(min(max(r, 0.0), scan.range_max)) for r in scan.ranges)
+        return Scan(self.robot_id, scan.sim_time, float(scan.angles[0]), increment, float(scan.range_max), ranges)
+
+    def send_velocity(self, mode: str, vx: float, vy: float, wz: float) -> None:
+        self._world.set_command(self.robot_id, mode, vx, vy, wz)
+
+
+class SimHost:
+    """The world, its drivers and the clock loop; a context manager."""
+
+    def __init__(self, config: SimConfig, stop: threading.Event | None = None) -> None:
+        self.config = config
+        self.stop = stop or threading.Event()
+        self.world = World(config.scenario, config.world)
+        self.session = Session(config.link, "simhost")
+        keys = self.session.keys
+        self.drivers = {rid: SimRobotDriver(self.session, self.world, rid, config.driver) for rid in self.world.robot_ids}
+        self.agents = self.session.membership("agent")
+        self._tick_pub = self.session.publisher(keys.world("tick"), Tick, EVENT)
+        self._status_pub = self.session.publisher(keys.world("status"), WorldStatus)
+        self._token = self.session.announce("sim", "simhost")
+        self.scorer = Scorer(config.scenario)
+        self.tick = 0
+        self.late_ticks = 0
+        self._wall_start = time.monotonic()
+        self._done_at: float | None = None
+
+    def __enter__(self) -> "SimHost":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.session.close()
+        self.world.close()
+
+    # ------------------------------------------------ shared per-tick work
+    def _publish_world_status(self) -> None:
+        gt = self.world.ground_truth_summary()
+        wall = max(time.monotonic() - self._wall_start, 1e-9)
+        rejected: dict[str, int] = {}
+        for driver in self.drivers.values():
+            for reason, count in driver.rejected_counts().items():
+                rejected[reason] = rejected.get(reason, 0) + count
+        self._status_pub.publish(
+            WorldStatus(
+                sim_time_s=self.world.time,
+                tick=self.tick,
+                robots=len(self.drivers),
+                collisions=gt.collisions,
+                falls=gt.falls,
+                min_separation_m=gt.min_separation_m if gt.min_separation_m is not None else -1.0,
+                min_clearance_m=gt.min_clearance_m if gt.min_clearance_m is not None else -1.0,
+                real_time_factor=self.world.time / wall,
+                lockstep=self.config.lockstep,
+                rejected=rejected or None,
+            )
+        )
+
+    def _score(self) -> bool:
+        """Update the scorer; True when the run should end."""
+        poses = self.world.poses()
+        self.scorer.update(self.world.time, {rid: (float(p[0]), float(p[1])) for rid, p in zip(self.world.robot_ids, poses)})
+        if self.config.stop_when_done and self.scorer.all_reached:
+            if self._done_at is None:
+                self._done_at = self.world.time
+            return self.world.time - self._done_at >= self.config.settle_s
+        self._done_at = None
+        return False
+
+    @property
+    def duration_s(self) -> float:
+        return self.config.duration_s if self.config.duration_s is not None else self.config.scenario.time_limit_s
+
+    # ------------------------------------------------ lockstep
+    def wait_for_agents(self, expected: set[str]) -> None:
+        if not self.agents.wait_for(lambda m: expected <= {mid for _, mid in m}, self.config.startup_timeout_s):
+            missing = expected - self.agents.members("agent")
+            raise TimeoutError(f"agents never came up: {sorted(missing)}")
+
+    def run_lockstep(self) -> None:
+        dt = self.config.control_dt
+        expected = set(self.drivers)
+        self.wait_for_agents(expected)
+        log.info("lockstep: %d agents up, running %.1f s of sim time", len(expected), self.duration_s)
+        while not self.stop.is_set() and self.world.time < self.duration_s - 1e-9:
+            for driver in self.drivers.values():
+                driver.publish_state()
+                driver.publish_scan()
+            self._tick_pub.publish(Tick(self.tick, self.world.time, dt))
+            if not self._await_commands(self.tick):
+                self.late_ticks += 1
+            for driver in self.drivers.values():
+                driver.service()
+            self.world.step(dt)
+            self.tick += 1
+            self._publish_world_status()
+            if self._score():
+                break
+
+    def _await_commands(self, tick: int) -> bool:
+        """Wait (wall-bounded) until every live agent has answered ``tick``."""
+        deadline = time.monotonic() + self.config.tick_timeout_s
+        while time.monotonic() < deadline and not self.stop.is_set():
+            live = self.agents.members("agent")
+            pending = [
+                rid for rid, d in self.drivers.items()
+                if rid in live and ((c := d.latest_command()) is None or c.tick < tick)
+            ]
+            if not pending:
+                return True
+            time.sleep(0.0002)
+        log.warning("tick %d: no command from some agents within %.1f s", tick, self.config.tick_timeout_s)
+        return False
+
+    # ------------------------------------------------ real time
+    def run_realtime(self) -> None:
+        chunk = 1.0 / self.config.state_rate_hz
+        scan_every = max(1, round(self.config.state_rate_hz / self.config.scan_rate_hz))
+        status_every = max(1, round(self.config.state_rate_hz / self.config.status_rate_hz))
+        wall0 = time.monotonic()
+        sim0 = self.world.time
+        step = 0
+        while not self.stop.is_set() and self.world.time < self.duration_s - 1e-9:
+            for driver in self.drivers.values():
+                driver.service()
+            self.world.step(chunk)
+            step += 1
+            for driver in self.drivers.values():
+                driver.publish_state()
+                if step % scan_every == 0:
+                    driver.publish_scan()
+            if step % status_every == 0:
+                self._publish_world_status()
+                if self._score():
+                    break
+            lag = (self.world.time - sim0) - (time.monotonic() - wall0)
+            if lag > 0:
+                self.stop.wait(lag)
+            elif lag < -0.5:  # too far behind to catch up: drop the debt, keep real-time pace
+                log.debug("sim behind real time by %.2f s", -lag)
+                wall0 = time.monotonic() - (self.world.time - sim0)
+
+    # ------------------------------------------------ results
+    def results(self) -> dict:
+        gt = self.world.ground_truth_summary()
+        return {
+            "scenario": self.config.scenario.name,
+            "robots": len(self.drivers),
+            "seed": self.config.scenario.seed,
+            "sim_time_s": self.world.time,
+            "ticks": self.tick,
+            "late_ticks": self.late_ticks,
+            "ground_truth": gt.to_dict(),
+            "reached": self.scorer.reached(),
+            "at_goal": {rid: self.scorer.at_goal(rid) for rid in self.drivers},
+            "makespan_s": self.scorer.makespan_s,
+            "formation_rmse_m": self.scorer.formation_rmse(),
+            "formation_series": self.scorer.formation_series(),
+            "final_poses": {rid: [float(v) for v in p] for rid, p in zip(self.world.robot_ids, self.world.poses())},
+            "rejected": {rid: d.rejected_counts() for rid, d in self.drivers.items()},
+        }
+
+
+def main(config: SimConfig, stop: threading.Event | None = None) -> dict:
+    """Run the simulator until the duration, done, or ``stop``; returns the results."""
+    with SimHost(config, stop) as host:
+        if config.lockstep:
+            host.run_lockstep()
+        else:
+            host.run_realtime()
+        results = host.results()
+    if config.results_path is not None:
+        Path(config.results_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(config.results_path).write_text(json.dumps(results, indent=2) + "\n")
+    return results

@@ -1,0 +1,86 @@
+"""2D LiDAR-like 360° scans by MuJoCo ray casting (one batched ``mj_multiRay`` per scan).
+
+The scan plane is horizontal (a levelled LiDAR) at the trunk centre height plus
+``height_offset``. Rays see geom groups 0 (walls, boxes, cylinders, moving obstacles) and
+1 (robot trunks); the floor (group 3), every robot's legs (group 2) and the scanning
+robot's own trunk are not seen. Beam angles are in the body frame, counter-clockwise from
+body +x, covering [-π, π). Ranges in m; beams with no return within ``range_max`` report
+``range_max`` and ``hit`` False.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from simhost.mjcf import GROUP_OBSTACLE, GROUP_TRUNK
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """``beams`` per revolution; ``range_max``/``range_min`` m; ``height_offset`` m above the
+    trunk centre; ``noise_std`` m of Gaussian range noise (0: exact), drawn from ``seed``."""
+
+    beams: int = 180
+    range_max: float = 8.0
+    range_min: float = 0.05
+    height_offset: float = 0.0
+    noise_std: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One scan: ``sim_time`` s, ``angles`` (B,) rad body frame, ``ranges`` (B,) m, ``hit`` (B,)."""
+
+    sim_time: float
+    angles: np.ndarray
+    ranges: np.ndarray
+    hit: np.ndarray
+    range_max: float
+
+    def points_body(self) -> np.ndarray:
+        """(K,2) body-frame points (m) of the beams that hit something."""
+        a, r = self.angles[self.hit], self.ranges[self.hit]
+        return np.column_stack((r * np.cos(a), r * np.sin(a)))
+
+
+class Scanner:
+    """Casts scans for the robots of one MuJoCo model."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, trunk_bodies: np.ndarray,
+                 config: ScanConfig | None = None):
+        self.cfg = config or ScanConfig()
+        if self.cfg.beams < 1 or self.cfg.range_max <= 0:
+            raise ValueError("scan needs beams ≥ 1 and range_max > 0")
+        self.model, self.data = model, data
+        self.trunk_bodies = np.asarray(trunk_bodies, dtype=int)
+        n = self.cfg.beams
+        self.angles = -np.pi + 2.0 * np.pi * np.arange(n) / n
+        self._geomgroup = np.zeros(6, dtype=np.uint8)
+        self._geomgroup[[GROUP_OBSTACLE, GROUP_TRUNK]] = 1
+        self._geomid = np.zeros(n, dtype=np.int32)
+        self._dist = np.zeros(n, dtype=np.float64)
+        self._rng = np.random.default_rng(self.cfg.seed)
+
+    def scan(self, i: int, sim_time: float) -> Scan:
+        """Scan of robot i (index in the world) at the current physics state."""
+        cfg, d = self.cfg, self.data
+        body = int(self.trunk_bodies[i])
+        pos = d.xpos[body]
+        rot = d.xmat[body].reshape(3, 3)
+        yaw = np.arctan2(rot[1, 0], rot[0, 0])
+        pnt = np.array([pos[0], pos[1], pos[2] + cfg.height_offset])
+        world = self.angles + yaw
+        vec = np.column_stack((np.cos(world), np.sin(world), np.zeros_like(world))).ravel()
+        mujoco.mj_multiRay(self.model, d, pnt, vec, self._geomgroup, 1, body, self._geomid,
+                           self._dist, None, cfg.beams, cfg.range_max)
+        dist = self._dist.copy()
+        hit = (dist >= 0.0) & (dist <= cfg.range_max)
+        if cfg.noise_std > 0.0:
+            dist = dist + self._rng.normal(0.0, cfg.noise_std, dist.shape)
+        ranges = np.where(hit, np.clip(dist, cfg.range_min, cfg.range_max), cfg.range_max)
+        return Scan(sim_time=sim_time, angles=self.angles.copy(), ranges=ranges, hit=hit,
+                    range_max=cfg.range_max)
