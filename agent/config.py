@@ -55,8 +55,10 @@ class ControllerConfig:
     """Penalty on the CLF slack, per unit of V (quadratic and linear)."""
     slack_active_tol: float = 1.0e-4
     """Slack above this counts as "slack active" (units of V)."""
-    terminal_weight: float = 0.0
-    """Weight on V at the end of the horizon (0: the paper's pure control-effort cost)."""
+    terminal_weight: float = 1.0
+    """Weight on V(e_N) at the end of the horizon, added to the paper's control-effort
+    cost: the per-step CLF decrease alone is myopic (robots arriving fast overshoot and
+    circle back when the slack is active); 0 gives the paper's pure effort cost."""
     solver: str = "sqp-daqp"
     """MPC solver: "sqp-daqp" (CasADi sqpmethod + DAQP, default), "sqp-qrqp",
     "sqp-osqp", "ipopt" (warm-started IPOPT). See agent.mpc for measurements."""
@@ -103,6 +105,14 @@ class ControllerConfig:
     the sampled form of h_dot + cbf_alpha*h >= 0, 1/s (cbf_alpha*dt in (0, 1])."""
     cbf_brake_decel: float = 1.0
     """Deceleration assumed in the braking-distance barrier, m/s^2 (<= -a_min)."""
+    cbf_lookahead_s: float = 2.0
+    """Prediction time of the backup barrier (robot braking, obstacles moving), s;
+    at least v_max / cbf_brake_decel so the robot's whole stop is covered."""
+    cbf_samples: int = 21
+    """Time samples of the backup barrier over the lookahead."""
+    filter_tie_m: float = 1.0e-3
+    """In the filter's fallback, braking is preferred unless another candidate keeps a
+    larger margin by more than this, m."""
     filter_max_constraints: int = 12
     """Most binding CBF constraints kept in the filter QP (nearest first)."""
     filter_iterations: int = 3
@@ -164,6 +174,8 @@ class ControllerConfig:
             problems.append("need 0 < beta*dt < 1")
         if not 0 < self.cbf_alpha * self.dt <= 1:
             problems.append("need 0 < cbf_alpha*dt <= 1")
+        if self.cbf_lookahead_s * self.cbf_brake_decel < self.v_max - 1e-9 or self.cbf_samples < 2:
+            problems.append("need cbf_lookahead_s >= v_max / cbf_brake_decel and cbf_samples >= 2")
         if self.cbf_brake_decel <= 0 or self.cbf_brake_decel > -self.a_min + 1e-9:
             problems.append("need 0 < cbf_brake_decel <= -a_min")
         if self.safety_filter not in ("analytic", "sapie", "nominal"):

@@ -3,8 +3,9 @@
 For tests and the control benchmark: every robot runs its own ``Controller``; each tick
 the robots exchange states, velocities, plans and the leader's reference perfectly (no
 delay), then every robot executes its velocity command with ideal speed tracking over dt.
-Static cylinders and boxes of the scenario's world are seen as surface points within the
-sensing radius (a stand-in for the scan). World frame, SI units.
+Static cylinders and boxes and the moving obstacles of the scenario's world are seen as
+surface points within the sensing radius (a stand-in for the scan; moving ones with their
+true velocity). Walls are not modelled. World frame, SI units.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from agent.config import ControllerConfig
 from agent.controller import ControlOutput, Controller
 from agent.neighbours import NeighbourInfo
 from agent.perception import Obstacles
-from deploy.scenario import Scenario
+from deploy.scenario import MovingObstacle, Scenario
 
 
 @dataclass
@@ -55,6 +56,39 @@ def obstacle_surface_points(scenario: Scenario, spacing: float) -> np.ndarray:
     return np.vstack(pts) if pts else np.zeros((0, 2))
 
 
+def moving_obstacle_position(mover: MovingObstacle, t: float) -> np.ndarray:
+    """Centre (2,) world m of a kinematic obstacle at time t s (scenario semantics)."""
+    pts = np.array(mover.waypoints, dtype=float)
+    if mover.loop and len(pts) > 1:
+        pts = np.vstack([pts, pts[:1]])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    total = float(np.sum(seg))
+    travelled = max(0.0, t - mover.start_time_s) * mover.speed
+    if total <= 0:
+        return pts[0]
+    travelled = travelled % total if mover.loop else min(travelled, total)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    i = int(np.clip(np.searchsorted(cum, travelled, side="right") - 1, 0, len(seg) - 1))
+    frac = (travelled - cum[i]) / seg[i] if seg[i] > 0 else 0.0
+    return pts[i] + frac * (pts[i + 1] - pts[i])
+
+
+def _moving_points(scenario: Scenario, t: float, dt: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points (M,2) of the moving obstacles at t and their velocities (M,2)."""
+    pts, vels = [], []
+    for mover in scenario.world.moving:
+        c0 = moving_obstacle_position(mover, t)
+        c1 = moving_obstacle_position(mover, t + dt)
+        radius = mover.radius if mover.shape == "cylinder" else float(np.hypot(*mover.half_size))
+        n = max(8, int(np.ceil(2 * np.pi * radius / spacing)))
+        a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        pts.append(np.stack([c0[0] + radius * np.cos(a), c0[1] + radius * np.sin(a)], 1))
+        vels.append(np.tile((c1 - c0) / dt, (n, 1)))
+    if not pts:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.vstack(pts), np.vstack(vels)
+
+
 def simulate(
     scenario: Scenario,
     config: ControllerConfig,
@@ -86,10 +120,13 @@ def simulate(
                 reference=None if prev is None else prev.reference,
             )
         tick: dict[str, ControlOutput] = {}
+        moving, moving_vel = _moving_points(scenario, t, dt, config.scan_voxel_m)
+        points = np.vstack([surface, moving])
+        point_vel = np.vstack([np.zeros_like(surface), moving_vel])
         for i, rid in enumerate(ids):
             others = {j: info for j, info in published.items() if j != rid}
-            near = surface[np.linalg.norm(surface - states[i, :2], axis=1) <= config.sensing_radius_m]
-            obs = Obstacles(points=near, velocities=np.zeros_like(near))
+            near = np.linalg.norm(points - states[i, :2], axis=1) <= config.sensing_radius_m
+            obs = Obstacles(points=points[near], velocities=point_vel[near])
             tick[rid] = controllers[rid].step(states[i], others, obs, t)
         for i, rid in enumerate(ids):
             out = tick[rid]
@@ -102,8 +139,10 @@ def simulate(
         if len(ids) > 1:
             d = np.linalg.norm(states[:, None, :2] - states[None, :, :2], axis=2)
             min_sep = min(min_sep, float(np.min(d[np.triu_indices(len(ids), 1)])))
-        if len(surface):
-            d = np.linalg.norm(states[:, None, :2] - surface[None, :, :], axis=2)
+        moving_after, _ = _moving_points(scenario, t + dt, dt, config.scan_voxel_m)
+        all_surface = np.vstack([surface, moving_after])
+        if len(all_surface):
+            d = np.linalg.norm(states[:, None, :2] - all_surface[None, :, :], axis=2)
             min_clear = min(min_clear, float(np.min(d)))
     return SimResult(
         robot_ids=ids,

@@ -10,13 +10,14 @@ A filter turns the MPC's nominal input û = (a m/s^2, omega rad/s) into
 
 The analytic filter is the classical distance CBF, made velocity-aware because a pure
 distance barrier has relative degree 2 on the unicycle-with-speed model (L_g h = 0 for
-u = (a, omega)). For every neighbour / obstacle point it uses the braking-distance barrier
+u = (a, omega)). For every neighbour / obstacle point it uses a braking (backup) barrier
 
-    h = d - D - r^2 / (2 b),   r = max(0, -d_dot)   (closing speed, m/s)
+    h = min_{0 <= tau <= T} |p_me(tau) - p_other(tau)| - D
 
-"the distance left after braking the closing speed at b m/s^2 still exceeds D", whose
-derivative contains d_ddot and therefore the inputs. The other party is assumed to keep
-its velocity (its acceleration is unknown); moving parties enter through d_dot.
+with the robot braking at b m/s^2 along its heading, other robots braking likewise and
+obstacles keeping their velocity: "if I brake now I still keep D". For a static point
+straight ahead it is d - D - v^2/(2b); moving obstacles enter through their predicted
+path, so a robot stops short of a crossing obstacle's path instead of running along it.
 """
 
 from __future__ import annotations
@@ -151,8 +152,23 @@ def _sanitise(u_nom: np.ndarray, state: np.ndarray, config: ControllerConfig) ->
     return u
 
 
-def _others(obs: Observation, config: ControllerConfig):
-    """Stack neighbours and obstacle points: positions (N,2), velocities (N,2), D (N,)."""
+@dataclass(frozen=True)
+class Others:
+    """Everything the robot must keep away from: positions (N,2) m, velocities (N,2) m/s,
+    required distance D (N,) m, and whether each is a cooperating robot (N,) bool."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    D: np.ndarray
+    cooperative: np.ndarray
+
+    def subset(self, idx: np.ndarray) -> "Others":
+        return Others(self.pos[idx], self.vel[idx], self.D[idx], self.cooperative[idx])
+
+
+def gather_others(obs: Observation, config: ControllerConfig) -> Others:
+    """Neighbours and obstacle points within the sensing radius (finite entries only)."""
+    state = np.asarray(obs.state, dtype=float)
     nb = np.asarray(obs.neighbour_states, dtype=float).reshape(-1, 4)
     nv = np.asarray(obs.neighbour_velocities, dtype=float).reshape(-1, 2)
     op = np.asarray(obs.obstacle_points, dtype=float).reshape(-1, 2)
@@ -165,58 +181,69 @@ def _others(obs: Observation, config: ControllerConfig):
             np.full(len(op), config.obstacle_clearance_m + config.cbf_margin_m),
         ]
     )
-    finite = np.all(np.isfinite(pos), axis=1)
+    coop = np.concatenate([np.ones(len(nb), dtype=bool), np.zeros(len(op), dtype=bool)])
     vel = np.where(np.isfinite(vel), vel, 0.0)
-    return pos[finite], vel[finite], D[finite]
+    keep = np.all(np.isfinite(pos), axis=1)
+    keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
+    return Others(pos[keep], vel[keep], D[keep], coop[keep])
 
 
-def _relative(state: np.ndarray, pos: np.ndarray, vel: np.ndarray):
-    """Distance (N,), unit vector other->me (N,2), d_dot (N,) for one robot state."""
-    delta = state[:2] - pos
-    dist = np.maximum(np.linalg.norm(delta, axis=-1), 1e-9)
-    n = delta / dist[..., None]
-    v_me = state[3] * np.array([np.cos(state[2]), np.sin(state[2])])
-    d_dot = np.einsum("...j,...j->...", n, v_me - vel)
-    return dist, n, d_dot
+def _braking_distance(speed: np.ndarray, tau: np.ndarray, decel: float) -> np.ndarray:
+    """Distance covered after tau s braking at decel m/s^2 from speed >= 0 (broadcast)."""
+    t_stop = speed / decel
+    return np.where(tau < t_stop, speed * tau - 0.5 * decel * tau**2, 0.5 * speed**2 / decel)
 
 
-def _barrier(dist: np.ndarray, d_dot: np.ndarray, D: np.ndarray, config: ControllerConfig) -> np.ndarray:
-    """h = d - D - max(0, -d_dot)^2 / (2 b): distance left after braking the closing speed."""
-    closing = np.maximum(0.0, -d_dot)
-    return dist - D - closing**2 / (2.0 * config.cbf_brake_decel)
-
-
-def barrier_now(obs: Observation, config: ControllerConfig) -> tuple[np.ndarray, tuple]:
-    """h (N,) for every neighbour / obstacle point within the sensing radius, and the
-    (positions, velocities, D) of those others."""
-    state = np.asarray(obs.state, dtype=float)
-    pos, vel, D = _others(obs, config)
-    near = np.linalg.norm(pos - state[:2], axis=1) <= config.sensing_radius_m
-    pos, vel, D = pos[near], vel[near], D[near]
-    dist, _, d_dot = _relative(state, pos, vel)
-    return _barrier(dist, d_dot, D, config), (pos, vel, D)
-
-
-def barrier_next(
-    state: np.ndarray, inputs: np.ndarray, others: tuple, config: ControllerConfig
+def backup_barrier(
+    p: np.ndarray, theta: np.ndarray, v: np.ndarray, others: Others, elapsed: float, config: ControllerConfig
 ) -> np.ndarray:
-    """h after one step dt (C, N) for candidate inputs (C, 2): the robot moves with the
-    planning model (agent.dynamics.step), the others at constant velocity."""
-    pos, vel, D = others
+    """h (C, N) for C robot states (p (C,2), theta (C,), v (C,)) against N others.
+
+    h = min over tau in [0, cbf_lookahead_s] of |p_me(tau) - p_other(tau)| - D: the
+    smallest distance margin while the robot brakes at ``cbf_brake_decel`` along its
+    heading (its backup manoeuvre); cooperating robots are assumed to brake the same way,
+    obstacles to keep their velocity. ``elapsed`` s: how far the others have moved since
+    the observation (0 now, dt for the next step).
+    """
+    b = config.cbf_brake_decel
+    tau = np.linspace(0.0, config.cbf_lookahead_s, config.cbf_samples)  # (K,)
+    speed = np.abs(v)[:, None]
+    s_me = np.sign(v)[:, None] * _braking_distance(speed, tau[None, :], b)  # (C,K)
+    me_x = p[:, 0:1] + s_me * np.cos(theta)[:, None]
+    me_y = p[:, 1:2] + s_me * np.sin(theta)[:, None]
+    o_speed = np.linalg.norm(others.vel, axis=1)  # (N,)
+    o_dir = others.vel / np.maximum(o_speed, 1e-9)[:, None]
+    t_abs = elapsed + tau  # (K,)
+    s_o = np.where(
+        others.cooperative[:, None],
+        _braking_distance(o_speed[:, None], t_abs[None, :], b),
+        o_speed[:, None] * t_abs[None, :],
+    )  # (N,K)
+    o_x = others.pos[:, 0:1] + s_o * o_dir[:, 0:1]
+    o_y = others.pos[:, 1:2] + s_o * o_dir[:, 1:2]
+    dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
+    dy = me_y[:, None, :] - o_y[None, :, :]
+    return np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
+
+
+def barrier_now(obs: Observation, config: ControllerConfig) -> tuple[np.ndarray, Others]:
+    """h (N,) for every neighbour / obstacle point within the sensing radius, and them."""
+    state = np.asarray(obs.state, dtype=float)
+    others = gather_others(obs, config)
+    h = backup_barrier(state[None, :2], state[2:3], state[3:4], others, 0.0, config)[0]
+    return h, others
+
+
+def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: ControllerConfig) -> np.ndarray:
+    """h after one step dt (C, N) for candidate inputs (C, 2), the robot moving with the
+    planning model (agent.dynamics.step) under the held input."""
     dt = config.dt
-    a, w = inputs[:, 0:1], inputs[:, 1:2]  # (C, 1)
+    a, w = inputs[:, 0], inputs[:, 1]
     theta_mid = state[2] + 0.5 * dt * w
-    theta_next = state[2] + dt * w
     v_next = state[3] + dt * a
     step_len = dt * 0.5 * (state[3] + v_next)
-    # Relative position and velocity after the step, (C, N) per axis.
-    dx = state[0] + step_len * np.cos(theta_mid) - (pos[:, 0] + dt * vel[:, 0])
-    dy = state[1] + step_len * np.sin(theta_mid) - (pos[:, 1] + dt * vel[:, 1])
-    rvx = v_next * np.cos(theta_next) - vel[:, 0]
-    rvy = v_next * np.sin(theta_next) - vel[:, 1]
-    dist = np.maximum(np.sqrt(dx * dx + dy * dy), 1e-9)
-    d_dot = (dx * rvx + dy * rvy) / dist
-    return _barrier(dist, d_dot, D[None, :], config)
+    p_next = np.stack([state[0] + step_len * np.cos(theta_mid), state[1] + step_len * np.sin(theta_mid)], axis=1)
+    return backup_barrier(p_next, state[2] + dt * w, v_next, others, dt, config)
 
 
 def _neutral_h(config: ControllerConfig) -> float:
@@ -254,14 +281,19 @@ class NominalFilter(SafetyFilter):
 
 
 class AnalyticFilter(SafetyFilter):
-    """Hand-written braking-distance CBF on neighbours and scan points (classical baseline).
+    """Hand-written distance CBF on neighbours and scan points (the classical baseline).
 
-    Sampled-data form: h(x_{k+1}) >= (1 - alpha dt) h(x_k) with x_{k+1} from the planning
-    model under the held input, the others moving at constant velocity. (The continuous
-    condition lets a stopped robot creep into the boundary one zero-order-hold step at a
-    time, because at zero closing speed h_dot does not depend on u.) The condition is
-    linearised in u and re-linearised ``filter_iterations`` times; each linearisation is
-    a 2-variable QP solved exactly (``solve_filter_qp``).
+    Barrier: ``backup_barrier``, the smallest distance margin while the robot brakes
+    (velocity-aware, so it acts on u = (a, omega) although a distance has relative
+    degree 2; moving obstacles enter through their predicted motion).
+    Sampled-data condition: h(x_{k+1}) >= (1 - alpha dt) h(x_k) with x_{k+1} from the
+    planning model under the held input (the continuous condition lets a stopped robot
+    creep into the boundary one zero-order-hold step at a time). Inside the unsafe set
+    (h < 0) it only forbids getting worse. The condition is linearised in u (finite
+    differences) and re-linearised ``filter_iterations`` times; each linearisation is a
+    2-variable QP solved exactly (``solve_filter_qp``) on the ``filter_max_constraints``
+    most binding others. When no input satisfies it (``braking`` = True) the command is
+    the least-violating of a few braking/evasive inputs, braking when that is as good.
     """
 
     name = "analytic"
@@ -307,7 +339,7 @@ class AnalyticFilter(SafetyFilter):
         margin = barrier_next(state, u[None, :], others, cfg)[0] - target
         braking = not solved or bool(np.any(margin < -1e-4))
         if braking:
-            u = self._least_violating_brake(state, u_box, others, target, lo)
+            u = self._least_violating_brake(state, u_box, others, target, lo, hi)
         changed = float(np.linalg.norm(u - u_box)) > 1e-9
         return FilterResult(
             u=u,
@@ -318,10 +350,28 @@ class AnalyticFilter(SafetyFilter):
         )
 
     def _least_violating_brake(
-        self, state: np.ndarray, u_box: np.ndarray, others: tuple, target: np.ndarray, lo: np.ndarray
+        self, state: np.ndarray, u_box: np.ndarray, others: Others, target: np.ndarray, lo: np.ndarray, hi: np.ndarray
     ) -> np.ndarray:
-        """Strongest allowed deceleration, turning as û asks or not at all, whichever leaves
-        the worst barrier margin larger (turning in place while stopped is harmless)."""
-        cand = np.array([[lo[0], u_box[1]], [lo[0], 0.0]])
+        """Fallback input: the candidate whose worst barrier margin is largest; braking
+        (strongest allowed deceleration, turning as û asks or not) wins ties."""
+        w_max = self.config.omega_max
+        cand = np.array(
+            [
+                [lo[0], u_box[1]],
+                [lo[0], 0.0],
+                [lo[0], w_max],
+                [lo[0], -w_max],
+                [hi[0], 0.0],
+                [hi[0], w_max],
+                [hi[0], -w_max],
+                [hi[0], u_box[1]],
+            ]
+        )
+        cand = np.clip(cand, lo, hi)
         worst = np.min(barrier_next(state, cand, others, self.config) - target[None, :], axis=1)
-        return cand[0] if worst[0] >= worst[1] - 1e-9 else cand[1]
+        best = int(np.argmax(worst))
+        if worst[0] >= worst[best] - self.config.filter_tie_m:
+            return cand[0]
+        if worst[1] >= worst[best] - self.config.filter_tie_m:
+            return cand[1]
+        return cand[best]

@@ -40,6 +40,7 @@ __all__ = [
     "doorway",
     "moving_obstacle",
     "formation_layout",
+    "LAYOUT",
 ]
 
 FORMATION_SHAPES = ("wedge", "line", "column")
@@ -233,7 +234,7 @@ def obstacle_field(robots: int = 5, obstacles: int = 12, seed: int | None = None
 
     The field spans 8 m across and at least 8 m along the path (0.5 m more per obstacle
     over 16), starting 1.5 m ahead of the leader; ``seed`` pins the layout, otherwise
-    the scenario seed (``--seed``) decides it.
+    ``scenario_seed`` (the scenario's seed, ``--seed``) decides it.
     """
     offsets, _, _ = formation_layout(shape, robots, spacing)
     depth = max(-dx for dx, _ in offsets.values())

@@ -166,3 +166,154 @@ class Fleet:
         for f in self._logs:
             f.close()
         self._logs.clear()
+
+
+# ---------------------------------------------------------------- swarm launch / swarm demo
+@dataclass(frozen=True)
+class LaunchConfig:
+    """A whole fleet on this machine in real time (or lockstep). ``dashboard``: the live
+    console view; otherwise plain status lines every ``report_every_s``. ``record``: an
+    MCAP file of every message; ``plots_dir``: PNGs made from it at the end."""
+
+    scenario: Scenario
+    scenario_args: tuple[str, ...]
+    controller: str | None = None
+    deadlock_resolution: bool = True
+    lockstep: bool = False
+    dashboard: bool = True
+    report_every_s: float = 2.0
+    record: Path | None = None
+    plots_dir: Path | None = None
+    log_dir: Path | None = None
+    wall_timeout_s: float = 3600.0
+
+
+class FleetWatch:
+    """Latest world and agent status, for status lines and the final summary."""
+
+    def __init__(self) -> None:
+        self.world = None
+        self.agents: dict = {}
+
+    def on_world(self, received) -> None:
+        self.world = received.message
+
+    def on_agent(self, received) -> None:
+        self.agents[received.message.robot_id] = received.message
+
+    def line(self, robots: int) -> str:
+        w = self.world
+        if w is None:
+            return "waiting for the simulator…"
+        errors = [s.formation_error_m for s in self.agents.values()]
+        deadlocks = sum(s.deadlocks_detected for s in self.agents.values())
+        sep = f"{w.min_separation_m:.2f} m" if w.min_separation_m >= 0 else "-"
+        return (
+            f"t={w.sim_time_s:6.1f} s  rtf={w.real_time_factor:4.2f}  agents {len(self.agents)}/{robots}  "
+            f"collisions {w.collisions}  falls {w.falls}  min sep {sep}  "
+            f"formation err {sum(errors) / max(len(errors), 1):.2f} m  deadlocks {deadlocks}  "
+            f"at goal {sum(s.at_goal for s in self.agents.values())}"
+        )
+
+
+def main(config: LaunchConfig, stop=None) -> dict:
+    """Start the fleet, watch it until the simulator ends (or ``stop``/Ctrl-C), summarise."""
+    import json
+    import tempfile
+    import threading
+
+    from swarmlink import Session
+    from swarmlink.messages import AgentStatus, WorldStatus
+
+    stop = stop or threading.Event()
+    agent_args = []
+    if config.controller:
+        agent_args += ["--controller", config.controller]
+    if not config.deadlock_resolution:
+        agent_args.append("--no-deadlock-resolution")
+    tmp = tempfile.TemporaryDirectory(prefix="swarm-launch-")
+    results_path = Path(tmp.name) / "sim.json"
+    spec = FleetSpec(
+        scenario=config.scenario,
+        scenario_args=config.scenario_args,
+        lockstep=config.lockstep,
+        agent_args=tuple(agent_args),
+        sim_args=("--results", str(results_path)),
+        log_dir=config.log_dir,
+    )
+    watch = FleetWatch()
+    robots = len(config.scenario.robots)
+    interrupted = False
+    with tmp, Fleet(spec) as fleet, Session(fleet.link_for_tools, "launch") as session:
+        session.subscribe(session.keys.world("status"), WorldStatus, watch.on_world)
+        session.subscribe(session.keys.all_agents("status"), AgentStatus, watch.on_agent)
+        recorder = _start_recorder(session, config.record)
+        fleet.start()
+        try:
+            if config.dashboard:
+                _run_dashboard(session, fleet, stop)
+            else:
+                _run_status_lines(watch, fleet, robots, config.report_every_s, stop)
+        except KeyboardInterrupt:
+            interrupted = True
+            log.warning("interrupted: stopping the fleet")
+        finally:
+            if recorder is not None:
+                recorder.close()
+            fleet.close()
+        results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    summary = _summary(config, watch, results, interrupted)
+    if config.record is not None and config.plots_dir is not None and config.record.exists():
+        try:
+            from deploy.plots import main as plots_main
+
+            summary["plots"] = [str(p) for p in plots_main(config.record, config.plots_dir)]
+        except Exception as exc:  # plots are a convenience: never lose the run's summary for them
+            log.warning("plots failed: %s", exc)
+    return summary
+
+
+def _start_recorder(session, path: Path | None):
+    if path is None:
+        return None
+    from deploy.recorder import Recorder
+
+    return Recorder(session, path)
+
+
+def _run_dashboard(session, fleet: Fleet, stop) -> None:
+    from deploy.dashboard import run_attached
+
+    run_attached(session, until=lambda: stop.is_set() or fleet.procs["sim"].poll() is not None)
+
+
+def _run_status_lines(watch: FleetWatch, fleet: Fleet, robots: int, every_s: float, stop) -> None:
+    next_line = time.monotonic()
+    while not stop.is_set() and fleet.procs["sim"].poll() is None:
+        crashed = fleet.crashed()
+        if crashed:
+            log.error("process %s crashed", crashed[0])
+            return
+        if time.monotonic() >= next_line:
+            print(watch.line(robots), flush=True)
+            next_line += every_s
+        stop.wait(0.1)
+
+
+def _summary(config: LaunchConfig, watch: FleetWatch, results: dict, interrupted: bool) -> dict:
+    gt = results.get("ground_truth", {})
+    return {
+        "scenario": config.scenario.name,
+        "robots": len(config.scenario.robots),
+        "interrupted": interrupted,
+        "sim_time_s": results.get("sim_time_s"),
+        "collisions": gt.get("collisions"),
+        "falls": gt.get("falls"),
+        "min_separation_m": gt.get("min_separation_m"),
+        "min_clearance_m": gt.get("min_clearance_m"),
+        "reached": results.get("reached"),
+        "formation_rmse_m": results.get("formation_rmse_m"),
+        "deadlocks_detected": sum(s.deadlocks_detected for s in watch.agents.values()),
+        "deadlocks_resolved": sum(s.deadlocks_resolved for s in watch.agents.values()),
+        "recording": str(config.record) if config.record else None,
+    }

@@ -50,6 +50,9 @@ __all__ = [
     "goal_positions",
     "point_clearance",
     "moving_segments",
+    "keep_clear_points",
+    "add_random_fields",
+    "format_field",
     "MOVING_SHAPES",
     "FIELD_SHAPES",
 ]
@@ -614,26 +617,27 @@ def formation_slots(
     }
 
 
-def _final_heading(start: tuple[float, float], waypoints: tuple[tuple[float, float], ...]) -> float:
-    """Heading (rad) of the leader's last path segment of non-zero length (0 if none)."""
-    points = (start,) + tuple(waypoints)
+def _final_heading(start: tuple[float, float, float], waypoints: tuple[tuple[float, float], ...]) -> float:
+    """Heading (rad) of the leader's last path segment of non-zero length (its start yaw if none)."""
+    points = (start[:2],) + tuple(waypoints)
     for a, b in zip(reversed(points[:-1]), reversed(points[1:])):
-        if math.dist(a, b) > 1e-9:
+        if math.dist(a, b) > 1e-6:
             return math.atan2(b[1] - a[1], b[0] - a[0])
-    return 0.0
+    return start[2]
 
 
 def goal_positions(scenario: Scenario) -> dict[str, tuple[float, float]]:
     """Where each robot should end (world frame, m).
 
     Per-robot goals, or with a formation: every robot's slot when the leader stands at
-    the last waypoint heading along its last path segment.
+    the last waypoint heading along its last path segment (start -> waypoints; the
+    leader's start yaw if that path has no length). Same rule as ``deploy.scoring``.
     """
     formation = scenario.formation
     if formation is None:
         return {r.id: r.goal for r in scenario.robots if r.goal is not None}
     leader = scenario.robot(formation.leader)
-    heading = _final_heading(leader.start[:2], formation.waypoints)
+    heading = _final_heading(leader.start, formation.waypoints)
     return formation_slots(formation, formation.waypoints[-1], heading)
 
 

@@ -14,12 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from deploy.scenario import Scenario
-
-
-def rotate(offset: tuple[float, float], heading: float) -> np.ndarray:
-    """Formation-frame offset (m) to world frame for a formation heading (rad)."""
-    c, s = math.cos(heading), math.sin(heading)
-    return np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+from deploy.scenario_file import formation_slots, goal_positions
 
 
 def leader_path(scenario: Scenario) -> list[tuple[float, float]]:
@@ -28,28 +23,6 @@ def leader_path(scenario: Scenario) -> list[tuple[float, float]]:
     assert formation is not None
     start = scenario.robot(formation.leader).start
     return [(start[0], start[1]), *formation.waypoints]
-
-
-def final_heading(path: list[tuple[float, float]], default: float) -> float:
-    """Heading (rad) of the last non-degenerate segment of ``path``."""
-    for a, b in zip(reversed(path[:-1]), reversed(path[1:])):
-        if math.hypot(b[0] - a[0], b[1] - a[1]) > 1e-6:
-            return math.atan2(b[1] - a[1], b[0] - a[0])
-    return default
-
-
-def goal_positions(scenario: Scenario) -> dict[str, tuple[float, float]]:
-    """Where each robot should end (world m)."""
-    formation = scenario.formation
-    if formation is None:
-        return {r.id: r.goal for r in scenario.robots if r.goal is not None}
-    path = leader_path(scenario)
-    heading = final_heading(path, scenario.robot(formation.leader).start[2])
-    end = np.array(path[-1])
-    return {
-        r.id: tuple(float(v) for v in end + rotate(formation.offsets.get(r.id, (0.0, 0.0)), heading))
-        for r in scenario.robots
-    }
 
 
 def path_length(points: list[tuple[float, float]]) -> float:
@@ -106,11 +79,11 @@ class Scorer:
         formation = self.scenario.formation
         if formation is None or formation.leader not in positions:
             return
-        leader = np.array(positions[formation.leader])
-        heading = self._segment_heading(leader)
+        leader = positions[formation.leader]
+        slots = formation_slots(formation, leader, self._segment_heading(np.array(leader)))
         errors = [
-            float(np.sum((np.array(positions[rid]) - (leader + rotate(offset, heading))) ** 2))
-            for rid, offset in formation.offsets.items()
+            (positions[rid][0] - slot[0]) ** 2 + (positions[rid][1] - slot[1]) ** 2
+            for rid, slot in slots.items()
             if rid != formation.leader and rid in positions
         ]
         if errors:
@@ -118,7 +91,7 @@ class Scorer:
 
     def _segment_heading(self, leader: np.ndarray) -> float:
         """Heading of the path segment nearest the leader."""
-        best, heading = math.inf, final_heading(self._path, 0.0)
+        best, heading = math.inf, math.atan2(self._path[-1][1] - self._path[-2][1], self._path[-1][0] - self._path[-2][0])
         for a, b in zip(self._path[:-1], self._path[1:]):
             ab = np.subtract(b, a)
             length2 = float(ab @ ab)

@@ -6,11 +6,11 @@ One source of truth for three things, so training and the deployed filter cannot
   element counts; it is written into the model's metadata and checked when loading.
 * :func:`pack_observation` — raw world-frame arrays -> the padded-and-masked network inputs
   (nearest elements first, positions taken relative to the robot so float32 stays exact).
-* :func:`element_features` / :func:`own_features` — the differentiable feature map, written
-  against an array namespace ``xp`` (``numpy`` or ``torch``). It returns each feature's
-  value *and* its exact partial derivatives with respect to the element's relative
-  position (rx, ry), the robot heading theta and speed v, so the network's dh/dx is
-  exact (chain rule: dh/dfeature from the network, dfeature/dx from here).
+* :func:`element_features` / :func:`element_features_vjp` / :func:`own_features` — the
+  differentiable feature map and its hand-written reverse pass, written against an array
+  namespace ``xp`` (``numpy`` or ``torch``): dh/dfeatures from the network -> exact
+  dh/d(element relative position, robot heading, robot speed). Plain tensor ops only, so
+  the whole gradient exports to one small ONNX graph.
 
 Frames: inputs are world frame; features are in the robot's BODY frame (x forward, y left),
 so h is invariant to translation and rotation of the whole scene. Units: m, rad, s.
@@ -28,9 +28,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-
-# Order of the tangent axis returned by element_features: d/d(rx, ry, theta, v).
-TANGENT_NAMES = ("rx", "ry", "theta", "v")
 
 # Element feature names (each multiplied by the fade weight w). Neighbours use all of
 # them; obstacle points leave out the relative heading (a scan point has none).
@@ -89,36 +86,6 @@ class FeatureSpec:
 # --- the differentiable feature map (xp-generic) ---------------------------------------------
 
 
-class _Dual:
-    """A value with its 4 partials d/d(rx, ry, theta, v); python 0.0 stands for a zero partial.
-
-    Only the handful of operations the feature map needs; works for numpy and torch.
-    """
-
-    __slots__ = ("v", "d")
-
-    def __init__(self, value: Any, partials: tuple[Any, Any, Any, Any]) -> None:
-        self.v = value
-        self.d = partials
-
-    def __add__(self, o: "_Dual") -> "_Dual":
-        return _Dual(self.v + o.v, tuple(a + b for a, b in zip(self.d, o.d)))
-
-    def __sub__(self, o: "_Dual") -> "_Dual":
-        return _Dual(self.v - o.v, tuple(a - b for a, b in zip(self.d, o.d)))
-
-    def __mul__(self, o: "_Dual") -> "_Dual":
-        return _Dual(self.v * o.v, tuple(a * o.v + self.v * b for a, b in zip(self.d, o.d)))
-
-    def scale(self, k: float) -> "_Dual":
-        return _Dual(self.v * k, tuple(a * k for a in self.d))
-
-    def div(self, o: "_Dual") -> "_Dual":
-        inv = 1.0 / o.v
-        q = self.v * inv
-        return _Dual(q, tuple((a - q * b) * inv for a, b in zip(self.d, o.d)))
-
-
 def fade_weight(xp: Any, dist: Any, spec: FeatureSpec) -> tuple[Any, Any]:
     """w(d) and dw/dd: 1 for d <= R - band, 0 for d >= R, quintic smoothstep between (C2)."""
     t = xp.clip((spec.sensing_radius_m - dist) / spec.fade_band_m, 0.0, 1.0)
@@ -135,60 +102,81 @@ def element_features(
     v: Any,
     mask: Any,
     spec: FeatureSpec,
-    heading: Any = None,
-    with_jacobian: bool = True,
-) -> tuple[Any, Any]:
-    """Body-frame features of elements and their partials.
+    heading: Any,
+) -> tuple[Any, tuple]:
+    """Body-frame features of elements, and what their reverse pass needs.
 
     rel: (..., E, 2) element position minus robot position, world frame, m.
     vel: (..., E, 2) element velocity, world frame, m/s.
     theta, v: (..., 1) robot heading rad and speed m/s (broadcast over E).
     mask: (..., E) 1 for a real element, 0 for a padded slot.
-    heading: (..., E) element heading rad (neighbours) or None (obstacle points).
-    Returns features (..., E, F) and jacobian (..., E, F, 4) w.r.t. (rx, ry, theta, v)
-    (None when with_jacobian is False); both are exactly 0 for padded slots and for
-    elements at/after the sensing radius.
+    heading: (..., E) element heading rad (neighbours; anything for obstacle points, whose
+    channel drops the last two features).
+    Returns features (..., E, F) with F = len(NEIGHBOUR_FEATURES) — exactly 0 for padded
+    slots and for elements at/after the sensing radius — and a cache for
+    :func:`element_features_vjp`.
     """
     rx, ry = rel[..., 0], rel[..., 1]
     wx, wy = vel[..., 0], vel[..., 1]
     c, s = xp.cos(theta), xp.sin(theta)
-    bx_v = c * rx + s * ry  # body frame: x forward, y left
-    by_v = -s * rx + c * ry
-    bx = _Dual(bx_v, (c, s, by_v, 0.0))
-    by = _Dual(by_v, (-s, c, -bx_v, 0.0))
-    dist_v = xp.sqrt(bx_v * bx_v + by_v * by_v + spec.distance_eps_m**2)
-    dist = _Dual(dist_v, (rx / dist_v, ry / dist_v, 0.0, 0.0))  # |r| is rotation invariant
-    w_v, dw = fade_weight(xp, dist_v, spec)
-    w = _Dual(w_v, tuple(dw * p for p in dist.d))
-    wbx_v = c * wx + s * wy
-    wby_v = -s * wx + c * wy
-    wbx = _Dual(wbx_v, (0.0, 0.0, wby_v, 0.0))
-    wby = _Dual(wby_v, (0.0, 0.0, -wbx_v, 0.0))
-    own = _Dual(v, (0.0, 0.0, 0.0, 1.0))  # own body-frame velocity is (v, 0)
-    rvx = wbx - own
-    rvy = wby
-    ux, uy = bx.div(dist), by.div(dist)
-    closing = (ux * rvx + uy * rvy).scale(-1.0)  # > 0 when approaching, m/s
+    pbx = c * rx + s * ry  # body frame: x forward, y left
+    pby = -s * rx + c * ry
+    wbx = c * wx + s * wy
+    wby = -s * wx + c * wy
+    dist = xp.sqrt(pbx * pbx + pby * pby + spec.distance_eps_m**2)
+    ux, uy = pbx / dist, pby / dist
+    rvx, rvy = wbx - v, wby  # own body-frame velocity is (v, 0)
+    closing = -(ux * rvx + uy * rvy)  # > 0 when approaching, m/s
     tangential = ux * rvy - uy * rvx
+    cd, sd = xp.cos(heading - theta), xp.sin(heading - theta)
+    w, dw = fade_weight(xp, dist, spec)
     L, V = 1.0 / spec.length_scale_m, 1.0 / spec.speed_scale_m_s
-    raw = [
-        bx.scale(L), by.scale(L), dist.scale(L), ux, uy, rvx.scale(V), rvy.scale(V),
-        closing.scale(V), tangential.scale(V), wbx.scale(V), wby.scale(V),
-    ]
-    if heading is not None:
-        cd, sd = xp.cos(heading - theta), xp.sin(heading - theta)
-        raw.append(_Dual(cd, (0.0, 0.0, sd, 0.0)))
-        raw.append(_Dual(sd, (0.0, 0.0, -cd, 0.0)))
-    faded = [w] + [w * q for q in raw]
-    zero = 0.0 * rx
+    raw = xp.stack([pbx * L, pby * L, dist * L, ux, uy, rvx * V, rvy * V, closing * V,
+                    tangential * V, wbx * V, wby * V, cd, sd], -1)
     m = mask * 1.0
-    feats = xp.stack([q.v * m for q in faded], -1)
-    if not with_jacobian:
-        return feats, None
-    jac = xp.stack(
-        [xp.stack([(p + zero) * m for p in q.d], -1) for q in faded], -2
-    )
-    return feats, jac
+    wm = (w * m)[..., None]
+    feats = xp.concatenate([wm, wm * raw], -1)
+    cache = (c, s, pbx, pby, wbx, wby, dist, ux, uy, rvx, rvy, cd, sd, w, dw, m, raw)
+    return feats, cache
+
+
+def element_features_vjp(xp: Any, grad: Any, cache: tuple, spec: FeatureSpec
+                         ) -> tuple[Any, Any, Any, Any]:
+    """Reverse pass of element_features: grad (..., E, F) = dh/dfeatures ->
+    (dh/drx, dh/dry, dh/dtheta, dh/dv), each (..., E) (per-element shares; sum over E for
+    the robot's theta and v). rel is the element position minus the robot position, so
+    dh/d(robot position) = -sum_E dh/drel and dh/d(element position) = dh/drel."""
+    c, s, pbx, pby, wbx, wby, dist, ux, uy, rvx, rvy, cd, sd, w, dw, m, raw = cache
+    L, V = 1.0 / spec.length_scale_m, 1.0 / spec.speed_scale_m_s
+    g_raw = grad[..., 1:] * (w * m)[..., None]
+    g_w = (grad[..., 0] + (grad[..., 1:] * raw).sum(-1)) * m
+    g_pbx = g_raw[..., 0] * L
+    g_pby = g_raw[..., 1] * L
+    g_d = g_raw[..., 2] * L + g_w * dw
+    g_ux, g_uy = g_raw[..., 3], g_raw[..., 4]
+    g_rvx, g_rvy = g_raw[..., 5] * V, g_raw[..., 6] * V
+    g_cl, g_tg = g_raw[..., 7] * V, g_raw[..., 8] * V
+    g_wbx, g_wby = g_raw[..., 9] * V, g_raw[..., 10] * V
+    g_cd, g_sd = g_raw[..., 11], g_raw[..., 12]
+    # closing = -(u . rv), tangential = u x rv
+    g_ux = g_ux - g_cl * rvx + g_tg * rvy
+    g_uy = g_uy - g_cl * rvy - g_tg * rvx
+    g_rvx = g_rvx - g_cl * ux - g_tg * uy
+    g_rvy = g_rvy - g_cl * uy + g_tg * ux
+    # rv = wb - (v, 0)
+    g_wbx = g_wbx + g_rvx
+    g_wby = g_wby + g_rvy
+    g_v = -g_rvx
+    # u = pb / d, d = |pb|
+    inv_d = 1.0 / dist
+    g_d = g_d - (g_ux * ux + g_uy * uy) * inv_d
+    g_pbx = g_pbx + g_ux * inv_d + g_d * ux
+    g_pby = g_pby + g_uy * inv_d + g_d * uy
+    # pb = R(theta)^T rel, wb = R(theta)^T vel; d pb/d theta = (pby, -pbx); heading - theta
+    g_rx = c * g_pbx - s * g_pby
+    g_ry = s * g_pbx + c * g_pby
+    g_theta = (g_pbx * pby - g_pby * pbx + g_wbx * wby - g_wby * wbx + g_cd * sd - g_sd * cd)
+    return g_rx, g_ry, g_theta, g_v
 
 
 def own_features(v: Any, spec: FeatureSpec) -> Any:

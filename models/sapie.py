@@ -13,8 +13,7 @@ element at the sensing radius all pool to the same value: h is continuous as ele
 enter and leave range, and independent of the padding length.
 
 The forward pass also returns dh/dx exactly, by a hand-written reverse pass through the
-MLPs and the max pooling, chained with the analytic feature jacobian from
-models.features. It is built only from plain tensor ops, so it exports to ONNX as one graph
+MLPs, the max pooling and the feature map (models.features.element_features_vjp). It is built only from plain tensor ops, so it exports to ONNX as one graph
 (one onnxruntime call per control tick gives h, dh/dx and the neighbours' contribution to
 h_dot) and it stays differentiable for the training loss (double backward by autograd).
 """
@@ -26,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from models.features import FeatureSpec, element_features, own_features
+from models.features import FeatureSpec, element_features, element_features_vjp, own_features
 
 
 @dataclass(frozen=True)
@@ -105,7 +104,7 @@ class SapieCBF(nn.Module):
         self.head = _MLP([1 + 2 * enc[-1]] + list(self.net.head) + [1], act_last=False)
 
     def _channel(self, encoder: _MLP, feats: torch.Tensor):
-        neutral = torch.zeros_like(feats[:, :1])  # the always-present neutral slot
+        neutral = feats.sum(dim=1, keepdim=True) * 0.0  # the always-present neutral slot
         phi, pre = encoder(torch.cat([feats, neutral], dim=1))
         pooled, share = _pool(phi)
         return pooled, pre, share
@@ -115,16 +114,18 @@ class SapieCBF(nn.Module):
         spec = self.spec
         theta, v = state[:, 2:3], state[:, 3:4]
         p = state[:, None, :2]
-        nb_rel = nb_state[..., :2] - p
-        ob_rel = ob_pos - p
-        fn, jn = element_features(torch, nb_rel, nb_vel, theta, v, nb_mask, spec,
-                                  heading=nb_state[..., 2], with_jacobian=with_grad)
-        fo, jo = element_features(torch, ob_rel, ob_vel, theta, v, ob_mask, spec,
-                                  with_jacobian=with_grad)
-        own = own_features(v, spec)
-        pn, pre_n, share_n = self._channel(self.nb_encoder, fn)
-        po, pre_o, share_o = self._channel(self.ob_encoder, fo)
-        x = torch.cat([own, pn, po], dim=-1)
+        k = nb_state.shape[1]
+        # One feature pass over both channels (neighbours first); obstacle points have no
+        # heading, their channel drops the two heading features.
+        rel = torch.cat([nb_state[..., :2] - p, ob_pos - p], dim=1)
+        vel = torch.cat([nb_vel, ob_vel], dim=1)
+        heading = torch.cat([nb_state[..., 2], ob_mask * 0.0], dim=1)
+        mask = torch.cat([nb_mask, ob_mask], dim=1)
+        feats, cache = element_features(torch, rel, vel, theta, v, mask, spec, heading)
+        n_ob = spec.n_obstacle_features
+        pn, pre_n, share_n = self._channel(self.nb_encoder, feats[:, :k])
+        po, pre_o, share_o = self._channel(self.ob_encoder, feats[:, k:, :n_ob])
+        x = torch.cat([own_features(v, spec), pn, po], dim=-1)
         out, pre_h = self.head(x)
         h = out[:, 0]
         if not with_grad:
@@ -134,11 +135,10 @@ class SapieCBF(nn.Module):
         g_own, g_pn, g_po = gx[:, :1], gx[:, 1:1 + c], gx[:, 1 + c:]
         g_fn = self.nb_encoder.backward_input(share_n * g_pn.unsqueeze(1), pre_n)[:, :-1]
         g_fo = self.ob_encoder.backward_input(share_o * g_po.unsqueeze(1), pre_o)[:, :-1]
-        dn = torch.einsum("bef,befq->beq", g_fn, jn)  # (B, K, 4): d/d(rx, ry, theta, v)
-        do = torch.einsum("bef,befq->beq", g_fo, jo)
-        d_rel = dn[..., :2].sum(1) + do[..., :2].sum(1)
-        d_theta = dn[..., 2].sum(1) + do[..., 2].sum(1)
-        d_v = dn[..., 3].sum(1) + do[..., 3].sum(1) + g_own[:, 0] / spec.speed_scale_m_s
-        grad_state = torch.cat([-d_rel, d_theta[:, None], d_v[:, None]], dim=-1)
-        hdot_others = (dn[..., :2] * nb_vel).sum((1, 2)) + (do[..., :2] * ob_vel).sum((1, 2))
+        pad = g_fn[:, :1, n_ob:] * 0.0 + g_fo[..., :1] * 0.0  # (B, M, 2) zeros
+        g_feats = torch.cat([g_fn, torch.cat([g_fo, pad], dim=-1)], dim=1)
+        g_rx, g_ry, g_theta, g_v = element_features_vjp(torch, g_feats, cache, spec)
+        d_v = g_v.sum(1) + g_own[:, 0] / spec.speed_scale_m_s
+        grad_state = torch.stack([-g_rx.sum(1), -g_ry.sum(1), g_theta.sum(1), d_v], dim=-1)
+        hdot_others = (g_rx * vel[..., 0] + g_ry * vel[..., 1]).sum(1)
         return h, grad_state, hdot_others

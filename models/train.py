@@ -274,7 +274,9 @@ def main(config: TrainConfig, controller: ControllerConfig | None = None) -> dic
                 avg = {k: float(np.mean(v)) for k, v in window.items()}
                 history.append({"step": steps_done, "lr": lr, **avg})
                 window = {}
-                bar.update(task, terms=" ".join(f"{k} {v:.2e}" for k, v in avg.items()))
+                line = " ".join(f"{k} {v:.2e}" for k, v in avg.items())
+                bar.update(task, terms=line)
+                log.debug("step %d: %s", steps_done, line)
             bar.update(task, advance=1)
     t_train = time.perf_counter() - t_start - t_data
     model.eval()

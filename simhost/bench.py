@@ -112,6 +112,8 @@ def main(config: BenchConfig) -> dict:
             span = (n_sub - settle_sub) * cfg.sample_s
             upright = ~world.gait.fallen
             err = disp / span - target[:, :2]
+            logger.debug("segment: cmd %s err %s trim %s", np.round(target, 2).tolist(),
+                         np.round(err, 3).tolist(), np.round(world.gait.trim, 2).tolist())
             lin_err += list(np.linalg.norm(err, axis=1)[upright])
             vx_err += list(np.abs(err[:, 0])[upright])
             vy_err += list(np.abs(err[:, 1])[upright])

@@ -100,22 +100,29 @@ class GaitConfig:
     the standing height for ``fall_confirm_s``. Transitions: ``stand_up_s``, ``fold_s``,
     ``stand_down_s``, ``recovery_damp_s``, ``recovery_retry_s``; ``upright_tilt`` rad is
     the most tilt from which a stand-up is attempted; ``damp_kd`` N·m·s/rad in damp mode;
-    ``stop_speed`` below which (m/s, rad/s) a standing robot stops stepping.
+    ``stop_speed`` below which (m/s, rad/s) a standing robot stops stepping, once its trim
+    (bled off with time constant ``trim_release_s`` when not walking) is below
+    ``stop_trim``; ``swing_arrive`` fraction of the swing at which the foot is over its
+    touchdown point (it then only descends); ``neutral_from_measured`` takes the Raibert
+    neutral point from the measured rather than the commanded velocity (much more stable);
+    ``stance_from_measured`` anchors each stance at the measured touchdown point.
     """
 
-    rate_hz: float = 200.0
-    period_s: float = 0.30
+    rate_hz: float = 100.0
+    period_s: float = 0.26
     duty: float = 0.5
     swing_height: float = 0.07
-    raibert_gain: float = 0.06
+    raibert_gain: float = 0.1
     centripetal_gain: float = 0.5
-    trim_gain: float = 1.5
-    trim_limit: tuple[float, float, float] = (0.35, 0.2, 0.6)
-    velocity_filter_s: float = 0.3
+    neutral_from_measured: bool = True
+    stance_from_measured: bool = True
+    trim_gain: float = 3.0
+    trim_limit: tuple[float, float, float] = (0.6, 0.3, 0.8)
+    velocity_filter_s: float = 0.2
     raibert_filter_s: float = 0.03
     level_gain: float = 0.3
     level_rate_gain: float = 0.05
-    level_integral_gain: float = 2.0
+    level_integral_gain: float = 5.0
     level_integral_limit: float = 0.3
     height_gain: float = 0.5
     max_joint_speed: float = 25.0
@@ -131,6 +138,9 @@ class GaitConfig:
     upright_tilt: float = 0.5
     damp_kd: float = 1.0
     stop_speed: float = 0.02
+    stop_trim: float = 0.1
+    trim_release_s: float = 0.5
+    swing_arrive: float = 0.8
     limits: CommandLimits = field(default_factory=CommandLimits)
 
 
@@ -199,6 +209,7 @@ class GaitController:
         hip_x = np.array([t.hip_offset[0] for t in types])
         # Neutral foot positions (N,4,2) in the heading frame.
         self.nominal_xy = np.stack((front * hip_x[:, None], side * width[:, None]), axis=-1)
+        self._hip_footprint = self.nominal_xy.copy()
         self.q_stand = kinematics.inverse(self._nominal_feet(), self.geom)
         self.q_lie = np.broadcast_to(np.array([0.0, 1.15, -2.65]), (n, 4, 3)).copy()
         self.q_lie = np.clip(self.q_lie, self.q_lower, self.q_upper)
@@ -221,9 +232,21 @@ class GaitController:
         self.stage = np.zeros(n, dtype=int)  # sub-stage of stand-up / recovery sequences
         self.fall_timer = np.zeros(n)
         self.fallen = np.zeros(n, dtype=bool)
-        self.q_prev: np.ndarray | None = None
+        self.plan_prev: np.ndarray | None = None  # planned feet (N,4,3) of the last tick
         self._q_from_pending: set[int] = set()
         self.time = 0.0
+
+    def set_com_offset(self, com_xy: np.ndarray):
+        """Centre the neutral footprint under each robot's centre of mass.
+
+        ``com_xy`` (N,2) m: whole-robot CoM in the body frame when standing. The XG's
+        knees point backwards, so its CoM sits a few cm behind the trunk centre; a
+        footprint centred on the hips would make it fall backwards every stride.
+        """
+        self.nominal_xy = self._hip_footprint + np.asarray(com_xy, dtype=float)[:, None, :]
+        self.q_stand = kinematics.inverse(self._nominal_feet(), self.geom)
+        self.foot_xy = self.nominal_xy.copy()
+        self.swing_start = self.nominal_xy.copy()
 
     # ----------------------------------------------------------------- commands
     def clamp(self, vx: float, vy: float, wz: float) -> np.ndarray:
@@ -259,7 +282,7 @@ class GaitController:
             return
         self._enter(i, want)
 
-    def _enter(self, i: int, mode: Mode, q_now: np.ndarray | None = None):
+    def _enter(self, i: int, mode: Mode):
         """Switch robot i to ``mode`` and start its sequence timer."""
         logger.debug("robot %d: %s → %s", i, MODE_NAMES[Mode(int(self.mode[i]))], MODE_NAMES[mode])
         self.mode[i] = int(mode)
@@ -303,19 +326,22 @@ class GaitController:
         kp = self.kp.copy()
         kd = self.kd.copy()
         tau = np.zeros((self.n, 4, 3))
+        dq_des = np.zeros((self.n, 4, 3))
         loco = (self.mode == Mode.WALK) | (self.mode == Mode.STAND)
         if loco.any():
-            self._locomotion(loco, obs, rpy, dt, q_des, tau)
+            self._locomotion(loco, obs, rpy, dt, q_des, dq_des, tau)
         self._sequences(obs, rpy, q_des, kp, kd)
         q_des = np.clip(q_des, self.q_lower, self.q_upper)
 
-        if self.q_prev is None:
-            dq_des = np.zeros_like(q_des)
-        else:
-            dq_des = np.clip((q_des - self.q_prev) / dt, -self.cfg.max_joint_speed, self.cfg.max_joint_speed)
-        self.q_prev = q_des.copy()
+        bad = ~(np.isfinite(q_des).all(axis=(1, 2)) & np.isfinite(dq_des).all(axis=(1, 2))
+                & np.isfinite(tau).all(axis=(1, 2)))
+        for i in np.flatnonzero(bad):
+            # Never let a NaN reach the motors: go limp and report it.
+            logger.error("robot %d: non-finite servo target, switching to damp", i)
+            self._enter(i, Mode.DAMP)
+            q_des[i], dq_des[i], tau[i] = obs.q[i], 0.0, 0.0
+            q_des[i] = np.nan_to_num(q_des[i])
         damp = self.mode == Mode.DAMP
-        dq_des[~loco] = 0.0
         cmd = ServoCommand(q=q_des, dq=dq_des, tau=tau, kp=kp, kd=kd)
         cmd.kp[damp] = 0.0
         cmd.kd[damp] = self.cfg.damp_kd
@@ -352,8 +378,8 @@ class GaitController:
         target = np.where((self.mode == Mode.WALK)[:, None], self.cmd, 0.0)
         self.v_ref += np.clip(target - self.v_ref, -step, step)
 
-    def _locomotion(self, loco, obs, rpy, dt, q_des, tau):
-        """Trot (or stand still) for the robots in ``loco``: writes q_des and tau in place."""
+    def _locomotion(self, loco, obs, rpy, dt, q_des, dq_des, tau):
+        """Trot (or stand still) for the robots in ``loco``: writes q_des, dq_des, tau in place."""
         cfg = self.cfg
         self._slew(dt)
         walking = loco & (self.mode == Mode.WALK)
@@ -361,7 +387,7 @@ class GaitController:
         moving = walking & self.stepping
         self.trim[moving] += cfg.trim_gain * err[moving] * dt
         self.trim = np.clip(self.trim, -np.asarray(cfg.trim_limit), np.asarray(cfg.trim_limit))
-        self.trim[~walking] *= 0.98
+        self.trim[~walking] *= np.exp(-dt / cfg.trim_release_s)
         v_gait = self.v_ref + self.trim
 
         # Start stepping on walk; stop at a touchdown once a standing robot is still.
@@ -369,7 +395,7 @@ class GaitController:
         self.phase[start] = cfg.duty
         self.stepping |= walking
         still = np.all(np.abs(self.v_ref) < cfg.stop_speed, axis=1) & np.all(
-            np.abs(self.trim) < 5 * cfg.stop_speed, axis=1
+            np.abs(self.trim) < cfg.stop_trim, axis=1
         )
         old_phase = self.phase.copy()
         self.phase[self.stepping & loco] += dt / cfg.period_s
@@ -384,6 +410,14 @@ class GaitController:
         swing = (psi >= cfg.duty) & self.stepping[:, None] & loco[:, None]
         lift = swing & ~self.in_swing
         self.swing_start[lift] = self.foot_xy[lift]
+        # Stance starts where the foot actually landed: pulling it to the planned spot
+        # would push the body (a bias of tenths of m/s in the in-place trot).
+        land = ~swing & self.in_swing
+        if cfg.stance_from_measured and land.any():
+            landed = kinematics.forward(obs.q, self.geom)[land][:, :2]
+            if self.plan_prev is not None:  # no velocity spike from the re-anchoring
+                self.plan_prev[land, :2] += landed - self.foot_xy[land]
+            self.foot_xy[land] = landed
         self.in_swing = swing
 
         # Stance feet slide back under the body (and rotate against the yaw rate).
@@ -400,14 +434,16 @@ class GaitController:
         ang = v_gait[:, 2] * t_stance / 2.0
         ca, sa = np.cos(ang)[:, None], np.sin(ang)[:, None]
         nx, ny = self.nominal_xy[..., 0], self.nominal_xy[..., 1]
-        v_err = self.v_fast[:, :2] - self.v_ref[:, :2]
+        # Raibert: neutral point from the measured velocity, plus velocity-error feedback.
+        v_neutral = self.v_fast[:, :2] if cfg.neutral_from_measured else v_gait[:, :2]
+        v_err = self.v_fast[:, :2] - v_gait[:, :2]
         turn = cfg.centripetal_gain * (self.stand_height / GRAVITY)[:, None] * self.v_ref[:, 2:3]
-        tx = (ca * nx - sa * ny + v_gait[:, 0:1] * t_stance / 2.0
+        tx = (ca * nx - sa * ny + v_neutral[:, 0:1] * t_stance / 2.0
               + cfg.raibert_gain * v_err[:, 0:1] + turn * self.v_ref[:, 1:2])
-        ty = (sa * nx + ca * ny + v_gait[:, 1:2] * t_stance / 2.0
+        ty = (sa * nx + ca * ny + v_neutral[:, 1:2] * t_stance / 2.0
               + cfg.raibert_gain * v_err[:, 1:2] - turn * self.v_ref[:, 0:1])
         s = np.clip((psi - cfg.duty) / (1.0 - cfg.duty), 0.0, 1.0)
-        blend = _smoothstep(np.clip(s * 1.25, 0.0, 1.0))  # arrive a little before touchdown
+        blend = _smoothstep(np.clip(s / cfg.swing_arrive, 0.0, 1.0))  # over the spot early
         target = np.stack((tx, ty), axis=-1)
         flown = self.swing_start + (target - self.swing_start) * blend[..., None]
         self.foot_xy = np.where(swing[..., None], flown, self.foot_xy)
@@ -425,10 +461,23 @@ class GaitController:
         )
         h = self.stand_height[:, None]
         h_err = h - obs.pos[:, 2:3]
-        z = -(h - self.foot_radius[:, None]) + bump + level - cfg.height_gain * h_err
+        z_plan = -(h - self.foot_radius[:, None]) + bump
+        z = z_plan + level - cfg.height_gain * h_err
         feet = np.concatenate((self.foot_xy, z[..., None]), axis=-1)
         q_loco = kinematics.inverse(feet, self.geom)
         q_des[loco] = q_loco[loco]
+
+        # Joint velocity targets from the *planned* foot motion only: differentiating the
+        # feedback terms would turn measurement noise into torque chatter.
+        plan = np.concatenate((self.foot_xy, z_plan[..., None]), axis=-1)
+        jac = kinematics.jacobian(obs.q, self.geom)
+        if self.plan_prev is not None:
+            foot_vel = (plan - self.plan_prev) / dt
+            jac_reg = jac + 1e-3 * np.eye(3)
+            qd = np.linalg.solve(jac_reg, foot_vel[..., None])[..., 0]
+            qd = np.clip(qd, -cfg.max_joint_speed, cfg.max_joint_speed)
+            dq_des[loco] = qd[loco]
+        self.plan_prev = plan
 
         # Gravity feed-forward on stance legs: τ = Jᵀ f, f = the foot's push on the floor.
         support = loco[:, None] & ~swing
@@ -436,7 +485,6 @@ class GaitController:
         f_world = np.zeros((self.n, 4, 3))
         f_world[..., 2] = np.where(support, -self.mass[:, None] * GRAVITY / n_support, 0.0)
         f_body = np.einsum("nji,nkj->nki", obs.rot, f_world)
-        jac = kinematics.jacobian(obs.q, self.geom)
         tau_ff = np.einsum("nkji,nkj->nki", jac, f_body)
         tau[loco] = tau_ff[loco]
 

@@ -117,6 +117,8 @@ class World:
         self.steps_per_tick = max(1, round(1.0 / (self.cfg.gait.rate_hz * self.dt)))
         self._steps = 0
         self._place_robots()
+        self.gait.set_com_offset(self._standing_com())
+        self._place_robots()
         self.scanner = Scanner(self.model, self.data, self._trunk_body, self.cfg.scan)
         self.ground_truth = GroundTruth(self.model, scenario, self.cfg.ground_truth)
         self._servo = None
@@ -153,6 +155,13 @@ class World:
         self._moving_mocap = [
             m.body_mocapid[m.body(f"moving/{k}").id] for k in range(len(self.scenario.world.moving))
         ]
+
+    def _standing_com(self) -> np.ndarray:
+        """Whole-robot centres of mass (N,2) m in each body frame, current pose."""
+        d = self.data
+        com = d.subtree_com[self._trunk_body] - d.xpos[self._trunk_body]
+        rot = d.xmat[self._trunk_body].reshape(-1, 3, 3)
+        return np.einsum("nji,nj->ni", rot, com)[:, :2]
 
     def _place_robots(self):
         """Start poses: standing joint angles, feet just touching the floor."""
@@ -267,6 +276,12 @@ class World:
         if not self._moving_mocap:
             return np.zeros((0, 2))
         return self.data.mocap_pos[self._moving_mocap, :2].copy()
+
+    def push(self, robot_id: str, delta_v: tuple[float, float, float]) -> None:
+        """Shove a robot: add ``delta_v`` (m/s, world frame) to its trunk velocity at once
+        (an impulse, e.g. to test fall detection and recovery)."""
+        dof = self._root_dof[self.index(robot_id)]
+        self.data.qvel[dof : dof + 3] += np.asarray(delta_v, dtype=float)
 
     # ------------------------------------------------------------ queries
     def robot_state(self, robot_id: str) -> RobotState:

@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -146,6 +147,71 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _launch_config(args: argparse.Namespace, scenario_args: tuple[str, ...], out: Path | None):
+    from deploy.launch import LaunchConfig
+    from deploy.load import load_scenario
+
+    scenario = load_scenario(scenario_args[0], parse_params(getattr(args, "param", [])), getattr(args, "seed", None))
+    record = args.record if args.record is not None else (out / "run.mcap" if out else None)
+    return LaunchConfig(
+        scenario=scenario,
+        scenario_args=scenario_args,
+        controller=args.controller,
+        deadlock_resolution=not args.no_deadlock_resolution,
+        lockstep=args.lockstep,
+        dashboard=not args.headless,
+        record=record,
+        plots_dir=(out / "plots") if out else None,
+        log_dir=(out / "logs") if out else None,
+    )
+
+
+def _print_summary(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"swarm: {summary['scenario']}", show_header=False)
+    for key, value in summary.items():
+        if key == "plots":
+            value = f"{len(value)} PNGs in {Path(value[0]).parent}" if value else "-"
+        elif isinstance(value, float):
+            value = f"{value:.3f}"
+        table.add_row(key.replace("_", " "), str(value))
+    Console().print(table)
+
+
+def _launch(args: argparse.Namespace) -> int:
+    from deploy.launch import main
+    from deploy.load import load_scenario  # noqa: F401  (fail early on a bad scenario)
+
+    scenario_args = [args.scenario]
+    for item in args.param:
+        scenario_args += ["-p", item]
+    if args.seed is not None:
+        scenario_args += ["--seed", str(args.seed)]
+    summary = main(_launch_config(args, tuple(scenario_args), args.out))
+    _print_summary(summary)
+    return 130 if summary["interrupted"] else 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from deploy.launch import main
+
+    out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    summary = main(_launch_config(args, (args.scenario,), out))
+    _print_summary(summary)
+    return 130 if summary["interrupted"] else 0
+
+
+def _add_launch_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--controller", choices=("sapie", "analytic", "nominal"), help="safety filter")
+    parser.add_argument("--no-deadlock-resolution", action="store_true")
+    parser.add_argument("--lockstep", action="store_true", help="lockstep instead of real time")
+    parser.add_argument("--headless", action="store_true", help="plain status lines instead of the dashboard")
+    parser.add_argument("--record", type=Path, metavar="OUT.mcap", help="record every message to MCAP")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="recording, plots and logs go here")
+
+
 def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     sim = sub.add_parser("sim", help="run the MuJoCo world behind the robot-driver interface")
     add_scenario_args(sim)
@@ -163,6 +229,16 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     agent.add_argument("--lockstep", action="store_true", help="follow the simulator's ticks")
     add_connection_flags(agent)
     agent.set_defaults(run=_agent)
+
+    demo = sub.add_parser("demo", help="the main job: paper scenario 1, one agent per robot, dashboard")
+    demo.add_argument("--scenario", default="paper-scenario-1", help=argparse.SUPPRESS)
+    _add_launch_flags(demo)
+    demo.set_defaults(run=_demo)
+
+    launch = sub.add_parser("launch", help="run any scenario: simulator + one agent process per robot")
+    add_scenario_args(launch)
+    _add_launch_flags(launch)
+    launch.set_defaults(run=_launch)
 
     ev = sub.add_parser("eval", help="headless lockstep run with real agent processes; JSON out")
     add_scenario_args(ev)

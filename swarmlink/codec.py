@@ -34,8 +34,7 @@ class DecodeError(ValueError):
         self.reason = reason
 
 
-@dataclass(frozen=True)
-class Header:
+class Header(typing.NamedTuple):
     """Envelope of a sample. ``stamp``: sender's clock, s. ``incarnation``: random per publisher
     instance, so a restarted publisher's sequence numbers are not mistaken for replays."""
 
@@ -230,15 +229,8 @@ def decode_header(payload: bytes) -> tuple[Header, dict]:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError("too_large", f"{len(payload)} bytes")
     try:
-        raw = msgpack.unpackb(
-            payload,
-            raw=False,
-            strict_map_key=True,
-            max_bin_len=MAX_PAYLOAD_BYTES,
-            max_str_len=MAX_PAYLOAD_BYTES,
-            max_array_len=MAX_SEQUENCE,
-            max_map_len=MAX_SEQUENCE,
-        )
+        # Container limits default to the payload size, which is capped above.
+        raw = msgpack.unpackb(payload, raw=False)
     except Exception as exc:  # msgpack raises many types for garbage input
         raise DecodeError("malformed", type(exc).__name__) from None
     if not isinstance(raw, list) or len(raw) != 7:
@@ -248,14 +240,9 @@ def decode_header(payload: bytes) -> tuple[Header, dict]:
         raise DecodeError("malformed", "schema/version")
     if not isinstance(body, list):
         raise DecodeError("malformed", "body is not an array")
-    header = Header(
-        schema=name,
-        version=version,
-        seq=_check_int(seq, "seq"),
-        stamp=_check_float(stamp, "stamp"),
-        source=_check_str(source, "source"),
-        incarnation=_check_int(incarnation, "incarnation"),
-    )
+    if type(seq) is not int or type(incarnation) is not int:
+        raise DecodeError("wrong_type", "seq/incarnation")
+    header = Header(name, version, seq, _float(stamp, "stamp"), _str(source, "source"), incarnation)
     return header, body
 
 

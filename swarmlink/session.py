@@ -11,7 +11,7 @@ import time
 import weakref
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Callable, Generic, NamedTuple, TypeVar
 
 import zenoh
 import zenoh.ext
@@ -54,8 +54,7 @@ def zenoh_config(config: LinkConfig) -> zenoh.Config:
     return zconfig
 
 
-@dataclass(frozen=True)
-class Received(Generic[M]):
+class Received(NamedTuple, Generic[M]):
     """One accepted sample. ``received_at``: local monotonic clock, s (for staleness:
     never compare the sender's ``header.stamp`` with the local clock)."""
 

@@ -31,6 +31,7 @@ SPEED = 0.5  # m/s, formation cruise speed
 SPACING = 1.2  # m, wedge spacing
 SAFETY_M = 0.6  # m, the scenarios' default safety distance
 OBSTACLE = ((6.0, 2.5), 0.4)  # one cylinder (centre m, radius m) for min clearance
+FILTER_ACTIVE_H = 0.5  # the fake filter acts below this h (shows up in the dashboard and plots)
 SCAN_BEAMS = 72
 SCAN_RANGE_M = 8.0
 
@@ -146,8 +147,8 @@ class FakeFleet:
                 robot.robot_id, t, 0.1, tuple((x + v * 0.1 * k, y, yaw, v) for k in range(11)),
             ))
             pubs["status"].publish(AgentStatus(
-                robot.robot_id, t, "analytic", err, 10.0 * err * err, 0.0, False, h, h < 0.3,
-                0.05 if h < 0.3 else 0.0, deadlock, robot.deadlocks, robot.deadlocks, 2.0 + robot.index * 0.3,
+                robot.robot_id, t, "analytic", err, 10.0 * err * err, 0.0, False, h, h < FILTER_ACTIVE_H,
+                0.05 if h < FILTER_ACTIVE_H else 0.0, deadlock, robot.deadlocks, robot.deadlocks, 2.0 + robot.index * 0.3,
                 0.1, 3.0, neighbours=len(self.robots) - 1, rejected={"not_finite": robot.index},
             ))
         self.world.publish(WorldStatus(
@@ -159,6 +160,15 @@ class FakeFleet:
         if self.tick_pub is not None:
             self.tick_pub.publish(Tick(self.tick, t, 1.0 / AGENT_HZ))
         self.tick += 1
+
+
+def start(workers, port: int, fleet: str, *args: str):
+    """Start this script through the ``workers`` fixture and wait for its ``ready`` line."""
+    proc = workers.start("fake_fleet.py", "--port", port, "--fleet", fleet, *args)
+    line = proc.stdout.readline()
+    if line.strip() != "ready":
+        raise RuntimeError(f"fake fleet did not start: {line!r} {proc.stderr.read() if proc.poll() is not None else ''}")
+    return proc
 
 
 def parse_schedule(items: list[str]) -> list[tuple[float, str]]:

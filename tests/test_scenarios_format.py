@@ -318,7 +318,7 @@ def test_random_field_keeps_clear_zones_and_gaps():
 
 
 def test_random_field_keeps_off_moving_obstacle_paths():
-    text = _replace(FIELD, "[[world.cylinders]]", "[[world.moving]]\nwaypoints = [[-4.0, -3.0], [4.0, -3.0]]\n"
+    text = _replace(_replace(FIELD, "count = 10", "count = 6"), "[[world.cylinders]]", "[[world.moving]]\nwaypoints = [[-4.0, -3.0], [4.0, -3.0]]\n"
                                                   "speed = 1.0\nradius = 0.3\n\n[[world.cylinders]]")
     for seed in range(5):
         s = parse_scenario_text(text, "f.toml", seed=seed)

@@ -1,0 +1,329 @@
+"""Pictures of a recorded run (``swarm plot run.mcap -o DIR``): PNGs made with matplotlib (Agg).
+
+- ``trajectories.png``: every robot's path (world frame, m), start and end marks, the
+  formation's shape at a few instants, and the scenario's arena, obstacles and goals when
+  the scenario is known (``scenario`` argument, else the recording's ``swarm`` metadata).
+- ``formation_error.png``: each robot's formation error ‖p − p̂‖ (m) vs sim time, from
+  ``AgentStatus``.
+- ``min_separation.png``: the smallest distance between robot centres vs sim time, from
+  the recorded positions (and the simulator's running minimum from ``WorldStatus``), with
+  the safety distance.
+- ``safety_filter.png``: each robot's barrier value h vs sim time, and when its safety
+  filter was active.
+
+Time axes are the simulation clock (``sim_time_s``) of the messages, s.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections import defaultdict
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: never open a window
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib import patches  # noqa: E402
+
+from deploy.recorder import read_recording, recording_metadata  # noqa: E402
+from deploy.scenario import Scenario  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SAFETY_DISTANCE_M = next(f.default for f in fields(Scenario) if f.name == "safety_distance_m")
+"""Used for the separation plot when the scenario of the recording is unknown."""
+
+
+@dataclass(frozen=True)
+class PlotOptions:
+    """snapshots: formation shapes drawn on the trajectory plot. grid_dt_s: time step (s)
+    of the common grid the separation is computed on. dpi: image resolution."""
+
+    snapshots: int = 5
+    grid_dt_s: float = 0.1
+    dpi: int = 110
+
+
+@dataclass
+class RunData:
+    """Per-robot time series from a recording (sim time s, world frame m)."""
+
+    paths: dict[str, list[tuple[float, float, float]]] = field(default_factory=lambda: defaultdict(list))
+    formation_error: dict[str, list[tuple[float, float]]] = field(default_factory=lambda: defaultdict(list))
+    h: dict[str, list[tuple[float, float, bool]]] = field(default_factory=lambda: defaultdict(list))
+    world_min_separation: list[tuple[float, float]] = field(default_factory=list)
+    _tracks: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def track(self, robot_id: str) -> np.ndarray:
+        """(n, 3) array of t, x, y sorted by t, duplicates of t dropped (cached: call
+        after loading is complete)."""
+        data = self._tracks.get(robot_id)
+        if data is None:
+            data = np.array(sorted(self.paths[robot_id]), dtype=float).reshape(-1, 3)
+            if len(data):
+                _, unique = np.unique(data[:, 0], return_index=True)
+                data = data[unique]
+            self._tracks[robot_id] = data
+        return data
+
+
+_SCHEMAS = {"swarm.RobotState", "swarm.AgentState", "swarm.AgentStatus", "swarm.WorldStatus"}
+
+
+def load_run(mcap_path: Path) -> RunData:
+    """Read the series the plots need. Positions come from the drivers' RobotState; a robot
+    without any falls back to its agent's AgentState."""
+    run = RunData()
+    agent_paths: dict[str, list[tuple[float, float, float]]] = defaultdict(list)
+    for record in read_recording(mcap_path, _SCHEMAS):
+        m = record.message
+        if record.schema == "swarm.RobotState":
+            run.paths[m.robot_id].append((m.sim_time_s, m.position[0], m.position[1]))
+        elif record.schema == "swarm.AgentState":
+            agent_paths[m.robot_id].append((m.sim_time_s, m.state[0], m.state[1]))
+        elif record.schema == "swarm.AgentStatus":
+            run.formation_error[m.robot_id].append((m.sim_time_s, m.formation_error_m))
+            run.h[m.robot_id].append((m.sim_time_s, m.h, m.filter_active))
+        elif record.schema == "swarm.WorldStatus":
+            run.world_min_separation.append((m.sim_time_s, m.min_separation_m))
+    for robot_id, path in agent_paths.items():
+        if robot_id not in run.paths:
+            run.paths[robot_id] = path
+    return run
+
+
+def scenario_of(mcap_path: Path, spec: str | None) -> Scenario | None:
+    """The scenario to draw: ``spec`` if given, else the recording's metadata; None if
+    neither names one or it does not load (the plots are then drawn without it)."""
+    from deploy.load import load_scenario
+    from deploy.scenario_file import ScenarioError
+
+    meta = recording_metadata(mcap_path)
+    spec = spec or meta.get("scenario")
+    if not spec:
+        return None
+    try:
+        params = json.loads(meta["scenario_params"]) if meta.get("scenario_params") and spec == meta.get("scenario") else None
+        seed = int(meta["seed"]) if meta.get("seed") and spec == meta.get("scenario") else None
+        return load_scenario(spec, params, seed)
+    except (ScenarioError, ValueError, KeyError) as exc:
+        log.warning("plotting without the scenario %r: %s", spec, exc)
+        return None
+
+
+def _order(ids) -> list[str]:
+    def key(robot_id: str):
+        head = robot_id.rstrip("0123456789")
+        tail = robot_id[len(head):]
+        return (head, int(tail) if tail else -1, robot_id)
+
+    return sorted(ids, key=key)
+
+
+def _colours(ids: list[str]) -> dict[str, tuple]:
+    cmap = plt.get_cmap("tab10" if len(ids) <= 10 else "tab20")
+    return {rid: cmap(k % cmap.N) for k, rid in enumerate(ids)}
+
+
+def positions_at(run: RunData, t: float) -> dict[str, tuple[float, float]]:
+    """Interpolated positions (m) of the robots whose track spans time ``t`` (s)."""
+    out = {}
+    for robot_id in run.paths:
+        track = run.track(robot_id)
+        if len(track) and track[0, 0] <= t <= track[-1, 0]:
+            out[robot_id] = (float(np.interp(t, track[:, 0], track[:, 1])), float(np.interp(t, track[:, 0], track[:, 2])))
+    return out
+
+
+def min_separation_series(run: RunData, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest centre distance (m) among robots present, on a grid of step ``dt`` (s)."""
+    tracks = {rid: run.track(rid) for rid in run.paths}
+    tracks = {rid: tr for rid, tr in tracks.items() if len(tr) >= 2}
+    if len(tracks) < 2:
+        return np.empty(0), np.empty(0)
+    t0 = min(tr[0, 0] for tr in tracks.values())
+    t1 = max(tr[-1, 0] for tr in tracks.values())
+    grid = np.arange(t0, t1 + dt / 2, dt)
+    xs, present = [], []
+    for tr in tracks.values():
+        xs.append(np.stack([np.interp(grid, tr[:, 0], tr[:, 1]), np.interp(grid, tr[:, 0], tr[:, 2])], axis=1))
+        present.append((grid >= tr[0, 0]) & (grid <= tr[-1, 0]))
+    pos, mask = np.stack(xs), np.stack(present)  # (robots, T, 2), (robots, T)
+    best = np.full(grid.shape, np.inf)
+    for i in range(len(pos)):
+        for j in range(i + 1, len(pos)):
+            d = np.linalg.norm(pos[i] - pos[j], axis=1)
+            best = np.where(mask[i] & mask[j], np.minimum(best, d), best)
+    keep = np.isfinite(best)
+    return grid[keep], best[keep]
+
+
+# ----------------------------------------------------------------- figures
+def _draw_world(ax, scenario: Scenario) -> None:
+    from deploy.scenario_file import goal_positions
+
+    world = scenario.world
+    if world.walls:
+        (cx, cy), (sx, sy) = world.origin, world.size
+        ax.add_patch(patches.Rectangle((cx - sx / 2, cy - sy / 2), sx, sy, fill=False, ls="--", lw=1, ec="0.5"))
+    for b in world.boxes:
+        (hx, hy), yaw = b.half_size, b.yaw
+        corner = (b.centre[0] - hx, b.centre[1] - hy)
+        ax.add_patch(patches.Rectangle(corner, 2 * hx, 2 * hy, angle=math.degrees(yaw), rotation_point="center",
+                                       fc="0.6", ec="0.3"))
+    for c in world.cylinders:
+        ax.add_patch(patches.Circle(c.centre, c.radius, fc="0.6", ec="0.3"))
+    for mo in world.moving:
+        xs, ys = zip(*mo.waypoints)
+        ax.plot(xs, ys, ls=":", color="tab:red", lw=1)
+        ax.add_patch(patches.Circle(mo.waypoints[0], mo.radius, fc="none", ec="tab:red", ls=":"))
+    for robot_id, goal in goal_positions(scenario).items():
+        ax.plot(*goal, marker="x", color="k", ms=6)
+
+
+def _shape_edges(scenario: Scenario | None, ids: list[str]) -> list[tuple[str, str]]:
+    """Edges that draw the formation: its topology if known, else a closed ring in id order."""
+    if scenario is not None and scenario.formation is not None:
+        edges = {tuple(sorted((i, j))) for i, nbrs in scenario.formation.topology.items() for j in nbrs}
+        return sorted(edges)
+    if len(ids) < 2:
+        return []
+    ring = list(zip(ids, ids[1:]))
+    return ring + ([(ids[-1], ids[0])] if len(ids) > 2 else [])
+
+
+def plot_trajectories(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
+    ids = _order(run.paths)
+    colours = _colours(ids)
+    fig, ax = plt.subplots(figsize=(8, 7))
+    if scenario is not None:
+        _draw_world(ax, scenario)
+    times = [t for rid in ids for t in (run.track(rid)[[0, -1], 0] if len(run.track(rid)) else [])]
+    if times and options.snapshots > 0:
+        for t in np.linspace(min(times), max(times), options.snapshots):
+            where = positions_at(run, float(t))
+            for a, b in _shape_edges(scenario, _order(where)):
+                if a in where and b in where:
+                    ax.plot(*zip(where[a], where[b]), color="0.4", lw=0.8, alpha=0.7)
+            if where:
+                top = max(where.values(), key=lambda p: p[1])
+                ax.annotate(f"{t:.0f} s", top, textcoords="offset points", xytext=(0, 6), fontsize=7, color="0.3")
+    for rid in ids:
+        track = run.track(rid)
+        if not len(track):
+            continue
+        ax.plot(track[:, 1], track[:, 2], color=colours[rid], lw=1.5, label=rid)
+        ax.plot(track[0, 1], track[0, 2], "o", color=colours[rid], ms=5)
+        ax.plot(track[-1, 1], track[-1, 2], "^", color=colours[rid], ms=6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m, world)")
+    ax.set_ylabel("y (m, world)")
+    title = "Trajectories" + (f" — {scenario.name}" if scenario is not None else " (scenario unknown: no obstacles)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    if ids:
+        ax.legend(loc="best", fontsize=8, ncol=2)
+    return _save(fig, path, options)
+
+
+def plot_formation_error(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
+    ids = _order(run.formation_error)
+    colours = _colours(ids)
+    leader = scenario.formation.leader if scenario is not None and scenario.formation is not None else None
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for rid in ids:
+        t, e = np.array(sorted(run.formation_error[rid])).T
+        ax.plot(t, e, color=colours[rid], lw=1.2, label=rid + (" (leader)" if rid == leader else ""))
+    ax.set_xlabel("sim time (s)")
+    ax.set_ylabel("formation error ‖p − p̂‖ (m)")
+    ax.set_title("Formation error per robot")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    return _save(fig, path, options)
+
+
+def plot_min_separation(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    t, d = min_separation_series(run, options.grid_dt_s)
+    if len(t):
+        ax.plot(t, d, color="tab:blue", lw=1.5, label="min centre distance (recorded positions)")
+    if run.world_min_separation:
+        tw, dw = np.array(sorted(run.world_min_separation)).T
+        ax.step(tw, dw, where="post", color="tab:green", ls="--", lw=1.2, label="simulator minimum so far")
+    safety = scenario.safety_distance_m if scenario is not None else DEFAULT_SAFETY_DISTANCE_M
+    note = "" if scenario is not None else " (default; scenario unknown)"
+    ax.axhline(safety, color="tab:red", lw=1.2, label=f"safety distance {safety:.2f} m{note}")
+    ax.set_xlabel("sim time (s)")
+    ax.set_ylabel("separation (m)")
+    ax.set_ylim(bottom=0)
+    ax.set_title("Minimum separation between robots")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path, options)
+
+
+def plot_safety_filter(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
+    ids = _order(run.h)
+    colours = _colours(ids)
+    fig, (ax_h, ax_f) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    for k, rid in enumerate(ids):
+        rows = sorted(run.h[rid])
+        t = np.array([r[0] for r in rows])
+        h = np.array([r[1] for r in rows])
+        active = np.array([r[2] for r in rows], dtype=bool)
+        ax_h.plot(t, h, color=colours[rid], lw=1.2, label=rid)
+        ax_f.plot(t[active], np.full(active.sum(), k), "|", color=colours[rid], ms=10)
+    ax_h.axhline(0.0, color="tab:red", lw=1, ls="--", label="h = 0 (safe set boundary)")
+    ax_h.set_ylabel("barrier value h")
+    ax_h.set_title("Safety filter: barrier value and activity")
+    ax_h.grid(True, alpha=0.3)
+    ax_h.legend(loc="upper right", fontsize=8, ncol=2)
+    ax_f.set_yticks(range(len(ids)), ids)
+    ax_f.set_ylim(-0.5, len(ids) - 0.5)
+    ax_f.set_ylabel("filter active")
+    ax_f.set_xlabel("sim time (s)")
+    ax_f.grid(True, axis="x", alpha=0.3)
+    return _save(fig, path, options)
+
+
+def _save(fig, path: Path, options: PlotOptions) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=options.dpi)
+    plt.close(fig)
+    return path
+
+
+def main(mcap_path: Path, out_dir: Path, scenario: str | None = None, options: PlotOptions = PlotOptions()) -> list[Path]:
+    """``swarm plot``: write the PNGs for a recording into ``out_dir``; returns their paths.
+
+    A plot whose data is absent from the recording (no AgentStatus, fewer than two
+    robots' positions) is skipped with a log line rather than drawn empty."""
+    mcap_path, out_dir = Path(mcap_path), Path(out_dir)
+    if not mcap_path.is_file():
+        raise FileNotFoundError(f"no such recording: {mcap_path}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = load_run(mcap_path)
+    world = scenario_of(mcap_path, scenario)
+    made: list[Path] = []
+    if run.paths:
+        made.append(plot_trajectories(run, world, out_dir / "trajectories.png", options))
+    else:
+        log.warning("no robot positions in %s: no trajectory plot", mcap_path)
+    if run.formation_error:
+        made.append(plot_formation_error(run, world, out_dir / "formation_error.png", options))
+        made.append(plot_safety_filter(run, world, out_dir / "safety_filter.png", options))
+    else:
+        log.warning("no AgentStatus in %s: no formation-error or safety-filter plot", mcap_path)
+    if len(run.paths) >= 2 or run.world_min_separation:
+        made.append(plot_min_separation(run, world, out_dir / "min_separation.png", options))
+    else:
+        log.warning("fewer than two robots in %s: no separation plot", mcap_path)
+    for p in made:
+        log.info("wrote %s", p)
+    return made

@@ -1,0 +1,68 @@
+"""Whole-system runs: `swarm eval` with the real simulator and one agent process per robot
+over Zenoh on loopback, in lockstep."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.evaluate import EvalConfig, main
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+DATA = Path(__file__).parent / "data"
+CONTRACT_KEYS = {
+    "scenario", "robots", "seed", "controller", "sim_time_s", "wall_time_s", "collisions", "falls",
+    "min_separation_m", "min_clearance_m", "safety_distance_m", "reached", "success", "makespan_s",
+    "ideal_makespan_s", "formation_rmse_m", "deadlocks_detected", "deadlocks_resolved",
+    "control_step_ms", "mpc_solve_ms", "filter_ms",
+}
+
+
+@pytest.fixture(scope="module")
+def swap_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "swap.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "swarm", "eval", "circle-swap", "-p", "robots=2", "-p", "radius=2",
+         "--seed", "3", "--controller", "analytic", "--json", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return json.loads(out.read_text())
+
+
+def test_eval_json_has_every_contract_key_with_sane_values(swap_report):
+    r = swap_report
+    assert CONTRACT_KEYS <= set(r)
+    assert r["scenario"] == "circle-swap" and r["robots"] == 2 and r["seed"] == 3
+    assert r["controller"] == "analytic"
+    assert 0 < r["sim_time_s"] <= 60 and r["wall_time_s"] > 0
+    assert r["formation_rmse_m"] is None  # per-robot goals, no formation
+    for key in ("control_step_ms", "mpc_solve_ms", "filter_ms"):
+        stats = r[key]
+        assert 0 <= stats["p50"] <= stats["p95"] <= stats["p99"] <= stats["max"]
+    assert r["ideal_makespan_s"] > 0
+
+
+def test_two_robots_head_on_swap_without_collision(swap_report):
+    r = swap_report
+    assert r["collisions"] == 0 and r["falls"] == 0
+    assert r["min_separation_m"] >= 0.5
+    assert r["reached"] == 2 and r["success"]
+
+
+def test_lockstep_runs_are_reproducible(swap_report, tmp_path):
+    again = main(EvalConfig("circle-swap", {"robots": "2", "radius": "2"}, seed=3, controller="analytic"))
+    assert again["final_poses"] == swap_report["final_poses"]
+    assert again["sim_time_s"] == swap_report["sim_time_s"]
+
+
+def test_three_robot_formation_reaches_its_goal_and_holds_formation():
+    r = main(EvalConfig(str(DATA / "formation3.toml"), controller="analytic"))
+    assert r["collisions"] == 0 and r["falls"] == 0
+    assert r["reached"] == 3
+    assert r["formation_rmse_m"] is not None and r["formation_rmse_m"] <= 0.15

@@ -1,0 +1,76 @@
+"""models.export / models.metadata: ONNX parity with torch, metadata round trip, checks."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from agent.config import ControllerConfig
+from models.data import SceneConfig, sample_scenes
+from models.export import build_metadata, export_onnx
+from models.features import FeatureSpec
+from models.metadata import (ModelMetadataError, check_config, check_model_file,
+                             metadata_path, read_metadata, write_metadata)
+from models.sapie import SapieCBF
+from models.train import _INPUTS, _safety_dict, _tensors
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    model = SapieCBF(FeatureSpec(max_neighbours=4, max_obstacle_points=8)).eval()
+    path = tmp_path_factory.mktemp("onnx") / "m.onnx"
+    sha = export_onnx(model, path)
+    return model, path, sha
+
+
+@pytest.mark.parametrize("k,m", [(4, 8), (11, 40), (1, 1)])  # dynamic element dims
+def test_onnx_matches_torch(exported, k, m):
+    model, path, _ = exported
+    ctrl = ControllerConfig()
+    scene = dataclasses.replace(SceneConfig(), max_neighbours=k, max_obstacle_points=m)
+    t = _tensors(sample_scenes(np.random.default_rng(k), 32, scene, ctrl))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {n: t[n].numpy() for n in _INPUTS})
+    with torch.no_grad():
+        want = model(*(t[n] for n in _INPUTS))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w.numpy(), atol=1e-5, rtol=1e-5)
+
+
+def test_metadata_round_trip_and_checks(exported, tmp_path):
+    model, path, sha = exported
+    ctrl = ControllerConfig()
+    meta = build_metadata(model, path.name, sha, _safety_dict(ctrl), {"horizon_s": 1.5}, 7)
+    mpath = metadata_path(path)
+    write_metadata(mpath, meta)
+    back = read_metadata(mpath)
+    assert back == meta
+    assert FeatureSpec.from_dict(back["features"]) == model.spec
+    check_model_file(path, back)
+    assert check_config(back, ctrl) == []
+    assert check_config(back, ctrl.replace(cbf_alpha=3.0))  # soft difference: warning
+    with pytest.raises(ModelMetadataError, match="safety_distance_m"):
+        check_config(back, ctrl.replace(safety_distance_m=0.7))
+    other = tmp_path / "other.onnx"
+    other.write_bytes(path.read_bytes() + b"x")
+    with pytest.raises(ModelMetadataError, match="sha256"):
+        check_model_file(other, back)
+    with pytest.raises(ModelMetadataError, match="not found"):
+        read_metadata(tmp_path / "missing.json")
+    bad = dict(meta, format_version=99)
+    write_metadata(tmp_path / "bad.json", bad)
+    with pytest.raises(ModelMetadataError, match="format"):
+        read_metadata(tmp_path / "bad.json")
+
+
+def test_runtime_module_does_not_import_torch():
+    code = ("import sys, models.runtime, models.features, models.cbf_qp, models.metadata; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

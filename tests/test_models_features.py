@@ -1,0 +1,101 @@
+"""models.features: fade, feature reverse pass, numpy/torch agreement, packing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from models.features import (
+    FeatureSpec, PackedInputs, element_features, element_features_vjp, fade_weight,
+    pack_observation,
+)
+
+SPEC = FeatureSpec()
+
+
+def _random_elements(rng, b=3, e=6):
+    rel = rng.normal(0.0, 1.5, (b, e, 2))
+    vel = rng.normal(0.0, 0.7, (b, e, 2))
+    theta = rng.uniform(-np.pi, np.pi, (b, 1))
+    v = rng.uniform(0.0, 0.8, (b, 1))
+    mask = (rng.uniform(size=(b, e)) > 0.3).astype(float)
+    heading = rng.uniform(-np.pi, np.pi, (b, e))
+    return rel, vel, theta, v, mask, heading
+
+
+def test_fade_is_one_inside_zero_outside_and_c1():
+    d = np.linspace(0.0, 4.0, 4001)
+    w, dw = fade_weight(np, d, SPEC)
+    inner = SPEC.sensing_radius_m - SPEC.fade_band_m
+    assert np.all(w[d <= inner] == 1.0)
+    assert np.all(w[d >= SPEC.sensing_radius_m] == 0.0)
+    assert np.all(np.diff(w) <= 0.0)
+    num = np.gradient(w, d)
+    assert np.max(np.abs(num - dw)) < 5e-3
+    assert np.max(np.abs(np.diff(dw))) < 2e-2  # no jump in the slope (a jump would be ~2.7)
+
+
+def test_numpy_and_torch_features_agree():
+    rng = np.random.default_rng(0)
+    args = _random_elements(rng)
+    f_np, _ = element_features(np, *args[:5], SPEC, args[5])
+    f_t, _ = element_features(torch, *(torch.as_tensor(a) for a in args[:5]), SPEC,
+                              torch.as_tensor(args[5]))
+    np.testing.assert_allclose(f_np, f_t.numpy(), atol=1e-12)
+    assert f_np.shape[-1] == SPEC.n_neighbour_features
+
+
+def test_reverse_pass_matches_autograd():
+    rng = np.random.default_rng(1)
+    rel, vel, theta, v, mask, heading = (torch.as_tensor(a) for a in _random_elements(rng))
+    rel.requires_grad_(True)
+    theta.requires_grad_(True)
+    v.requires_grad_(True)
+    feats, cache = element_features(torch, rel, vel, theta, v, mask, SPEC, heading)
+    weights = torch.as_tensor(rng.normal(size=feats.shape))
+    gr, gth, gv = torch.autograd.grad((feats * weights).sum(), (rel, theta, v))
+    g_rx, g_ry, g_theta, g_v = element_features_vjp(torch, weights, cache, SPEC)
+    np.testing.assert_allclose(torch.stack([g_rx, g_ry], -1).detach(), gr, atol=1e-10)
+    np.testing.assert_allclose(g_theta.sum(1, keepdim=True).detach(), gth, atol=1e-10)
+    np.testing.assert_allclose(g_v.sum(1, keepdim=True).detach(), gv, atol=1e-10)
+
+
+def test_padded_and_far_elements_are_neutral():
+    rel = np.array([[[0.5, 0.0], [SPEC.sensing_radius_m + 0.1, 0.0], [0.3, 0.2]]])
+    vel = np.ones_like(rel)
+    mask = np.array([[1.0, 1.0, 0.0]])
+    f, _ = element_features(np, rel, vel, np.zeros((1, 1)), np.full((1, 1), 0.5), mask, SPEC,
+                            np.zeros((1, 3)))
+    assert np.any(f[0, 0] != 0.0)
+    assert np.all(f[0, 1] == 0.0)  # beyond the sensing radius
+    assert np.all(f[0, 2] == 0.0)  # padded slot
+
+
+def test_pack_keeps_nearest_in_range_relative_and_drops_bad_rows():
+    spec = FeatureSpec(max_neighbours=2, max_obstacle_points=3)
+    buf = PackedInputs.allocate(spec)
+    state = np.array([10.0, -5.0, 0.3, 0.4])
+    nb = np.array([[12.0, -5.0, 0.0, 0.1], [10.5, -5.0, 1.0, 0.2], [11.0, -5.0, 2.0, 0.0],
+                   [30.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 0.0]])
+    nv = np.array([[0.1, 0.0], [0.2, 0.0], [np.nan, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    pts = np.array([[10.0, -4.0], [10.0, -7.9], [10.0, -4.5], [np.inf, 0.0]])
+    pv = np.zeros_like(pts)
+    k, m = pack_observation(spec, buf, state, nb, nv, pts, pv)
+    assert (k, m) == (2, 3)
+    rel = sorted(buf.nb_state[0, :, 0].tolist())
+    assert rel == pytest.approx([0.5, 1.0])  # the two nearest, relative to the robot
+    assert np.all(np.isfinite(buf.nb_vel)) and np.all(np.isfinite(buf.ob_pos))
+    assert buf.state[0, 0] == 0.0 and buf.state[0, 1] == 0.0
+    assert buf.state[0, 2] == pytest.approx(0.3)
+    # fewer elements next tick: stale slots are cleared and masked
+    k, m = pack_observation(spec, buf, state, nb[:1], nv[:1], pts[:1], pv[:1])
+    assert (k, m) == (1, 1)
+    assert buf.nb_mask.tolist() == [[1.0, 0.0]] and buf.ob_mask.tolist() == [[1.0, 0.0, 0.0]]
+    assert np.all(buf.nb_state[0, 1] == 0.0)
+
+
+def test_spec_round_trip():
+    assert FeatureSpec.from_dict(SPEC.to_dict()) == SPEC
+    with pytest.raises(ValueError):
+        FeatureSpec(fade_band_m=0.0)

@@ -1,0 +1,123 @@
+"""models.runtime.SapieFilter with the shipped model: loading, robustness, head-on case."""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from agent.config import ControllerConfig
+from agent.safety import Observation, input_bounds, make_filter
+from models.metadata import ModelMetadataError
+from models.runtime import DEFAULT_MODEL_PATH, SapieFilter
+
+CTRL = ControllerConfig()
+
+
+@pytest.fixture(scope="module")
+def filt() -> SapieFilter:
+    return SapieFilter(CTRL)
+
+
+def _obs(state, nb=None, nv=None, pts=None, pv=None) -> Observation:
+    z4, z2 = np.zeros((0, 4)), np.zeros((0, 2))
+    return Observation(
+        state=np.asarray(state, float),
+        neighbour_states=z4 if nb is None else np.asarray(nb, float),
+        neighbour_velocities=z2 if nv is None else np.asarray(nv, float),
+        obstacle_points=z2 if pts is None else np.asarray(pts, float),
+        obstacle_velocities=z2 if pv is None else np.asarray(pv, float))
+
+
+def test_make_filter_returns_sapie():
+    f = make_filter("sapie", CTRL)
+    assert isinstance(f, SapieFilter) and f.name == "sapie"
+
+
+def test_missing_or_mismatched_model_is_a_clear_error(tmp_path):
+    with pytest.raises(ModelMetadataError, match="swarm train"):
+        SapieFilter(CTRL, tmp_path / "nope.onnx")
+    with pytest.raises(ModelMetadataError, match="safety_distance_m"):
+        SapieFilter(CTRL.replace(safety_distance_m=0.8))
+    copy = tmp_path / "sapie_cbf.onnx"
+    shutil.copy(DEFAULT_MODEL_PATH, copy)
+    shutil.copy(DEFAULT_MODEL_PATH.with_suffix(".json"), copy.with_suffix(".json"))
+    copy.write_bytes(copy.read_bytes()[:-8])
+    with pytest.raises(ModelMetadataError, match="sha256"):
+        SapieFilter(CTRL, copy)
+
+
+def test_free_space_passes_nominal_through(filt):
+    res = filt.filter(_obs([3.0, 4.0, 0.2, 0.5]), np.array([0.3, -0.4]))
+    assert res.h > 0 and not res.active and not res.braking
+    np.testing.assert_allclose(res.u, [0.3, -0.4])
+
+
+def test_never_nan_and_within_bounds(filt):
+    rng = np.random.default_rng(0)
+    bad = [np.nan, np.inf]
+    for i in range(200):
+        state = np.array([rng.normal(), rng.normal(), rng.uniform(-4, 4), rng.uniform(0, 0.8)])
+        nb = state[:2] + rng.uniform(-2, 2, (rng.integers(0, 20), 2))
+        nb = np.hstack([nb, rng.uniform(-3, 3, (len(nb), 1)), rng.uniform(0, 0.8, (len(nb), 1))])
+        pts = state[:2] + rng.uniform(-3, 3, (rng.integers(0, 80), 2))
+        u_nom = rng.uniform(-3, 3, 2)
+        if i % 10 == 0:
+            u_nom[0] = bad[i % 20 // 10]
+        if i % 15 == 0 and len(pts):
+            pts[0, 0] = np.nan
+        obs = _obs(state, nb, rng.normal(0, 0.5, (len(nb), 2)), pts, np.zeros_like(pts))
+        res = filt.filter(obs, u_nom)
+        lo, hi = input_bounds(state, CTRL)
+        assert np.all(np.isfinite(res.u)) and math.isfinite(res.h)
+        assert np.all(res.u >= lo - 1e-9) and np.all(res.u <= hi + 1e-9)
+    res = filt.filter(_obs([np.nan, 0, 0, 0]), np.zeros(2))
+    assert res.braking and np.all(np.isfinite(res.u))
+
+
+def test_h_continuous_as_neighbour_enters_range(filt):
+    r = CTRL.sensing_radius_m
+    hs = [filt.filter(_obs([0, 0, 0, 0.5], [[d, 0.0, math.pi, 0.5]], [[-0.5, 0.0]]),
+                      np.zeros(2)).h for d in np.linspace(r - 0.05, r + 0.05, 101)]
+    empty = filt.filter(_obs([0, 0, 0, 0.5]), np.zeros(2)).h
+    assert np.max(np.abs(np.diff(hs))) < 2e-3
+    assert abs(hs[-1] - empty) < 1e-6
+
+
+def _step(x, u, dt):
+    """Planning model (midpoint rule, as agent.dynamics.step) with speed kept in bounds."""
+    th_mid = x[2] + 0.5 * dt * u[1]
+    v_next = x[3] + dt * u[0]
+    vm = 0.5 * (x[3] + v_next)
+    return np.array([x[0] + dt * vm * math.cos(th_mid), x[1] + dt * vm * math.sin(th_mid),
+                     x[2] + dt * u[1], v_next])
+
+
+def _nominal(x, goal, cruise):
+    """Goal-seeking P-control that ignores the other robot (the filter must handle it)."""
+    heading = math.atan2(goal[1] - x[1], goal[0] - x[0])
+    err = (heading - x[2] + math.pi) % (2 * math.pi) - math.pi
+    return np.array([2.0 * (cruise - x[3]), 2.0 * err])
+
+
+@pytest.mark.parametrize("lateral", [0.0, 0.15])
+def test_head_on_keeps_h_nonnegative_and_distance(filt, lateral):
+    dt = CTRL.dt
+    xs = [np.array([-2.5, 0.0, 0.0, CTRL.v_max]),
+          np.array([2.5, lateral, math.pi, CTRL.v_max])]
+    goals = [np.array([2.5, lateral]), np.array([-2.5, 0.0])]
+    min_d, min_h = np.inf, np.inf
+    for _ in range(100):
+        us = []
+        for i in (0, 1):
+            j = 1 - i
+            vj = xs[j][3] * np.array([math.cos(xs[j][2]), math.sin(xs[j][2])])
+            res = filt.filter(_obs(xs[i], [xs[j]], [vj]), _nominal(xs[i], goals[i], CTRL.v_max))
+            min_h = min(min_h, res.h)
+            us.append(res.u)
+        xs = [_step(x, u, dt) for x, u in zip(xs, us)]
+        min_d = min(min_d, float(np.linalg.norm(xs[0][:2] - xs[1][:2])))
+    assert min_h >= 0.0
+    assert min_d >= CTRL.safety_distance_m

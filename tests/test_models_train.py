@@ -1,0 +1,70 @@
+"""models.data labels and a tiny, deterministic models.train run whose loss goes down."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.config import ControllerConfig
+from models.data import DataConfig, LabelConfig, Scenes, label_scenes
+from models.train import TrainConfig, main
+
+CTRL = ControllerConfig()
+
+
+def _one(state, nb=(), nb_vel=(), pts=(), pts_vel=()):
+    """A one-scene Scenes with the given world-frame elements (1 neighbour/point slot min)."""
+    def arr(x, shape):
+        a = np.zeros(shape)
+        if len(x):
+            a[0, : len(x)] = np.asarray(x, float)
+        return a
+    k, m = max(1, len(nb)), max(1, len(pts))
+    return Scenes(state=np.asarray([state], float), nb_state=arr(nb, (1, k, 4)),
+                  nb_vel=arr(nb_vel, (1, k, 2)), nb_mask=arr([1.0] * len(nb), (1, k)),
+                  ob_pos=arr(pts, (1, m, 2)), ob_vel=arr(pts_vel, (1, m, 2)),
+                  ob_mask=arr([1.0] * len(pts), (1, m)))
+
+
+@pytest.mark.parametrize("case,unsafe", [
+    ("empty", False),
+    ("neighbour_inside_safety_distance", True),
+    ("static_point_far_robot_stopped", False),
+    ("point_inside_clearance", True),
+    ("fast_head_on_neighbour_close", True),
+    ("neighbour_beside_moving_apart", False),
+])
+def test_reachability_labels(case, unsafe):
+    x = [0.0, 0.0, 0.0, CTRL.v_max]
+    s = {
+        "empty": _one(x),
+        "neighbour_inside_safety_distance": _one(x, nb=[[0.5, 0.1, math.pi, 0.0]],
+                                                 nb_vel=[[0.0, 0.0]]),
+        "static_point_far_robot_stopped": _one([0, 0, 0, 0.0], pts=[[1.0, 0.0]]),
+        "point_inside_clearance": _one([0, 0, 0, 0.0], pts=[[0.3, 0.0]]),
+        # both at v_max, 0.9 m apart, closing at 1.6 m/s: no manoeuvre keeps 0.65 m
+        "fast_head_on_neighbour_close": _one(x, nb=[[0.9, 0.0, math.pi, CTRL.v_max]],
+                                             nb_vel=[[-CTRL.v_max, 0.0]]),
+        "neighbour_beside_moving_apart": _one(x, nb=[[0.0, 1.0, math.pi / 2, 0.5]],
+                                              nb_vel=[[0.0, 0.5]]),
+    }[case]
+    label_scenes(s, CTRL, LabelConfig())
+    assert bool(s.unsafe[0]) is unsafe
+
+
+def _tiny(tmp_path) -> TrainConfig:
+    return TrainConfig(steps=40, batch=128, deriv_batch=64, log_every=10, progress=False,
+                       export=False, generalisation_scenes=0, out_dir=tmp_path, lr=3e-3,
+                       data=DataConfig(n_train=1500, n_test=400, n_deriv=600), threads=1)
+
+
+def test_tiny_training_run_loss_goes_down_and_is_deterministic(tmp_path):
+    a = main(_tiny(tmp_path))
+    hist = [row["total"] for row in a["loss_history"]]
+    assert len(hist) == 4
+    assert hist[-1] < hist[0]
+    assert a["test"]["n_safe"] > 0 and a["test"]["n_unsafe"] > 0
+    b = main(_tiny(tmp_path))
+    assert [r["total"] for r in b["loss_history"]] == hist

@@ -1,0 +1,78 @@
+"""``swarm plot``: PNGs from a real recording of the fake fleet, and the separation series."""
+
+from __future__ import annotations
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+import fake_fleet
+from conftest import free_port
+from deploy import plots, recorder
+from swarmlink import Session, loopback
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+EXPECTED = {"trajectories.png", "formation_error.png", "safety_filter.png", "min_separation.png"}
+
+
+def _check_png(path) -> None:
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    image = matplotlib.image.imread(path)
+    assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 200
+    assert float(np.std(image[..., :3])) > 0.01, f"{path.name} is blank"
+
+
+@pytest.mark.integration
+def test_plots_from_a_recording(workers, port, fleet, tmp_path):
+    fake_fleet.start(workers, port, fleet, "--robots", "3", "--duration", "15", "--leave", "r3@1.0")
+    path = tmp_path / "run.mcap"
+    recorder.main(loopback(free_port(), (port,), fleet=fleet), path, duration_s=2.0)
+    assert plots.scenario_of(path, None) is None  # nothing in the metadata names one
+
+    for scenario, out in ((None, tmp_path / "bare"), ("corridor", tmp_path / "corridor")):
+        made = plots.main(path, out, scenario=scenario)
+        assert {p.name for p in made} == EXPECTED and len(made) == len(EXPECTED)
+        for png in made:
+            assert png.parent == out
+            _check_png(png)
+    # the scenario adds the arena and obstacles to the picture
+    bare = matplotlib.image.imread(tmp_path / "bare" / "trajectories.png")
+    drawn = matplotlib.image.imread(tmp_path / "corridor" / "trajectories.png")
+    assert bare.shape != drawn.shape or not np.allclose(bare, drawn)
+
+
+def test_scenario_name_comes_from_the_recording_metadata(port, fleet, tmp_path):
+    path = tmp_path / "meta.mcap"
+    with Session(loopback(port, fleet=fleet), "test") as session:
+        with recorder.Recorder(session, path, metadata={"scenario": "corridor"}):
+            pass
+    scenario = plots.scenario_of(path, None)
+    assert scenario is not None and scenario.name.startswith("corridor")
+
+
+def test_min_separation_series_is_the_closest_pair():
+    run = plots.RunData()
+    for k in range(11):
+        t = 0.1 * k
+        run.paths["a"].append((t, 0.0, 0.0))
+        run.paths["b"].append((t, 1.0 + t, 0.0))  # drifts away from a
+        run.paths["c"].append((t, 0.0, 2.0 - t))  # comes closer to a
+    t, d = plots.min_separation_series(run, 0.1)
+    expected = np.minimum(1.0 + t, 2.0 - t)
+    assert np.allclose(d, expected)
+
+
+def test_a_robot_only_counts_while_it_is_recorded():
+    run = plots.RunData()
+    for k in range(11):
+        run.paths["a"].append((0.1 * k, 0.0, 0.0))
+        run.paths["b"].append((0.1 * k, 3.0, 0.0))
+    for k in range(3):  # c is close to a, but only for the first 0.2 s
+        run.paths["c"].append((0.1 * k, 0.5, 0.0))
+    t, d = plots.min_separation_series(run, 0.1)
+    assert np.allclose(d[t <= 0.2 + 1e-9], 0.5) and np.allclose(d[t > 0.2 + 1e-9], 3.0)
+
+
+def test_missing_recording_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such recording"):
+        plots.main(tmp_path / "nope.mcap", tmp_path / "out")

@@ -1,0 +1,114 @@
+"""The MCAP recorder: schemas from the message dataclasses, and a real recording of the
+fake fleet over Zenoh read back with the standard ``mcap`` reader."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+import fake_fleet
+from conftest import free_port
+from deploy import recorder
+from deploy.recorder import RECORDED_TYPES, Liveliness, fleet_topics, from_json, json_schema, to_json
+from link_worker import SAMPLES
+from swarmlink import Keys, loopback
+from swarmlink.messages import MESSAGE_TYPES
+
+jsonschema = pytest.importorskip("jsonschema")
+
+
+def test_every_message_type_is_recorded():
+    recorded = {t for _, t in fleet_topics(Keys("lab"))}
+    assert recorded == set(MESSAGE_TYPES), "a message type without a recorder topic"
+    assert set(RECORDED_TYPES) == set(MESSAGE_TYPES) | {Liveliness}
+
+
+@pytest.mark.parametrize("message", list(SAMPLES.values()) + [Liveliness("agent", "r1", True)],
+                         ids=lambda m: type(m).__name__)
+def test_json_schema_describes_and_round_trips(message):
+    schema = json_schema(type(message))
+    jsonschema.Draft202012Validator.check_schema(schema)
+    body = json.loads(to_json(message))
+    jsonschema.validate(body, schema)
+    assert from_json(type(message), to_json(message)) == message
+
+
+def test_schema_rejects_wrong_shapes():
+    schema = json_schema(type(SAMPLES[("agent", "state")]))
+    body = json.loads(to_json(SAMPLES[("agent", "state")]))
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(dict(body, state=[1.0, 2.0]), schema)  # 4 entries required
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(dict(body, robot_id=3), schema)
+
+
+def record(workers, port, fleet, path: Path, seconds: float, metadata=None, *fleet_args: str) -> None:
+    """Record the fake fleet (3 robots, r4 joins, r2 leaves) for ``seconds``."""
+    fake_fleet.start(workers, port, fleet, "--robots", "3", "--duration", "15", *fleet_args)
+    link = loopback(free_port(), (port,), fleet=fleet)
+    assert recorder.main(link, path, duration_s=seconds, metadata=metadata) == 0
+
+
+@pytest.mark.integration
+def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
+    path = tmp_path / "run.mcap"
+    record(workers, port, fleet, path, 2.0, {"scenario": "corridor"}, "--join", "r4@0.5", "--leave", "r2@1.0")
+
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert set(schemas) == {t.SCHEMA for t in RECORDED_TYPES}
+        assert all(s.encoding == "jsonschema" for s in schemas.values())
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert all(c.message_encoding == "json" for c in channels.values())
+        for robot in ("r1", "r3"):
+            for kind, topics in (("robots", ("state", "scan", "cmd")), ("agents", ("state", "plan", "status"))):
+                for topic in topics:
+                    assert f"swarm/{fleet}/{kind}/{robot}/{topic}" in channels
+        assert f"swarm/{fleet}/world/status" in channels
+
+        counts: Counter[str] = Counter()
+        validators = {sid: jsonschema.Draft202012Validator(json.loads(s.data)) for sid, s in summary.schemas.items()}
+        last_log_time = 0
+        liveliness = []
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            body = json.loads(message.data)
+            validators[schema.id].validate(body)
+            assert message.log_time >= last_log_time
+            last_log_time = message.log_time
+            counts[channel.topic] += 1
+            if schema.name == "swarm.Liveliness":
+                liveliness.append((body["role"], body["member_id"], body["alive"]))
+            elif "robot_id" in body:
+                assert f"/{body['robot_id']}/" in channel.topic  # each message on its own robot's key
+        assert sum(counts.values()) == summary.statistics.message_count
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert metadata["swarm"]["fleet"] == fleet and metadata["swarm"]["scenario"] == "corridor"
+    # 2 s of a 50 Hz stream and 10 Hz streams; generous floors for a loaded machine.
+    assert counts[f"swarm/{fleet}/robots/r1/state"] >= 25
+    assert counts[f"swarm/{fleet}/agents/r1/status"] >= 5
+    assert ("agent", "r4", True) in liveliness and ("robot", "r2", False) in liveliness
+
+    rebuilt = list(recorder.read_recording(path, {"swarm.AgentState"}))
+    assert rebuilt and all(type(r.message).__name__ == "AgentState" for r in rebuilt)
+    assert isinstance(rebuilt[0].message.state, tuple) and len(rebuilt[0].message.state) == 4
+
+
+def test_stop_event_finishes_a_valid_file(port, fleet, tmp_path):
+    path = tmp_path / "empty.mcap"
+    stop = threading.Event()
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    try:
+        assert recorder.main(loopback(port, fleet=fleet), path, duration_s=10.0, stop_event=stop) == 0
+    finally:
+        timer.cancel()
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert {s.name for s in summary.schemas.values()} == {t.SCHEMA for t in RECORDED_TYPES}
