@@ -116,7 +116,7 @@ def main(
             cfg = dataclasses.replace(config, solver=solver, safety_filter=name)
             try:
                 report["runs"][key] = _run(cfg, duration_s)
-            except (RuntimeError, ImportError, FileNotFoundError) as exc:
+            except (RuntimeError, ImportError, FileNotFoundError, ValueError) as exc:  # e.g. no trained model
                 report["skipped"][key] = str(exc)
                 log.warning("bench %s skipped: %s", key, exc)
     main_key = f"{config.solver}/{config.safety_filter}"

@@ -51,6 +51,11 @@ class ControllerConfig:
     """The CLF position error is taken at a point this far ahead of the robot centre
     (and of the nominal one), so a unicycle can decrease a lateral error by steering, m.
     0 gives the paper's plain V = e^T P e."""
+    clf_speed_gain: float = 1.0
+    """The CLF's speed error is v - v̂ - clf_speed_gain * (along-track position error):
+    the speed that closes the gap, 1/s. 0 gives the plain (v - v̂)^2."""
+    clf_speed_margin: float = 0.3
+    """Saturation c of that speed correction: v̂ ± c at most, m/s."""
     slack_penalty: float = 1.0e4
     """Penalty on the CLF slack, per unit of V (quadratic and linear)."""
     slack_active_tol: float = 1.0e-4
@@ -100,7 +105,7 @@ class ControllerConfig:
     """Minimum distance from a robot centre to an obstacle surface, m."""
     cbf_margin_m: float = 0.05
     """Extra distance the filter keeps to cover the sampled-data (zero-order hold) gap, m."""
-    cbf_alpha: float = 2.0
+    cbf_alpha: float = 1.0
     """CBF gain: the discrete condition is h(x_{k+1}) >= (1 - cbf_alpha*dt) h(x_k), i.e.
     the sampled form of h_dot + cbf_alpha*h >= 0, 1/s (cbf_alpha*dt in (0, 1])."""
     cbf_brake_decel: float = 1.0
@@ -108,8 +113,15 @@ class ControllerConfig:
     cbf_lookahead_s: float = 2.0
     """Prediction time of the backup barrier (robot braking, obstacles moving), s;
     at least v_max / cbf_brake_decel so the robot's whole stop is covered."""
+    cbf_neighbour_braking: bool = False
+    """Backup barrier: assume neighbouring robots brake too (True) or keep their velocity
+    (False). Braking neighbours are less conservative head-on but make cyclic jams
+    (circle swap) unbreakable: no robot may start to move before the one ahead has."""
     cbf_samples: int = 21
     """Time samples of the backup barrier over the lookahead."""
+    filter_tolerance_m: float = 1.0e-5
+    """Largest accepted shortfall of the discrete CBF condition per step, m (it adds up
+    over steps, so keep it far below the margin)."""
     filter_tie_m: float = 1.0e-3
     """In the filter's fallback, braking is preferred unless another candidate keeps a
     larger margin by more than this, m."""

@@ -6,11 +6,11 @@
           v_min <= v_{k+1} <= v_max,  u_min <= u_k <= u_max
 
 e_k = x_k - x̂_k with the nominal state's future x̂_k (from neighbours' plans or constant
-velocity, computed by the caller). The CLF is V = P_p |q - q̂|^2 + P_θ 2(1 - cos(θ - θ̂))
-+ P_v (v - v̂)^2 with q = p + L (cos θ, sin θ) a point L m ahead of the robot: for L = 0
-it is the paper's V = e^T P e; L > 0 lets a unicycle decrease the lateral error by
-steering, which keeps the hard CLF feasible far more often (the heading term is the
-smooth wrapped form of the squared angle error).
+velocity, computed by the caller). The CLF (``clf_value``) is the paper's V = e^T P e
+made a valid CLF for this model: the position error is taken between points L m ahead
+of the robot and of the nominal state (so steering acts on a lateral error), the speed
+error against v̂ plus a gain times the along-track error (so acceleration acts on a
+position error), and the heading error in the smooth wrapped form 2(1 - cos).
 
 Solvers (``ControllerConfig.solver``):
   "sqp-daqp"  CasADi sqpmethod (exact Hessian, regularised) with the dual active-set QP
@@ -60,14 +60,26 @@ class MpcResult:
 
 
 def clf_value(x, xhat, config: ControllerConfig, xp=np):
-    """V(e) for state x and nominal xhat (4,) each; numpy or casadi (``xp``)."""
+    """V(e) for state x and nominal xhat (4,) each; numpy or casadi (``xp``).
+
+    V = P_p |r|^2 + P_θ 2(1 - cos(θ - θ̂)) + P_v (v - v̂ - c tanh(k (r · e_θ) / c))^2
+    with r = q̂ - q the error between the look-ahead points. The speed error is taken
+    against v̂ plus a saturated gain on the along-track error, not v̂ (backstepping): with a plain (v - v̂)^2 the
+    derivative of V does not depend on u whenever the speeds match (relative degree 2
+    along the track), and the hard CLF decrease is infeasible exactly there.
+    """
     L = config.clf_lookahead_m
-    qx = x[0] + L * xp.cos(x[2]) - (xhat[0] + L * xp.cos(xhat[2]))
-    qy = x[1] + L * xp.sin(x[2]) - (xhat[1] + L * xp.sin(xhat[2]))
+    c, s = xp.cos(x[2]), xp.sin(x[2])
+    rx = xhat[0] + L * xp.cos(xhat[2]) - (x[0] + L * c)
+    ry = xhat[1] + L * xp.sin(xhat[2]) - (x[1] + L * s)
+    along = rx * c + ry * s
+    # Saturated so that a distant target does not demand an unreachable speed.
+    cap = config.clf_speed_margin
+    speed_err = x[3] - xhat[3] - cap * xp.tanh(config.clf_speed_gain * along / cap)
     return (
-        config.clf_weight_pos * (qx**2 + qy**2)
+        config.clf_weight_pos * (rx**2 + ry**2)
         + config.clf_weight_heading * 2.0 * (1.0 - xp.cos(x[2] - xhat[2]))
-        + config.clf_weight_speed * (x[3] - xhat[3]) ** 2
+        + config.clf_weight_speed * speed_err**2
     )
 
 

@@ -14,8 +14,8 @@ u = (a, omega)). For every neighbour / obstacle point it uses a braking (backup)
 
     h = min_{0 <= tau <= T} |p_me(tau) - p_other(tau)| - D
 
-with the robot braking at b m/s^2 along its heading, other robots braking likewise and
-obstacles keeping their velocity: "if I brake now I still keep D". For a static point
+with the robot braking at b m/s^2 along its heading and the others keeping their
+velocity (optionally other robots braking too): "if I brake now I still keep D". For a static point
 straight ahead it is d - D - v^2/(2b); moving obstacles enter through their predicted
 path, so a robot stops short of a crossing obstacle's path instead of running along it.
 """
@@ -181,7 +181,7 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
             np.full(len(op), config.obstacle_clearance_m + config.cbf_margin_m),
         ]
     )
-    coop = np.concatenate([np.ones(len(nb), dtype=bool), np.zeros(len(op), dtype=bool)])
+    coop = np.concatenate([np.full(len(nb), config.cbf_neighbour_braking), np.zeros(len(op), dtype=bool)])
     vel = np.where(np.isfinite(vel), vel, 0.0)
     keep = np.all(np.isfinite(pos), axis=1)
     keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
@@ -201,8 +201,8 @@ def backup_barrier(
 
     h = min over tau in [0, cbf_lookahead_s] of |p_me(tau) - p_other(tau)| - D: the
     smallest distance margin while the robot brakes at ``cbf_brake_decel`` along its
-    heading (its backup manoeuvre); cooperating robots are assumed to brake the same way,
-    obstacles to keep their velocity. ``elapsed`` s: how far the others have moved since
+    heading (its backup manoeuvre); others keep their velocity, except cooperating robots
+    when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far the others have moved since
     the observation (0 now, dt for the next step).
     """
     b = config.cbf_brake_decel
@@ -292,8 +292,8 @@ class AnalyticFilter(SafetyFilter):
     (h < 0) it only forbids getting worse. The condition is linearised in u (finite
     differences) and re-linearised ``filter_iterations`` times; each linearisation is a
     2-variable QP solved exactly (``solve_filter_qp``) on the ``filter_max_constraints``
-    most binding others. When no input satisfies it (``braking`` = True) the command is
-    the least-violating of a few braking/evasive inputs, braking when that is as good.
+    most binding others. When no input satisfies it (``braking`` = True) the command
+    brakes, steering in whichever of a few ways violates the least.
     """
 
     name = "analytic"
@@ -319,7 +319,7 @@ class AnalyticFilter(SafetyFilter):
         # Inside the unsafe set a robot may be unable to recover at once (nonholonomic):
         # there the condition only forbids getting worse.
         target = np.where(h >= 0.0, (1.0 - cfg.cbf_alpha * cfg.dt) * h, h)
-        tol = 1e-6
+        tol = cfg.filter_tolerance_m
         u = u_box
         solved = True
         for iteration in range(cfg.filter_iterations):
@@ -330,14 +330,15 @@ class AnalyticFilter(SafetyFilter):
                 break
             G = (hn[1:] - hn[0]).T / self._EPS.diagonal()  # (N, 2) d h_next / d u
             rows = np.argsort(margin)[: cfg.filter_max_constraints]
-            c = target[rows] - hn[0, rows] + G[rows] @ u
+            # Aim a little inside so the linearisation error does not fail the final check.
+            c = target[rows] + 2.0 * tol - hn[0, rows] + G[rows] @ u
             u_new = solve_filter_qp(u_box, G[rows], c, lo, hi, cfg.filter_weight_omega)
             if u_new is None:
                 solved = False
                 break
             u = u_new
         margin = barrier_next(state, u[None, :], others, cfg)[0] - target
-        braking = not solved or bool(np.any(margin < -1e-4))
+        braking = not solved or bool(np.any(margin < -tol))
         if braking:
             u = self._least_violating_brake(state, u_box, others, target, lo, hi)
         changed = float(np.linalg.norm(u - u_box)) > 1e-9
@@ -352,8 +353,10 @@ class AnalyticFilter(SafetyFilter):
     def _least_violating_brake(
         self, state: np.ndarray, u_box: np.ndarray, others: Others, target: np.ndarray, lo: np.ndarray, hi: np.ndarray
     ) -> np.ndarray:
-        """Fallback input: the candidate whose worst barrier margin is largest; braking
-        (strongest allowed deceleration, turning as û asks or not) wins ties."""
+        """Fallback input: strongest allowed deceleration, steering as û asks, straight, or
+        hard left/right, whichever keeps the worst barrier margin largest (û's steering,
+        then straight, win ties). Never accelerates: accelerating candidates chatter
+        against braking ones and creep into the boundary."""
         w_max = self.config.omega_max
         cand = np.array(
             [
@@ -361,10 +364,6 @@ class AnalyticFilter(SafetyFilter):
                 [lo[0], 0.0],
                 [lo[0], w_max],
                 [lo[0], -w_max],
-                [hi[0], 0.0],
-                [hi[0], w_max],
-                [hi[0], -w_max],
-                [hi[0], u_box[1]],
             ]
         )
         cand = np.clip(cand, lo, hi)

@@ -32,7 +32,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Callable, Iterable
 
 from rich import box
 from rich.console import Console, Group, RenderableType
@@ -41,6 +41,9 @@ from rich.table import Table
 from rich.text import Text
 
 from swarmlink import LinkConfig, Received, Session
+
+if TYPE_CHECKING:
+    from deploy.scenario import Scenario
 from swarmlink.messages import ERROR_NONE, AgentState, AgentStatus, RobotState, Scan, WorldStatus
 
 log = logging.getLogger(__name__)
@@ -92,7 +95,10 @@ class DashOptions:
 @dataclass(frozen=True)
 class RobotRow:
     """One robot as the dashboard sees it; None where no data arrived. Frames: world, m,
-    rad, m/s; times s; ``*_hz`` messages per second measured here."""
+    rad, m/s; times s; ``*_hz`` messages per second measured here. ``age_s``: since its
+    newest sample arrived (local clock). ``latency_s``: arrival wall time minus the
+    sender's stamp of its newest driver (else agent) sample; across hosts it includes the
+    offset between their clocks, so it is shown, never used for staleness."""
 
     robot_id: str
     link: str
@@ -113,6 +119,7 @@ class RobotRow:
     mpc_solve_ms: float | None = None
     at_goal: bool | None = None
     age_s: float | None = None
+    latency_s: float | None = None
     state_rate_hz: float | None = None
     agent_rate_hz: float | None = None
     rejected: int | None = None
@@ -122,7 +129,8 @@ class RobotRow:
 class FleetRow:
     """The fleet line. ``min_separation_m`` / ``min_clearance_m``: the simulator's ground
     truth so far; ``observed_min_separation_m``: the smallest distance between robot
-    positions the dashboard itself has seen. ``world_link``: state of ``world/status``."""
+    positions the dashboard itself has seen. ``world_link``: state of ``world/status``.
+    ``rejected_here``: samples this dashboard's own subscriptions dropped as invalid."""
 
     robots_online: int = 0
     robots_known: int = 0
@@ -225,6 +233,7 @@ COLUMNS: tuple[Column, ...] = (
     Column("mpc ms", 5, 6, lambda r: _num(r.mpc_solve_ms, ".1f")),
     Column("age ms", 4, 6, lambda r: _num(None if r.age_s is None else 1000 * r.age_s, ".0f")),
     Column("Hz s/a", 7, 6, _rate),
+    Column("lat ms", 8, 6, lambda r: _num(None if r.latency_s is None else 1000 * r.latency_s, ".1f")),
     Column("rej", 6, 4, lambda r: "–" if r.rejected is None else str(r.rejected)),
 )
 CELL_PADDING = 0  # spaces each side of a cell: the one-cell column divider is enough
@@ -239,10 +248,9 @@ def table_width(columns: list[Column]) -> int:
 def select_columns(width: int, columns: Iterable[Column] = COLUMNS) -> list[Column]:
     """The columns that fit ``width`` cells, dropping the least important first; in order."""
     columns = list(columns)
-    need = table_width
     kept = list(columns)
     for victim in sorted(columns, key=lambda c: -c.priority):
-        if need(kept) <= width or victim.priority == 0:
+        if table_width(kept) <= width or victim.priority == 0:
             break
         kept.remove(victim)
     return kept
@@ -267,7 +275,7 @@ def _fleet_items(s: DashSnapshot) -> list[Text]:
     if f.world_link != ONLINE:
         items.append(Text(f"world {f.world_link}", style=LINK_STYLE.get(f.world_link, "")))
     if f.rejected_here:
-        items.append(Text.assemble(("dropped here ", "dim"), (str(f.rejected_here), "bold red")))
+        items.append(Text.assemble(("rejected here ", "dim"), (str(f.rejected_here), "bold red")))
     return items
 
 
@@ -340,14 +348,13 @@ class _Rates:
             if not times:
                 return None
             recent = [t for t in times if now - t <= self.window_s]
+            heard_for = now - times[0]
+        if heard_for >= self.window_s:  # a full window: count over it
+            return len(recent) / self.window_s
         if len(recent) < 2:
             return 0.0
-        span = max(now - recent[0], recent[-1] - recent[0])
+        span = recent[-1] - recent[0]
         return (len(recent) - 1) / span if span > 0 else 0.0
-
-
-def _yaw_from_state(message: RobotState) -> float:
-    return message.rpy[2]
 
 
 class FleetWatch:
@@ -358,7 +365,12 @@ class FleetWatch:
     :meth:`snapshot` may run on any thread. A context manager (closing undeclares).
     """
 
-    def __init__(self, session: Session, options: DashOptions, obstacles: Callable[[tuple[float, float]], float] | None = None) -> None:
+    def __init__(
+        self,
+        session: Session,
+        options: DashOptions,
+        obstacles: Callable[[tuple[float, float]], float] | None = None,
+    ) -> None:
         self.session = session
         self.options = options
         self._obstacles = obstacles
@@ -452,7 +464,7 @@ class FleetWatch:
         values: dict = {}
         if rstate is not None:
             m: RobotState = rstate.message
-            values.update(mode=m.mode, error=m.error, position=m.position[:2], heading=_yaw_from_state(m),
+            values.update(mode=m.mode, error=m.error, position=m.position[:2], heading=m.rpy[2],
                           speed=math.hypot(m.body_velocity[0], m.body_velocity[1]))
         elif astate is not None:
             a: AgentState = astate.message
@@ -471,8 +483,13 @@ class FleetWatch:
         elif scan is not None and scan.message.ranges:
             values["nearest_obstacle_m"] = min(scan.message.ranges)
         ages = [r.age(now) for r in (rstate, astate, status) if r is not None]
+        newest = rstate if rstate is not None else status
+        latency = None
+        if newest is not None:
+            wall_now = time.time() - (time.monotonic() - now)
+            latency = wall_now - newest.age(now) - newest.header.stamp
         return RobotRow(
-            robot_id=robot_id, link=link, age_s=min(ages) if ages else None,
+            robot_id=robot_id, link=link, age_s=min(ages) if ages else None, latency_s=latency,
             state_rate_hz=self._rates.rate(keys.robot(robot_id, "state"), now),
             agent_rate_hz=self._rates.rate(keys.agent(robot_id, "status"), now),
             **values,
@@ -534,12 +551,13 @@ def _natural(robot_id: str) -> tuple:
     return (head, int(tail) if tail else -1, robot_id)
 
 
-def obstacle_distance(scenario_spec: str) -> Callable[[tuple[float, float]], float]:
-    """Centre-to-surface distance (m) from a world point to the scenario's static obstacles."""
+def obstacle_distance(scenario: "str | Scenario") -> Callable[[tuple[float, float]], float]:
+    """Centre-to-surface distance (m) from a world point to the static obstacles of
+    ``scenario`` (a Scenario, or a spec: file, family or shipped name)."""
     from deploy.load import load_scenario
     from deploy.scenario_file import point_clearance
 
-    world = load_scenario(scenario_spec).world
+    world = (load_scenario(scenario) if isinstance(scenario, str) else scenario).world
     return lambda point: point_clearance(point, world)[0]
 
 
@@ -562,6 +580,21 @@ def main(link_config: LinkConfig, options: DashOptions = DashOptions()) -> int:
     return 0
 
 
+def run_attached(
+    session: Session,
+    until: Callable[[], bool] | None = None,
+    options: DashOptions = DashOptions(),
+    scenario: "Scenario | None" = None,
+) -> None:
+    """The live dashboard on a session that is already open (``swarm demo``/``launch``),
+    until ``until()`` is true or ``options.duration_s`` has passed. ``scenario`` (else
+    ``options.scenario``) gives the obstacle distances. Ctrl-C propagates to the caller."""
+    source = scenario if scenario is not None else options.scenario
+    obstacles = obstacle_distance(source) if source else None
+    with FleetWatch(session, options, obstacles) as watch:
+        _live(make_console(options.width), watch, options, until)
+
+
 def make_console(width: int | None) -> Console:
     """A console ``width`` cells wide, or following the terminal's size as it is resized.
 
@@ -576,7 +609,7 @@ def make_console(width: int | None) -> Console:
     return Console()
 
 
-def _live(console: Console, watch: FleetWatch, options: DashOptions) -> None:
+def _live(console: Console, watch: FleetWatch, options: DashOptions, until: Callable[[], bool] | None = None) -> None:
     def frame() -> RenderableType:
         try:
             return render(watch.snapshot(), console.width)
@@ -586,6 +619,6 @@ def _live(console: Console, watch: FleetWatch, options: DashOptions) -> None:
 
     end = None if options.duration_s is None else time.monotonic() + options.duration_s
     with Live(console=console, screen=options.screen, refresh_per_second=options.refresh_hz,
-              get_renderable=frame, auto_refresh=True, transient=False, redirect_stderr=False):
-        while end is None or time.monotonic() < end:
+              get_renderable=frame, auto_refresh=True, transient=False):
+        while (end is None or time.monotonic() < end) and not (until is not None and until()):
             time.sleep(0.1 if end is None else max(0.0, min(0.1, end - time.monotonic())))

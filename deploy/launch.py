@@ -247,11 +247,11 @@ def main(config: LaunchConfig, stop=None) -> dict:
     with tmp, Fleet(spec) as fleet, Session(fleet.link_for_tools, "launch") as session:
         session.subscribe(session.keys.world("status"), WorldStatus, watch.on_world)
         session.subscribe(session.keys.all_agents("status"), AgentStatus, watch.on_agent)
-        recorder = _start_recorder(session, config.record)
+        recorder = _start_recorder(session, config.record, config.scenario)
         fleet.start()
         try:
             if config.dashboard:
-                _run_dashboard(session, fleet, stop)
+                _run_dashboard(session, fleet, stop, config.scenario)
             else:
                 _run_status_lines(watch, fleet, robots, config.report_every_s, stop)
         except KeyboardInterrupt:
@@ -273,18 +273,18 @@ def main(config: LaunchConfig, stop=None) -> dict:
     return summary
 
 
-def _start_recorder(session, path: Path | None):
+def _start_recorder(session, path: Path | None, scenario: Scenario):
     if path is None:
         return None
     from deploy.recorder import Recorder
 
-    return Recorder(session, path)
+    return Recorder(session, path, scenario=scenario)
 
 
-def _run_dashboard(session, fleet: Fleet, stop) -> None:
+def _run_dashboard(session, fleet: Fleet, stop, scenario: Scenario) -> None:
     from deploy.dashboard import run_attached
 
-    run_attached(session, until=lambda: stop.is_set() or fleet.procs["sim"].poll() is not None)
+    run_attached(session, until=lambda: stop.is_set() or fleet.procs["sim"].poll() is not None, scenario=scenario)
 
 
 def _run_status_lines(watch: FleetWatch, fleet: Fleet, robots: int, every_s: float, stop) -> None:

@@ -31,7 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import patches  # noqa: E402
 
-from deploy.recorder import read_recording, recording_metadata  # noqa: E402
+from deploy.recorder import SCENARIO_KEY, read_recording, recording_metadata, scenario_from_json  # noqa: E402
 from deploy.scenario import Scenario  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,7 @@ class RunData:
     formation_error: dict[str, list[tuple[float, float]]] = field(default_factory=lambda: defaultdict(list))
     h: dict[str, list[tuple[float, float, bool]]] = field(default_factory=lambda: defaultdict(list))
     world_min_separation: list[tuple[float, float]] = field(default_factory=list)
+    leader: str | None = None  # the robot whose AgentState carries the formation reference
     _tracks: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
     def track(self, robot_id: str) -> np.ndarray:
@@ -87,6 +88,8 @@ def load_run(mcap_path: Path) -> RunData:
             run.paths[m.robot_id].append((m.sim_time_s, m.position[0], m.position[1]))
         elif record.schema == "swarm.AgentState":
             agent_paths[m.robot_id].append((m.sim_time_s, m.state[0], m.state[1]))
+            if m.reference is not None:
+                run.leader = m.robot_id
         elif record.schema == "swarm.AgentStatus":
             run.formation_error[m.robot_id].append((m.sim_time_s, m.formation_error_m))
             run.h[m.robot_id].append((m.sim_time_s, m.h, m.filter_active))
@@ -99,18 +102,25 @@ def load_run(mcap_path: Path) -> RunData:
 
 
 def scenario_of(mcap_path: Path, spec: str | None) -> Scenario | None:
-    """The scenario to draw: ``spec`` if given, else the recording's metadata; None if
-    neither names one or it does not load (the plots are then drawn without it)."""
+    """The scenario to draw: ``spec`` if given, else the Scenario stored in the recording,
+    else the spec its metadata names; None if there is none or it does not load (the plots
+    are then drawn without it)."""
     from deploy.load import load_scenario
     from deploy.scenario_file import ScenarioError
 
     meta = recording_metadata(mcap_path)
+    if spec is None and meta.get(SCENARIO_KEY):
+        try:
+            return scenario_from_json(meta[SCENARIO_KEY])
+        except (TypeError, ValueError, KeyError) as exc:
+            log.warning("the scenario stored in %s does not load (%s); trying its name", mcap_path, exc)
     spec = spec or meta.get("scenario")
     if not spec:
         return None
+    recorded = spec == meta.get("scenario")  # the recording's own parameters apply to it only
     try:
-        params = json.loads(meta["scenario_params"]) if meta.get("scenario_params") and spec == meta.get("scenario") else None
-        seed = int(meta["seed"]) if meta.get("seed") and spec == meta.get("scenario") else None
+        params = json.loads(meta["scenario_params"]) if recorded and meta.get("scenario_params") else None
+        seed = int(meta["seed"]) if recorded and meta.get("seed") else None
         return load_scenario(spec, params, seed)
     except (ScenarioError, ValueError, KeyError) as exc:
         log.warning("plotting without the scenario %r: %s", spec, exc)
@@ -137,7 +147,8 @@ def positions_at(run: RunData, t: float) -> dict[str, tuple[float, float]]:
     for robot_id in run.paths:
         track = run.track(robot_id)
         if len(track) and track[0, 0] <= t <= track[-1, 0]:
-            out[robot_id] = (float(np.interp(t, track[:, 0], track[:, 1])), float(np.interp(t, track[:, 0], track[:, 2])))
+            out[robot_id] = (float(np.interp(t, track[:, 0], track[:, 1])),
+                             float(np.interp(t, track[:, 0], track[:, 2])))
     return out
 
 
@@ -187,15 +198,17 @@ def _draw_world(ax, scenario: Scenario) -> None:
         ax.plot(*goal, marker="x", color="k", ms=6)
 
 
-def _shape_edges(scenario: Scenario | None, ids: list[str]) -> list[tuple[str, str]]:
-    """Edges that draw the formation: its topology if known, else a closed ring in id order."""
-    if scenario is not None and scenario.formation is not None:
-        edges = {tuple(sorted((i, j))) for i, nbrs in scenario.formation.topology.items() for j in nbrs}
-        return sorted(edges)
-    if len(ids) < 2:
+def _shape_edges(scenario: Scenario | None, leader: str | None, ids: list[str]) -> list[tuple[str, str]]:
+    """Edges that draw the formation: the scenario's topology if known; else, when the
+    recording shows a leader (an agent publishing a formation reference), leader to each
+    robot, since offsets are relative to it; else none (robots with separate goals)."""
+    if scenario is not None:
+        if scenario.formation is None:
+            return []
+        return sorted({tuple(sorted((i, j))) for i, nbrs in scenario.formation.topology.items() for j in nbrs})
+    if leader is None:
         return []
-    ring = list(zip(ids, ids[1:]))
-    return ring + ([(ids[-1], ids[0])] if len(ids) > 2 else [])
+    return [(leader, rid) for rid in ids if rid != leader]
 
 
 def plot_trajectories(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
@@ -208,9 +221,11 @@ def plot_trajectories(run: RunData, scenario: Scenario | None, path: Path, optio
     if times and options.snapshots > 0:
         for t in np.linspace(min(times), max(times), options.snapshots):
             where = positions_at(run, float(t))
-            for a, b in _shape_edges(scenario, _order(where)):
+            for a, b in _shape_edges(scenario, run.leader, _order(where)):
                 if a in where and b in where:
                     ax.plot(*zip(where[a], where[b]), color="0.4", lw=0.8, alpha=0.7)
+            for p in where.values():
+                ax.plot(*p, ".", color="0.3", ms=4)
             if where:
                 top = max(where.values(), key=lambda p: p[1])
                 ax.annotate(f"{t:.0f} s", top, textcoords="offset points", xytext=(0, 6), fontsize=7, color="0.3")
@@ -235,7 +250,7 @@ def plot_trajectories(run: RunData, scenario: Scenario | None, path: Path, optio
 def plot_formation_error(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
     ids = _order(run.formation_error)
     colours = _colours(ids)
-    leader = scenario.formation.leader if scenario is not None and scenario.formation is not None else None
+    leader = scenario.formation.leader if scenario is not None and scenario.formation is not None else run.leader
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for rid in ids:
         t, e = np.array(sorted(run.formation_error[rid])).T
@@ -268,6 +283,25 @@ def plot_min_separation(run: RunData, scenario: Scenario | None, path: Path, opt
     return _save(fig, path, options)
 
 
+def active_spans(t: np.ndarray, active: np.ndarray) -> list[tuple[float, float]]:
+    """(start, duration) in s of the runs of consecutive active samples; a sample stands
+    for the time until the next one (the last for the median step)."""
+    if len(t) == 0:
+        return []
+    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    ends = np.append(t[1:], t[-1] + step)
+    spans: list[tuple[float, float]] = []
+    start = None
+    for k in range(len(t)):
+        if active[k] and start is None:
+            start = t[k]
+        if start is not None and (not active[k] or k == len(t) - 1):
+            end = ends[k] if active[k] else t[k]
+            spans.append((float(start), float(end - start)))
+            start = None
+    return spans
+
+
 def plot_safety_filter(run: RunData, scenario: Scenario | None, path: Path, options: PlotOptions) -> Path:
     ids = _order(run.h)
     colours = _colours(ids)
@@ -278,7 +312,7 @@ def plot_safety_filter(run: RunData, scenario: Scenario | None, path: Path, opti
         h = np.array([r[1] for r in rows])
         active = np.array([r[2] for r in rows], dtype=bool)
         ax_h.plot(t, h, color=colours[rid], lw=1.2, label=rid)
-        ax_f.plot(t[active], np.full(active.sum(), k), "|", color=colours[rid], ms=10)
+        ax_f.broken_barh(active_spans(t, active), (k - 0.35, 0.7), color=colours[rid])
     ax_h.axhline(0.0, color="tab:red", lw=1, ls="--", label="h = 0 (safe set boundary)")
     ax_h.set_ylabel("barrier value h")
     ax_h.set_title("Safety filter: barrier value and activity")
@@ -299,7 +333,9 @@ def _save(fig, path: Path, options: PlotOptions) -> Path:
     return path
 
 
-def main(mcap_path: Path, out_dir: Path, scenario: str | None = None, options: PlotOptions = PlotOptions()) -> list[Path]:
+def main(
+    mcap_path: Path, out_dir: Path, scenario: str | None = None, options: PlotOptions = PlotOptions()
+) -> list[Path]:
     """``swarm plot``: write the PNGs for a recording into ``out_dir``; returns their paths.
 
     A plot whose data is absent from the recording (no AgentStatus, fewer than two

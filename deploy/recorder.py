@@ -11,22 +11,28 @@ Unix epoch); ``publish_time`` is the sender's wall stamp from the envelope (ns);
 ``sequence`` is the publisher's sequence number (low 32 bits). The simulation clock of a
 message is its ``sim_time_s`` field.
 
+The file's ``swarm`` metadata record holds ``fleet``, ``started_at_unix_s``, ``recorder``
+and, when given, ``scenario_json`` (the run's resolved Scenario, which ``swarm plot``
+draws), ``scenario`` (a spec it can load instead), ``scenario_params`` and ``seed``.
+
 Use it from the command line through :func:`main`, or in-process (``--record`` on other
 verbs) with the :class:`Recorder` context manager on an open session.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import queue
+import signal
 import threading
 import time
 import types
 import typing
 from collections import Counter
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -132,11 +138,14 @@ def to_json(message: Any) -> bytes:
 
 
 def _from_value(annotation: Any, value: Any) -> Any:
+    """``value`` decoded from JSON, shaped like ``annotation`` (tuples, nested dataclasses)."""
     origin, args = typing.get_origin(annotation), typing.get_args(annotation)
-    if value is None:
-        return None
+    if value is None or annotation is Any:
+        return value
     if annotation is float:
         return float(value)
+    if is_dataclass(annotation):
+        return from_dict(annotation, value)
     if origin in (typing.Union, types.UnionType):
         return _from_value(next(a for a in args if a is not type(None)), value)
     if origin is tuple:
@@ -148,11 +157,31 @@ def _from_value(annotation: Any, value: Any) -> Any:
     return value
 
 
+def from_dict(cls: type, body: Mapping[str, Any]) -> Any:
+    """Rebuild a (possibly nested) dataclass from JSON-decoded ``body``; fields missing
+    from ``body`` keep their defaults."""
+    hints = typing.get_type_hints(cls)
+    return cls(**{f.name: _from_value(hints[f.name], body[f.name]) for f in fields(cls) if f.name in body})
+
+
 def from_json(message_type: type, data: bytes | str) -> Any:
     """Rebuild a message dataclass from its recorded JSON (arrays back to tuples)."""
-    body = json.loads(data)
-    hints = typing.get_type_hints(message_type)
-    return message_type(**{f.name: _from_value(hints[f.name], body[f.name]) for f in fields(message_type)})
+    return from_dict(message_type, json.loads(data))
+
+
+SCENARIO_KEY = "scenario_json"
+"""Metadata key holding the run's resolved Scenario as JSON (written when one is given)."""
+
+
+def scenario_to_json(scenario: Any) -> str:
+    return json.dumps(asdict(scenario), separators=(",", ":"), allow_nan=False)
+
+
+def scenario_from_json(text: str) -> Any:
+    """The Scenario that :func:`scenario_to_json` wrote."""
+    from deploy.scenario import Scenario
+
+    return from_dict(Scenario, json.loads(text))
 
 
 # ----------------------------------------------------------------- recorder
@@ -167,13 +196,16 @@ class _Pending:
 
 
 class Recorder:
-    """Records every message of the session's fleet to ``output`` until closed.
+    """Records every message of the session's fleet to ``output`` from construction until
+    closed (like ``open``); also a context manager.
 
     ``session``: an open swarmlink session (the recorder adds subscriptions to it and
-    removes them on close). ``metadata``: extra strings for the ``swarm`` metadata record
-    (for example ``scenario``, ``scenario_params`` as JSON, ``seed``) that ``swarm plot``
-    reads. ``queue_size``: samples buffered between the Zenoh threads and the file writer;
-    beyond it samples are dropped and counted (``dropped``) rather than blocking Zenoh.
+    removes them on close). ``scenario``: the run's resolved Scenario, stored in the file
+    so ``swarm plot`` draws its obstacles and safety distance. ``metadata``: extra strings
+    for the ``swarm`` metadata record (for example ``scenario``: a spec ``swarm plot`` can
+    load when no Scenario was stored, ``scenario_params`` as JSON, ``seed``).
+    ``queue_size``: samples buffered between the Zenoh threads and the file writer; beyond
+    it samples are dropped and counted (``dropped``) rather than blocking Zenoh.
     """
 
     def __init__(
@@ -181,6 +213,7 @@ class Recorder:
         session: Session,
         output: Path,
         *,
+        scenario: Any = None,
         metadata: Mapping[str, str] | None = None,
         queue_size: int = 20000,
         announce: bool = True,
@@ -188,6 +221,8 @@ class Recorder:
         self.session = session
         self.output = Path(output)
         self.metadata = dict(metadata or {})
+        if scenario is not None:
+            self.metadata[SCENARIO_KEY] = scenario_to_json(scenario)
         self.counts: Counter[str] = Counter()  # messages written, by schema name
         self.dropped = 0  # samples lost because the queue was full
         self.unencodable = 0  # samples JSON cannot carry (never expected: the codec rejects NaN)
@@ -201,16 +236,20 @@ class Recorder:
         self._schema_ids: dict[type, int] = {}
         self._channels: dict[str, int] = {}
         self._lock = threading.Lock()
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
 
     # -- lifecycle
     def __enter__(self) -> "Recorder":
-        self.start()
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def start(self) -> None:
+    def _start(self) -> None:
         self.output.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.output, "wb")
         self._writer = Writer(self._file)
@@ -235,17 +274,20 @@ class Recorder:
 
     def close(self) -> None:
         """Stop listening, write what is queued, finish the file (summary and index)."""
-        if self._writer is None:
-            return
         for entity in reversed(self._entities):
             entity.close()
         self._entities.clear()
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        self._writer.finish()
+            self._thread = None
+        if self._file is None:
+            return
+        if self._writer is not None:
+            self._writer.finish()
+            self._writer = None
         self._file.close()
-        self._writer = None
+        self._file = None
         total = sum(self.counts.values())
         log.info(
             "recorded %d messages to %s (%s)%s", total, self.output,
@@ -280,9 +322,8 @@ class Recorder:
 
     def _on_liveliness(self, role: str, member_id: str, alive: bool) -> None:
         now = time.time_ns()
-        self._enqueue(
-            _Pending(self.session.keys.alive(role, member_id), Liveliness, Liveliness(role, member_id, alive), now, now, 0)
-        )
+        key = self.session.keys.alive(role, member_id)
+        self._enqueue(_Pending(key, Liveliness, Liveliness(role, member_id, alive), now, now, 0))
 
     def _on_join(self, role: str, member_id: str) -> None:
         self._on_liveliness(role, member_id, True)
@@ -331,21 +372,38 @@ def main(
     duration_s: float | None = None,
     stop_event: threading.Event | None = None,
     metadata: Mapping[str, str] | None = None,
+    scenario: Any = None,
 ) -> int:
     """``swarm record``: record the fleet to ``output`` for ``duration_s`` seconds (None:
-    until ``stop_event`` is set or Ctrl-C). Returns 0; the file is finished either way."""
+    until ``stop_event`` is set, Ctrl-C or SIGTERM). Returns 0; the file is finished
+    (summary and index written) in every one of those cases."""
     stop_event = stop_event or threading.Event()
     end = None if duration_s is None else time.monotonic() + duration_s
-    with Session(link_config, name="recorder") as session, Recorder(session, output, metadata=metadata):
-        try:
-            while not stop_event.is_set():
-                remaining = 0.2 if end is None else min(0.2, end - time.monotonic())
-                if remaining <= 0:
-                    break
-                stop_event.wait(remaining)
-        except KeyboardInterrupt:  # Ctrl-C is the normal way to stop a recording
-            log.info("stopping the recording")
+    with _stop_on_sigterm(stop_event), Session(link_config, name="recorder") as session:
+        with Recorder(session, output, scenario=scenario, metadata=metadata):
+            try:
+                while not stop_event.is_set():
+                    remaining = 0.2 if end is None else min(0.2, end - time.monotonic())
+                    if remaining <= 0:
+                        break
+                    stop_event.wait(remaining)
+            except KeyboardInterrupt:  # Ctrl-C is the normal way to stop a recording
+                log.info("stopping the recording")
     return 0
+
+
+@contextlib.contextmanager
+def _stop_on_sigterm(stop_event: threading.Event):
+    """Turn SIGTERM (how launchers stop their children) into a clean stop; only the main
+    thread may set signal handlers, elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 # ----------------------------------------------------------------- reading back

@@ -128,49 +128,50 @@ def _element_distances(rng: np.random.Generator, n: int, k: int, cfg: SceneConfi
 
 
 def _sample_obstacles(rng: np.random.Generator, n: int, cfg: SceneConfig, radius: float):
-    """Body-frame obstacle points (N,M,2), velocities (N,M,2), mask (N,M): nearest kept."""
-    m_max = cfg.max_obstacle_points
-    pos = np.zeros((n, m_max, 2))
-    vel = np.zeros((n, m_max, 2))
-    mask = np.zeros((n, m_max))
-    n_prim = rng.integers(0, cfg.max_primitives + 1, n)
-    for i in range(n):
-        pts, vels = [], []
-        for _ in range(n_prim[i]):
-            d = float(_element_distances(rng, 1, 1, cfg, radius)[0, 0])
-            b = rng.uniform(-math.pi, math.pi)
-            spacing = rng.uniform(*cfg.point_spacing_m)
-            if rng.uniform() < 0.5:  # circle: d is the distance to its surface
-                rho = rng.uniform(*cfg.circle_radius_m)
-                centre = (d + rho) * np.array([math.cos(b), math.sin(b)])
-                count = max(3, int(2 * math.pi * rho / spacing))
-                ang = rng.uniform(0, 2 * math.pi) + np.arange(count) * 2 * math.pi / count
-                p = centre + rho * np.stack([np.cos(ang), np.sin(ang)], -1)
-            else:  # wall segment: d is the distance to its closest point
-                length = rng.uniform(*cfg.wall_length_m)
-                foot = d * np.array([math.cos(b), math.sin(b)])
-                direction = np.array([-math.sin(b), math.cos(b)])
-                offs = rng.uniform(-length, 0.0) + np.arange(0.0, length, spacing)
-                offs += rng.uniform(-0.3, 0.3) * length
-                p = foot + offs[:, None] * direction
-            v = np.zeros(2)
-            if rng.uniform() < cfg.moving_fraction:
-                sp = rng.uniform(0.0, cfg.obstacle_speed_max_m_s)
-                a = rng.uniform(-math.pi, math.pi)
-                v = sp * np.array([math.cos(a), math.sin(a)])
-            pts.append(p)
-            vels.append(np.broadcast_to(v, p.shape))
-        if not pts:
-            continue
-        p = np.concatenate(pts)
-        v = np.concatenate(vels)
-        d2 = np.einsum("ij,ij->i", p, p)
-        keep = np.argsort(d2)[:m_max]
-        keep = keep[d2[keep] < radius * radius]
-        pos[i, : keep.size] = p[keep]
-        vel[i, : keep.size] = v[keep]
-        mask[i, : keep.size] = 1.0
-    return pos, vel, mask
+    """Body-frame obstacle points (N,M,2), velocities (N,M,2), mask (N,M): nearest kept.
+
+    Each scene has 0..max_primitives primitives — circles (the element distance is to the
+    surface) or wall segments (to the closest point) — sampled at a random point spacing,
+    each with one velocity (static, or moving with probability moving_fraction).
+    """
+    m_max, p_max = cfg.max_obstacle_points, cfg.max_primitives
+    cand = 2 * m_max  # candidate points per primitive
+    n_prim = rng.integers(0, p_max + 1, n)
+    d = _element_distances(rng, n, p_max, cfg, radius)
+    b = rng.uniform(-math.pi, math.pi, (n, p_max))
+    spacing = rng.uniform(*cfg.point_spacing_m, (n, p_max))
+    is_circle = rng.uniform(size=(n, p_max)) < 0.5
+    rho = rng.uniform(*cfg.circle_radius_m, (n, p_max))
+    length = rng.uniform(*cfg.wall_length_m, (n, p_max))
+    phase = rng.uniform(0.0, 2 * math.pi, (n, p_max))
+    shift = rng.uniform(0.0, 1.0, (n, p_max))
+    moving = rng.uniform(size=(n, p_max)) < cfg.moving_fraction
+    speed = rng.uniform(0.0, cfg.obstacle_speed_max_m_s, (n, p_max)) * moving
+    course = rng.uniform(-math.pi, math.pi, (n, p_max))
+    j = np.arange(cand)[None, None, :]
+    dirn = np.stack([np.cos(b), np.sin(b)], -1)
+    # circles: points evenly around the surface
+    count_c = np.clip((2 * math.pi * rho / spacing).astype(int), 3, cand)
+    ang = phase[..., None] + j * (2 * math.pi / count_c[..., None])
+    centre = (d + rho)[..., None] * dirn
+    pc = centre[:, :, None] + rho[..., None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    # walls: points along a segment through the foot point, foot at a random position
+    count_w = np.clip((length / spacing).astype(int) + 1, 2, cand)
+    along = (j - shift[..., None] * (count_w[..., None] - 1)) * spacing[..., None]
+    tangent = np.stack([-np.sin(b), np.cos(b)], -1)
+    pw = (d[..., None, None] * dirn[:, :, None] + along[..., None] * tangent[:, :, None])
+    pts = np.where(is_circle[..., None, None], pc, pw)
+    count = np.where(is_circle, count_c, count_w)
+    valid = (j < count[..., None]) & (np.arange(p_max)[None, :, None] < n_prim[:, None, None])
+    vel = speed[..., None] * np.stack([np.cos(course), np.sin(course)], -1)
+    vel = np.broadcast_to(vel[:, :, None], pts.shape)
+    pts, vel, valid = (a.reshape(n, p_max * cand, *a.shape[3:]) for a in (pts, vel, valid))
+    d2 = np.where(valid, np.einsum("nij,nij->ni", pts, pts), np.inf)
+    order = np.argsort(d2, axis=1, kind="stable")[:, :m_max]
+    take = lambda a: np.take_along_axis(a, order[..., None], 1)  # noqa: E731
+    d2k = np.take_along_axis(d2, order, 1)
+    mask = (d2k < radius * radius).astype(float)
+    return take(pts) * mask[..., None], take(vel) * mask[..., None], mask
 
 
 def sample_scenes(rng: np.random.Generator, n: int, scene: SceneConfig,

@@ -84,28 +84,34 @@ class CommandLimits:
 
 @dataclass(frozen=True)
 class GaitConfig:
-    """Parameters of the trotting controller.
+    """Parameters of the trotting controller (defaults tuned for both robot types).
 
-    ``rate_hz`` control rate (the physics dt is separate, in ``PhysicsConfig``);
-    ``period_s`` trot cycle; ``duty`` stance fraction; ``swing_height`` m;
-    ``raibert_gain`` s (touchdown shift per m/s of velocity error); ``centripetal_gain``
-    scales the turning shift k·(h/g)·(v × ω) of the touchdown point (leans into turns); ``trim_gain`` 1/s and
-    ``trim_limit`` (m/s, m/s, rad/s) of the integral velocity trim; ``velocity_filter_s``
-    low-pass time constant of the measured velocity for the trim, ``raibert_filter_s`` the
-    (short) one for foot placement; ``level_gain`` m/m/rad-ish (1 = the
-    geometric correction) and ``level_rate_gain`` s on roll/pitch rates, ``level_integral_gain`` 1/s
-    and ``level_integral_limit`` rad of their integral (removes steady lean in turns); ``height_gain``
-    on the trunk height error; ``max_joint_speed`` rad/s clip of velocity targets.
-    Fall detection: tilt above ``fall_tilt`` rad or trunk below ``fall_height_fraction`` of
-    the standing height for ``fall_confirm_s``. Transitions: ``stand_up_s``, ``fold_s``,
-    ``stand_down_s``, ``recovery_damp_s``, ``recovery_retry_s``; ``upright_tilt`` rad is
-    the most tilt from which a stand-up is attempted; ``damp_kd`` N·m·s/rad in damp mode;
-    ``stop_speed`` below which (m/s, rad/s) a standing robot stops stepping, once its trim
-    (bled off with time constant ``trim_release_s`` when not walking) is below
-    ``stop_trim``; ``swing_arrive`` fraction of the swing at which the foot is over its
-    touchdown point (it then only descends); ``neutral_from_measured`` takes the Raibert
-    neutral point from the measured rather than the commanded velocity (much more stable);
-    ``stance_from_measured`` anchors each stance at the measured touchdown point.
+    Timing: ``rate_hz`` control rate (the physics dt is separate, ``PhysicsConfig``);
+    ``period_s`` trot cycle (s); ``duty`` stance fraction; ``swing_height`` m;
+    ``swing_arrive`` fraction of the swing at which the foot is over its touchdown point
+    (it then only descends).
+
+    Foot placement: ``raibert_gain`` s (touchdown shift per m/s of velocity error);
+    ``neutral_from_measured`` takes the Raibert neutral point from the measured rather than
+    the commanded velocity (much more stable); ``centripetal_gain`` scales the turning
+    shift k·(h/g)·(v × ω); ``stance_from_measured`` anchors each stance where the foot
+    actually landed; ``raibert_filter_s`` low-pass time constant (s) of the velocity used.
+
+    Velocity trim: ``trim_gain`` 1/s, ``trim_limit`` (m/s, m/s, rad/s), on the velocity
+    low-passed with ``velocity_filter_s``; bled off with ``trim_release_s`` when not walking.
+
+    Body: ``level_gain`` (dimensionless, on roll/pitch rad → foot height per m of lever),
+    ``level_rate_gain`` s on roll/pitch rates, ``level_integral_gain`` 1/s and
+    ``level_integral_limit`` rad of their integral (removes steady lean in turns);
+    ``height_gain`` on the trunk height error; ``max_joint_speed`` rad/s clip.
+
+    Falls and sequences: a fall is tilt above ``fall_tilt`` rad or the trunk below
+    ``fall_height_fraction`` of the standing height for ``fall_confirm_s`` s (watched in
+    stand and walk); ``auto_recovery`` starts ``recovery`` on a fall (else ``damp``);
+    durations ``stand_up_s``, ``fold_s``, ``stand_down_s``, ``recovery_damp_s``,
+    ``recovery_retry_s``; ``upright_tilt`` rad is the most tilt a stand-up is tried from;
+    ``damp_kd`` N·m·s/rad in damp. A standing robot stops stepping once its reference is
+    below ``stop_speed`` (m/s, rad/s) and its trim below ``stop_trim``.
     """
 
     rate_hz: float = 100.0
@@ -116,7 +122,7 @@ class GaitConfig:
     centripetal_gain: float = 0.5
     neutral_from_measured: bool = True
     stance_from_measured: bool = True
-    trim_gain: float = 3.0
+    trim_gain: float = 1.5
     trim_limit: tuple[float, float, float] = (0.6, 0.3, 0.8)
     velocity_filter_s: float = 0.2
     raibert_filter_s: float = 0.03
@@ -221,6 +227,7 @@ class GaitController:
         self.trim = np.zeros((n, 3))
         self.v_filt = np.zeros((n, 3))
         self.v_fast = np.zeros((n, 3))
+        self.v_ref_filt = np.zeros((n, 3))  # reference through the measurement's filter
         self.att_int = np.zeros((n, 2))
         self.phase = np.zeros(n)
         self.stepping = np.zeros(n, dtype=bool)
@@ -295,6 +302,7 @@ class GaitController:
     def _reset_gait(self, i: int):
         """Standing still on the neutral footprint, no trim, not stepping."""
         self.v_ref[i] = 0.0
+        self.v_ref_filt[i] = 0.0
         self.trim[i] = 0.0
         self.stepping[i] = False
         self.in_swing[i] = False
@@ -383,7 +391,10 @@ class GaitController:
         cfg = self.cfg
         self._slew(dt)
         walking = loco & (self.mode == Mode.WALK)
-        err = self.v_ref - self.v_filt
+        # Compare like with like: the reference delayed by the same low-pass as the
+        # measurement, so slewing does not wind the trim up (overshoot, oscillation).
+        self.v_ref_filt += (self.v_ref - self.v_ref_filt) * min(1.0, dt / cfg.velocity_filter_s)
+        err = self.v_ref_filt - self.v_filt
         moving = walking & self.stepping
         self.trim[moving] += cfg.trim_gain * err[moving] * dt
         self.trim = np.clip(self.trim, -np.asarray(cfg.trim_limit), np.asarray(cfg.trim_limit))
@@ -500,27 +511,28 @@ class GaitController:
                 q_des[i] = self.q_from[i] + (self.q_lie[i] - self.q_from[i]) * a
                 continue
             if mode == Mode.RECOVERY and self.stage[i] == 0:
-                # Damp first (limp fall), then stand up only if on the belly.
+                # Go limp first (ride the fall out), then fold.
                 kp[i] = 0.0
                 kd[i] = cfg.damp_kd
                 q_des[i] = obs.q[i]
                 if age >= cfg.recovery_damp_s:
-                    if tilt[i] < cfg.upright_tilt:
-                        self.stage[i] = 1
-                        self.mode_t0[i] = self.time
-                        self.q_from[i] = obs.q[i]
-                    else:
-                        self.error[i] = ERROR_NOT_UPRIGHT
-                        self.mode_t0[i] = self.time + cfg.recovery_retry_s - cfg.recovery_damp_s
+                    self._next_stage(i, obs)
                 continue
-            # stand-up (stage 0 fold, 1 rise) or recovery (stage 1 fold, 2 rise).
+            # stand-up: stage 0 fold, 1 rise; recovery: stage 1 fold, 2 rise.
             fold_stage = 0 if mode == Mode.STAND_UP else 1
             if self.stage[i] == fold_stage:
                 a = _smoothstep(np.asarray(age / cfg.fold_s))
                 q_des[i] = self.q_from[i] + (self.q_lie[i] - self.q_from[i]) * a
                 if age >= cfg.fold_s:
-                    self.stage[i] += 1
-                    self.mode_t0[i] = self.time
+                    if tilt[i] < cfg.upright_tilt:
+                        self._next_stage(i, obs)
+                    elif mode == Mode.RECOVERY:
+                        # On its side or back: no self-righting; go limp and try again later.
+                        self.error[i] = ERROR_NOT_UPRIGHT
+                        self.stage[i] = 0
+                        self.mode_t0[i] = self.time + cfg.recovery_retry_s - cfg.recovery_damp_s
+                    else:
+                        self._enter(i, Mode.DAMP)
             else:
                 a = _smoothstep(np.asarray(age / cfg.stand_up_s))
                 q_des[i] = self.q_lie[i] + (self.q_stand[i] - self.q_lie[i]) * a
@@ -529,7 +541,12 @@ class GaitController:
                         self.fallen[i] = False
                         self.error[i] = ERROR_NONE
                     self._enter(i, Mode.STAND)
-                    self.mode_t0[i] = self.time
+
+    def _next_stage(self, i: int, obs: BodyObservation):
+        """Advance robot i's sequence, starting the next stage from the measured joints."""
+        self.stage[i] += 1
+        self.mode_t0[i] = self.time
+        self.q_from[i] = obs.q[i]
 
     # ------------------------------------------------------------------ queries
     def mode_name(self, i: int) -> str:

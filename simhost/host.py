@@ -53,15 +53,53 @@ class SimConfig:
     driver: DriverConfig = field(default_factory=DriverConfig)
 
 
+class VelocityEstimator:
+    """Body velocity from displacement over a sliding window, like a real robot's state
+    estimator: a trotting trunk sways, so its instantaneous velocity is no feedback signal.
+
+    window_s: averaging window (s). Returns body-frame (vx, vy) m/s and yaw rate rad/s.
+    """
+
+    def __init__(self, window_s: float = 0.2) -> None:
+        self.window_s = window_s
+        self._history: list[tuple[float, float, float, float]] = []  # (t, x, y, yaw)
+
+    def update(self, t: float, x: float, y: float, yaw: float) -> tuple[float, float, float] | None:
+        history = self._history
+        if history and t <= history[-1][0]:
+            history.clear()  # time went backwards: a reset world
+        history.append((t, x, y, yaw))
+        while len(history) > 2 and t - history[1][0] >= self.window_s:
+            history.pop(0)
+        t0, x0, y0, yaw0 = history[0]
+        span = t - t0
+        if span < 1e-6:
+            return None
+        vx_w, vy_w = (x - x0) / span, (y - y0) / span
+        heading = yaw0 + 0.5 * _wrap(yaw - yaw0)  # mid-window heading
+        c, s = math.cos(heading), math.sin(heading)
+        return c * vx_w + s * vy_w, -s * vx_w + c * vy_w, _wrap(yaw - yaw0) / span
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
 class SimRobotDriver(RobotDriver):
     """One simulated robot behind the driver interface."""
 
     def __init__(self, session: Session, world: World, robot_id: str, config: DriverConfig) -> None:
         self._world = world
+        self._velocity = VelocityEstimator()
         super().__init__(session, robot_id, lambda: world.time, config)
 
     def read_state(self) -> RobotState:
         s = self._world.robot_state(self.robot_id)
+        estimate = self._velocity.update(s.sim_time, s.position[0], s.position[1], s.rpy[2])
+        body_velocity, yaw_rate = s.velocity, s.yaw_rate
+        if estimate is not None:
+            body_velocity = (estimate[0], estimate[1], s.velocity[2])
+            yaw_rate = estimate[2]
         return RobotState(
             robot_id=s.robot_id,
             sim_time_s=s.sim_time,
@@ -70,8 +108,8 @@ class SimRobotDriver(RobotDriver):
             position=s.position,
             quaternion=s.quaternion,
             rpy=s.rpy,
-            body_velocity=s.velocity,
-            yaw_rate=s.yaw_rate,
+            body_velocity=body_velocity,
+            yaw_rate=yaw_rate,
             foot_contacts=s.foot_contacts,
             joint_positions=s.joint_positions,
             joint_velocities=s.joint_velocities,

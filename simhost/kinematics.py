@@ -73,11 +73,23 @@ def inverse(p: np.ndarray, g: LegGeometry) -> np.ndarray:
     return np.stack((q0, q1, q2), axis=-1)
 
 
-def jacobian(q: np.ndarray, g: LegGeometry, eps: float = 1e-5) -> np.ndarray:
-    """Foot Jacobians d p / d q (N, 4, 3, 3) by central differences of ``forward``."""
-    cols = []
-    for j in range(3):
-        dq = np.zeros(q.shape[-1])
-        dq[j] = eps
-        cols.append((forward(q + dq, g) - forward(q - dq, g)) / (2.0 * eps))
-    return np.stack(cols, axis=-1)
+def jacobian(q: np.ndarray, g: LegGeometry) -> np.ndarray:
+    """Foot Jacobians d p / d q (N, 4, 3, 3) (rows x, y, z; columns hip, thigh, calf)."""
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    s1, c1 = np.sin(q1), np.cos(q1)
+    s12, c12 = np.sin(q1 + q2), np.cos(q1 + q2)
+    x = -g.l1 * s1 - g.l2 * s12
+    z = -g.l1 * c1 - g.l2 * c12
+    y = g.l_ab
+    s0, c0 = np.sin(q0), np.cos(q0)
+    jac = np.empty(q.shape[:-1] + (3, 3))
+    jac[..., 0, 0] = 0.0
+    jac[..., 1, 0] = -y * s0 - z * c0
+    jac[..., 2, 0] = y * c0 - z * s0
+    jac[..., 0, 1] = z
+    jac[..., 1, 1] = x * s0
+    jac[..., 2, 1] = -x * c0
+    jac[..., 0, 2] = -g.l2 * c12
+    jac[..., 1, 2] = -g.l2 * s12 * s0
+    jac[..., 2, 2] = g.l2 * s12 * c0
+    return jac

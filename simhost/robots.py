@@ -90,8 +90,8 @@ XG = RobotType(
     torque_limit=(23.7, 23.7, 35.5),
     armature=0.01,
     joint_damping=0.05,
-    kp=(50.0, 50.0, 50.0),
-    kd=(1.2, 1.2, 1.2),
+    kp=(80.0, 80.0, 80.0),
+    kd=(3.0, 3.0, 3.0),
 )
 
 # "XG Black" payload variant: about 50 % heavier, wider and lower, stronger motors.
@@ -113,8 +113,8 @@ XG_BLACK = RobotType(
     torque_limit=(35.0, 35.0, 55.0),
     armature=0.015,
     joint_damping=0.08,
-    kp=(80.0, 80.0, 80.0),
-    kd=(2.0, 2.0, 2.0),
+    kp=(120.0, 120.0, 120.0),
+    kd=(4.5, 4.5, 4.5),
 )
 
 ROBOT_TYPES: dict[str, RobotType] = {XG.name: XG, XG_BLACK.name: XG_BLACK}

@@ -21,7 +21,8 @@ from simhost.mjcf import GROUP_OBSTACLE, GROUP_TRUNK
 @dataclass(frozen=True)
 class ScanConfig:
     """``beams`` per revolution; ``range_max``/``range_min`` m; ``height_offset`` m above the
-    trunk centre; ``noise_std`` m of Gaussian range noise (0: exact), drawn from ``seed``."""
+    trunk centre; ``noise_std`` m of Gaussian range noise (0: exact), drawn from ``seed`` and the
+    scenario seed."""
 
     beams: int = 180
     range_max: float = 8.0
@@ -51,7 +52,7 @@ class Scanner:
     """Casts scans for the robots of one MuJoCo model."""
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, trunk_bodies: np.ndarray,
-                 config: ScanConfig | None = None):
+                 config: ScanConfig | None = None, world_seed: int = 0):
         self.cfg = config or ScanConfig()
         if self.cfg.beams < 1 or self.cfg.range_max <= 0:
             raise ValueError("scan needs beams ≥ 1 and range_max > 0")
@@ -63,7 +64,7 @@ class Scanner:
         self._geomgroup[[GROUP_OBSTACLE, GROUP_TRUNK]] = 1
         self._geomid = np.zeros(n, dtype=np.int32)
         self._dist = np.zeros(n, dtype=np.float64)
-        self._rng = np.random.default_rng(self.cfg.seed)
+        self._rng = np.random.default_rng((world_seed, self.cfg.seed))  # noise only
 
     def scan(self, i: int, sim_time: float) -> Scan:
         """Scan of robot i (index in the world) at the current physics state."""

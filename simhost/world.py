@@ -27,16 +27,26 @@ from simhost.scan import Scan, ScanConfig, Scanner
 
 logger = logging.getLogger(__name__)
 
+# Robots spawn this far (m) above their standing height so no foot starts inside the floor.
+SPAWN_CLEARANCE_M = 0.002
+
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """Everything that configures a world besides the scenario."""
+    """Everything that configures a world besides the scenario.
+
+    ``locomotion``: ``"legged"`` (default: real legs, real contacts, robots can fall) or
+    ``"kinematic"`` (for very large fleets only: each base is moved directly along its
+    slew-limited command, legs are animated by the same gait, contacts are detected but
+    do not push anything, nobody falls, battery drains at idle).
+    """
 
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     gait: GaitConfig = field(default_factory=GaitConfig)
     scan: ScanConfig = field(default_factory=ScanConfig)
     ground_truth: GroundTruthConfig = field(default_factory=GroundTruthConfig)
     battery: BatteryConfig = field(default_factory=BatteryConfig)
+    locomotion: str = "legged"
 
 
 @dataclass(frozen=True)
@@ -104,6 +114,9 @@ class World:
     def __init__(self, scenario: Scenario, config: WorldConfig | None = None):
         self.scenario = scenario
         self.cfg = config or WorldConfig()
+        if self.cfg.locomotion not in ("legged", "kinematic"):
+            raise ValueError(f"locomotion must be 'legged' or 'kinematic', got {self.cfg.locomotion!r}")
+        self.kinematic = self.cfg.locomotion == "kinematic"
         self.robot_ids: tuple[str, ...] = scenario.robot_ids
         self._index = {rid: i for i, rid in enumerate(self.robot_ids)}
         self.types = [robot_type(s.type) for s in scenario.robots]
@@ -115,11 +128,17 @@ class World:
         self.battery = BatteryBank(len(self.robot_ids), self.cfg.battery)
         self.dt = float(self.model.opt.timestep)
         self.steps_per_tick = max(1, round(1.0 / (self.cfg.gait.rate_hz * self.dt)))
+        if abs(self.steps_per_tick * self.dt * self.cfg.gait.rate_hz - 1.0) > 1e-6:
+            logger.warning("gait rate %.1f Hz is not a whole number of physics steps (dt %.4f s): "
+                           "running it at %.1f Hz", self.cfg.gait.rate_hz, self.dt,
+                           1.0 / (self.steps_per_tick * self.dt))
         self._steps = 0
+        self._contacts: np.ndarray | None = None
+        self._contacts_at = -1
         self._place_robots()
         self.gait.set_com_offset(self._standing_com())
         self._place_robots()
-        self.scanner = Scanner(self.model, self.data, self._trunk_body, self.cfg.scan)
+        self.scanner = Scanner(self.model, self.data, self._trunk_body, self.cfg.scan, scenario.seed)
         self.ground_truth = GroundTruth(self.model, scenario, self.cfg.ground_truth)
         self._servo = None
         self._obs = self._observe()
@@ -169,7 +188,7 @@ class World:
         for i, spec in enumerate(self.scenario.robots):
             x, y, yaw = spec.start
             a = self._root_qpos[i]
-            self.data.qpos[a : a + 3] = (x, y, self.types[i].stand_height + 0.002)
+            self.data.qpos[a : a + 3] = (x, y, self.types[i].stand_height + SPAWN_CLEARANCE_M)
             self.data.qpos[a + 3 : a + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
             self.data.qpos[self._joint_qpos[i]] = q_stand[i]
         self._move_obstacles(0.0)
@@ -212,6 +231,9 @@ class World:
         """Advance physics, gait controllers and moving obstacles by ``duration_s`` (s),
         rounded to whole physics steps."""
         n = max(0, int(round(duration_s / self.dt)))
+        if self.kinematic:
+            self._step_kinematic(n)
+            return
         m, d = self.model, self.data
         has_moving = bool(self._moving_mocap)
         for _ in range(n):
@@ -223,18 +245,57 @@ class World:
             self._steps += 1
             self.ground_truth.on_physics_step(self.time, d)
 
+    def _step_kinematic(self, n: int) -> None:
+        """Kinematic mode: per control tick move bases along their references, pose the
+        legs, then only detect contacts (no dynamics)."""
+        m, d = self.model, self.data
+        for _ in range(n):
+            self._steps += 1
+            if self._steps % self.steps_per_tick:
+                continue
+            tick_dt = self.steps_per_tick * self.dt
+            obs = self._kinematic_observation()
+            cmd = self.gait.update(self.time, tick_dt, obs)
+            self.battery.update(np.zeros((len(self.robot_ids), 12)), np.zeros((len(self.robot_ids), 12)), tick_dt)
+            v = self.gait.v_ref
+            yaw = roll_pitch_yaw(obs.rot)[:, 2] + v[:, 2] * tick_dt / 2.0
+            vx = np.cos(yaw) * v[:, 0] - np.sin(yaw) * v[:, 1]
+            vy = np.sin(yaw) * v[:, 0] + np.cos(yaw) * v[:, 1]
+            yaw_end = yaw + v[:, 2] * tick_dt / 2.0
+            a = self._root_qpos
+            d.qpos[a] += vx * tick_dt
+            d.qpos[a + 1] += vy * tick_dt
+            d.qpos[a + 2] = [t.stand_height for t in self.types]
+            d.qpos[a + 3] = np.cos(yaw_end / 2.0)
+            d.qpos[a + 4] = 0.0
+            d.qpos[a + 5] = 0.0
+            d.qpos[a + 6] = np.sin(yaw_end / 2.0)
+            dof = self._root_dof
+            d.qvel[dof], d.qvel[dof + 1], d.qvel[dof + 2] = vx, vy, 0.0
+            d.qvel[dof + 3], d.qvel[dof + 4], d.qvel[dof + 5] = 0.0, 0.0, v[:, 2]
+            d.qpos[self._joint_qpos] = cmd.q.reshape(-1, 12)
+            d.qvel[self._joint_dof] = cmd.dq.reshape(-1, 12)
+            self._move_obstacles(self.time)
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_collision(m, d)
+            self._contacts_at = -1  # contacts changed within this step
+            self.ground_truth.on_physics_step(self.time, d)
+            self.ground_truth.on_tick(self.time, d.qpos[a[:, None] + np.arange(3)], self.gait.fallen,
+                                      self._moving_positions())
+
+    def _kinematic_observation(self) -> BodyObservation:
+        """What the gait would measure if it tracked perfectly (kinematic mode)."""
+        obs = self._observe()
+        obs.contact = ~self.gait.in_swing
+        return obs
+
     def _observe(self) -> BodyObservation:
         d = self.data
         n = len(self.robot_ids)
         root = self._root_qpos[:, None] + np.arange(7)
         qroot = d.qpos[root]
         vroot = d.qvel[self._root_dof[:, None] + np.arange(6)]
-        contact = np.zeros(4 * n, dtype=bool)
-        if d.ncon:
-            g = d.contact.geom[: d.ncon]
-            feet = np.where(g[:, 0] == self._floor_geom, self._foot_of_geom[g[:, 1]],
-                            np.where(g[:, 1] == self._floor_geom, self._foot_of_geom[g[:, 0]], -1))
-            contact[feet[feet >= 0]] = True
+        contact = self._foot_contacts()
         return BodyObservation(
             pos=qroot[:, :3].copy(),
             rot=quat_to_rot(qroot[:, 3:7]),
@@ -242,7 +303,7 @@ class World:
             omega=vroot[:, 3:6].copy(),
             q=d.qpos[self._joint_qpos].reshape(n, 4, 3),
             dq=d.qvel[self._joint_dof].reshape(n, 4, 3),
-            contact=contact.reshape(n, 4),
+            contact=contact.copy(),
         )
 
     def _control_tick(self):
@@ -295,7 +356,7 @@ class World:
         dof = self._root_dof[i]
         v_world = d.qvel[dof : dof + 3]
         omega = d.qvel[dof + 3 : dof + 6]
-        contacts = self._observe_contacts(i)
+        contacts = tuple(bool(c) for c in self._foot_contacts()[i])
         return RobotState(
             robot_id=robot_id,
             sim_time=self.time,
@@ -313,17 +374,20 @@ class World:
             battery=self.battery.state(i),
         )
 
-    def _observe_contacts(self, i: int) -> tuple[bool, bool, bool, bool]:
+    def _foot_contacts(self) -> np.ndarray:
+        """(N,4) feet touching the floor now (cached per physics step)."""
+        if self._contacts_at == self._steps and self._contacts is not None:
+            return self._contacts
         d = self.data
-        flags = [False] * 4
-        for c in range(d.ncon):
-            g1, g2 = d.contact.geom[c]
-            other = g2 if g1 == self._floor_geom else g1 if g2 == self._floor_geom else -1
-            if other >= 0:
-                f = self._foot_of_geom[other]
-                if f // 4 == i and f >= 0:
-                    flags[f % 4] = True
-        return tuple(flags)  # type: ignore[return-value]
+        contact = np.zeros(4 * len(self.robot_ids), dtype=bool)
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            feet = np.where(g[:, 0] == self._floor_geom, self._foot_of_geom[g[:, 1]],
+                            np.where(g[:, 1] == self._floor_geom, self._foot_of_geom[g[:, 0]], -1))
+            contact[feet[feet >= 0]] = True
+        self._contacts = contact.reshape(-1, 4)
+        self._contacts_at = self._steps
+        return self._contacts
 
     def poses(self) -> np.ndarray:
         """(N,3) array of (x m, y m, yaw rad) of every robot, world frame."""

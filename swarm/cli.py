@@ -249,6 +249,57 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     ev.set_defaults(run=_eval)
 
 
+def _dash(args: argparse.Namespace) -> int:
+    from deploy.dashboard import DashOptions, main
+
+    return main(link_config_from(args), DashOptions(
+        refresh_hz=args.refresh, duration_s=args.duration, once=args.once, screen=args.screen,
+        width=args.width, scenario=args.scenario,
+    ))
+
+
+def _record(args: argparse.Namespace) -> int:
+    from deploy.recorder import main
+
+    scenario = load_scenario_from(args) if args.scenario else None
+    return main(link_config_from(args), args.output, args.duration, scenario=scenario)
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from deploy.plots import main
+
+    for path in main(args.recording, args.output, args.scenario):
+        print(path)
+    return 0
+
+
+def _add_tool_verbs(sub: argparse._SubParsersAction) -> None:
+    dash = sub.add_parser("dash", help="console dashboard of a running fleet")
+    dash.add_argument("--refresh", type=float, default=5.0, metavar="HZ")
+    dash.add_argument("--duration", type=float, metavar="S", help="exit after S seconds")
+    dash.add_argument("--once", action="store_true", help="print one frame and exit")
+    dash.add_argument("--screen", action="store_true", help="use the alternate screen")
+    dash.add_argument("--width", type=int, metavar="COLS")
+    dash.add_argument("--scenario", metavar="SPEC", help="scenario whose map gives obstacle distances")
+    add_connection_flags(dash)
+    dash.set_defaults(run=_dash)
+
+    record = sub.add_parser("record", help="record every fleet message to MCAP")
+    record.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap")
+    record.add_argument("--duration", type=float, metavar="S")
+    record.add_argument("--scenario", metavar="SPEC", help="store this scenario in the file (for plots)")
+    record.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE")
+    record.add_argument("--seed", type=int)
+    add_connection_flags(record)
+    record.set_defaults(run=_record)
+
+    plot = sub.add_parser("plot", help="PNGs from an MCAP recording")
+    plot.add_argument("recording", type=Path, metavar="RUN.mcap")
+    plot.add_argument("-o", "--output", type=Path, required=True, metavar="DIR")
+    plot.add_argument("--scenario", metavar="SPEC", help="scenario for obstacles (default: from the file)")
+    plot.set_defaults(run=_plot)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks that write JSON")
     kinds = bench.add_subparsers(dest="bench", required=True, metavar="KIND")
@@ -272,7 +323,7 @@ def _add_router(sub: argparse._SubParsersAction) -> None:
     router.set_defaults(run=_router)
 
 
-VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_bench, _add_router]
+VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_tool_verbs, _add_bench, _add_router]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -129,27 +129,31 @@ class FakeFleet:
         nearest = self.distances(t)
         for robot in self.robots.values():
             x, y, yaw, v, err = robot.pose(t)
-            h = max(-0.2, min(2.0, nearest[robot.robot_id] - SAFETY_M - 0.5)) if math.isfinite(nearest[robot.robot_id]) else 2.0
+            gap = nearest[robot.robot_id] - SAFETY_M  # a plausible h: margin over the safety distance
+            h = max(-0.2, min(2.0, gap - 0.5)) if math.isfinite(gap) else 2.0
             deadlock = robot.index == 1 and int(t) % 5 == 4
-            if deadlock and int(t * AGENT_HZ) % 50 == 40:
+            if deadlock and int(t * AGENT_HZ) % 50 == 40:  # the first agent step of the jam
                 robot.deadlocks += 1
+            resolved = robot.deadlocks - 1 if deadlock else robot.deadlocks
             pubs = robot.pubs
+            tick = self.tick if self.args.lockstep else -1
             pubs["scan"].publish(Scan(
                 robot.robot_id, t, -math.pi, 2 * math.pi / SCAN_BEAMS, SCAN_RANGE_M,
                 tuple(min(SCAN_RANGE_M, 3.0 + 2.0 * abs(math.sin(k + t))) for k in range(SCAN_BEAMS)),
             ))
-            pubs["cmd"].publish(Command(robot.robot_id, "walk", v, 0.0, 0.0, self.tick if self.args.lockstep else -1, t))
+            pubs["cmd"].publish(Command(robot.robot_id, "walk", v, 0.0, 0.0, tick, t))
             pubs["astate"].publish(AgentState(
                 robot.robot_id, t, (x, y, yaw, v), (v * math.cos(yaw), v * math.sin(yaw)),
-                (x, y, yaw, v) if robot.index == 0 else None, tick=self.tick if self.args.lockstep else -1,
+                (x, y, yaw, v) if robot.index == 0 else None, tick=tick,
             ))
             pubs["plan"].publish(Plan(
                 robot.robot_id, t, 0.1, tuple((x + v * 0.1 * k, y, yaw, v) for k in range(11)),
             ))
             pubs["status"].publish(AgentStatus(
                 robot.robot_id, t, "analytic", err, 10.0 * err * err, 0.0, False, h, h < FILTER_ACTIVE_H,
-                0.05 if h < FILTER_ACTIVE_H else 0.0, deadlock, robot.deadlocks, robot.deadlocks, 2.0 + robot.index * 0.3,
-                0.1, 3.0, neighbours=len(self.robots) - 1, rejected={"not_finite": robot.index},
+                0.05 if h < FILTER_ACTIVE_H else 0.0, deadlock, robot.deadlocks, resolved,
+                2.0 + robot.index * 0.3, 0.1, 3.0, neighbours=len(self.robots) - 1,
+                rejected={"not_finite": robot.index},
             ))
         self.world.publish(WorldStatus(
             t, self.tick, len(self.robots), 0, 0,
@@ -167,7 +171,8 @@ def start(workers, port: int, fleet: str, *args: str):
     proc = workers.start("fake_fleet.py", "--port", port, "--fleet", fleet, *args)
     line = proc.stdout.readline()
     if line.strip() != "ready":
-        raise RuntimeError(f"fake fleet did not start: {line!r} {proc.stderr.read() if proc.poll() is not None else ''}")
+        errors = proc.stderr.read() if proc.poll() is not None else ""
+        raise RuntimeError(f"fake fleet did not start: {line!r} {errors}")
     return proc
 
 

@@ -21,7 +21,8 @@ from deploy.dashboard import (
     COLUMNS, OFFLINE, ONLINE, STALE, DashOptions, DashSnapshot, FleetRow, FleetWatch, RobotRow, render,
     select_columns, table_width,
 )
-from swarmlink import Session, loopback
+from deploy.load import load_scenario
+from swarmlink import Header, Received, Session, loopback
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,7 +38,7 @@ def _row(robot_id: str, link: str, **values) -> RobotRow:
         mode="walk", error=0, position=(1.25, -2.5), heading=0.5, speed=0.42, formation_error_m=0.13,
         nearest_robot_m=1.31, nearest_obstacle_m=2.2, h=0.37, filter="analytic", filter_active=True,
         deadlock=False, deadlocks_detected=2, deadlocks_resolved=2, mpc_solve_ms=3.4, at_goal=False,
-        age_s=0.02, state_rate_hz=50.0, agent_rate_hz=10.0, rejected=1,
+        age_s=0.02, latency_s=0.0012, state_rate_hz=50.0, agent_rate_hz=10.0, rejected=1,
     )
     full.update(values)
     return RobotRow(robot_id, link, **full)
@@ -52,7 +53,7 @@ SNAPSHOT = DashSnapshot(
     ),
     fleet=FleetRow(robots_online=1, robots_known=3, collisions=0, falls=1, min_separation_m=0.71,
                    min_clearance_m=0.44, mean_formation_error_m=0.125, sim_time_s=12.3, real_time_factor=0.98,
-                   world_link=ONLINE),
+                   world_link=ONLINE, rejected_here=2),
     clock="21:00:00",
 )
 
@@ -71,9 +72,10 @@ def test_render_wide_shows_every_column_and_the_fleet_line():
         assert column.header in text
     assert "fleet lab" in text and "online 1/3" in text and "falls 1" in text
     assert "min sep 0.71 m" in text and "clearance 0.44 m" in text and "sim 12.3 s" in text and "RTF 0.98" in text
-    assert "form err 0.125 m" in text
+    assert "form err 0.125 m" in text and "rejected here 2" in text
     r1, r2, r10 = line_of(lines, "r1"), line_of(lines, "r2"), line_of(lines, "r10")
     assert "online" in r1 and "1.2, -2.5" in r1 and "1.31" in r1 and "ACT" in r1 and "ok 2/2" in r1
+    assert r1.split()[-3:] == ["50/10", "1.2", "1"]  # rates, latency (ms), rejected
     assert "stale" in r2 and "JAM 3/2" in r2 and "-0.05" in r2
     assert "offline" in r10
     assert "hidden" not in text
@@ -113,6 +115,22 @@ def test_refresh_below_4_hz_is_refused():
         DashOptions(refresh_hz=2.0)
 
 
+def test_rate_counts_arrivals_in_the_window():
+    rates = dashboard._Rates(window_s=2.0)
+    header = Header("swarm.AgentStatus", 1, 0, 0.0, "agent-r1", 7)
+    for k in range(31):  # 10 Hz for 3 s
+        rates.note(Received("k", None, header, 100.0 + 0.1 * k))
+    assert rates.rate("k", 103.0) == pytest.approx(10.0, abs=0.6)
+    assert rates.rate("k", 106.0) == 0.0  # it stopped
+    assert rates.rate("other", 103.0) is None
+
+
+def test_obstacle_distance_from_the_scenario_map():
+    distance = dashboard.obstacle_distance("corridor")
+    assert 0.0 < distance((0.0, 0.0)) < 2.0  # in the corridor, walls on both sides
+    assert distance((0.0, 3.0)) < 0.0  # inside a wall block
+
+
 # ----------------------------------------------------------------- collection (real Zenoh)
 def wait_snapshot(watch: FleetWatch, predicate, timeout_s: float) -> DashSnapshot:
     deadline = time.monotonic() + timeout_s
@@ -132,12 +150,14 @@ def test_fleet_watch_follows_joins_and_leaves(workers, port, fleet):
     fake_fleet.start(workers, port, fleet, "--robots", "3", "--duration", "15", "--join", "r4@1.0", "--leave", "r2@2.0")
     with Session(loopback(free_port(), (port,), fleet=fleet), "test-dash") as session:
         with FleetWatch(session, DashOptions()) as watch:
-            snap = wait_snapshot(watch, lambda s: {"r1", "r3"} <= {r.robot_id for r in s.robots if r.link == ONLINE}
-                                 and s.fleet.sim_time_s is not None, 10.0)
+            complete = lambda s: s.fleet.sim_time_s is not None and {"r1", "r3"} <= {  # noqa: E731
+                r.robot_id for r in s.robots if r.link == ONLINE and r.mode is not None and r.h is not None}
+            snap = wait_snapshot(watch, complete, 10.0)
             r1 = rows(snap)["r1"]
             assert r1.link == ONLINE and r1.mode == "walk" and r1.position is not None
             assert r1.nearest_robot_m is not None and r1.nearest_robot_m > 1.0  # the wedge spacing is 1.2 m
             assert r1.h is not None and r1.deadlocks_detected is not None and r1.state_rate_hz > 0
+            assert 0.0 <= r1.latency_s < 5.0  # one host, one clock: arrival after sending
             assert snap.fleet.collisions == 0 and snap.fleet.min_separation_m is not None
             snap = wait_snapshot(watch, lambda s: rows(s).get("r4", RobotRow("r4", OFFLINE)).link == ONLINE, 10.0)
             assert rows(snap)["r4"].link == ONLINE, snap
@@ -156,12 +176,25 @@ def test_once_prints_one_frame(workers, port, fleet, capsys):
     assert any(f"fleet {fleet}" in line for line in lines)
 
 
+@pytest.mark.integration
+def test_run_attached_on_an_open_session_stops_when_told(workers, port, fleet, capsys):
+    fake_fleet.start(workers, port, fleet, "--robots", "2", "--duration", "15")
+    end = time.monotonic() + 2.0
+    with Session(loopback(free_port(), (port,), fleet=fleet), "launcher") as session:
+        dashboard.run_attached(session, until=lambda: time.monotonic() > end, options=DashOptions(width=120),
+                               scenario=load_scenario("corridor"))
+        assert not session.closed  # the caller's session stays the caller's
+    lines = capsys.readouterr().out.splitlines()  # not a terminal: rich prints the last frame
+    assert "online" in line_of(lines, "r1") and any("obst: scenario map" in line for line in lines)
+
+
 # ----------------------------------------------------------------- a real terminal
 class Tmux:
-    """A private tmux server (its own socket) holding one detached session."""
+    """A private tmux server (its own socket, in the test's folder) holding one detached
+    session."""
 
-    def __init__(self, name: str) -> None:
-        self.base = ["tmux", "-L", f"swarm-test-{name}"]
+    def __init__(self, name: str, folder: Path) -> None:
+        self.base = ["tmux", "-S", str(folder / "tmux.sock")]
         self.target = name
 
     def run(self, *args: str) -> str:
@@ -191,14 +224,14 @@ def row_says(lines: list[str], robot_id: str, word: str) -> bool:
 
 @pytest.mark.integration
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="tmux is not installed (apt-get install -y tmux)")
-def test_dashboard_in_a_real_terminal(workers, port, fleet):
+def test_dashboard_in_a_real_terminal(workers, port, fleet, tmp_path):
     fake_fleet.start(workers, port, fleet, "--robots", "3", "--duration", "20", "--join", "r4@2.0", "--leave", "r2@4.0")
     code = (
         "from swarmlink import loopback; from deploy.dashboard import main, DashOptions; "
         f"main(loopback({free_port()}, ({port},), fleet={fleet!r}), DashOptions(duration_s=15))"
     )
     command = f"cd {shlex.quote(str(REPO))} && {shlex.quote(sys.executable)} -c {shlex.quote(code)}; sleep 30"
-    tmux = Tmux(fleet)
+    tmux = Tmux(fleet, tmp_path)
     try:
         tmux.start(command, 120, 30)
         # a person sees every robot come online, with its numbers, under a fleet line
@@ -222,7 +255,8 @@ def test_dashboard_in_a_real_terminal(workers, port, fleet):
         screen = "\n".join(lines)
         assert "hidden: mode" in screen, screen
         assert all(len(line) <= 60 for line in lines)
-        assert all(row_says(lines, r, "online") for r in ("r1", "r3", "r4")) and row_says(lines, "r2", "offline"), screen
+        assert all(row_says(lines, r, "online") for r in ("r1", "r3", "r4")), screen
+        assert row_says(lines, "r2", "offline"), screen
         header = next(line for line in lines if line.split()[:2] == ["robot", "link"])
         assert "near m" in header and " h " in f"{header} "
     finally:

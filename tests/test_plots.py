@@ -9,6 +9,7 @@ import pytest
 import fake_fleet
 from conftest import free_port
 from deploy import plots, recorder
+from deploy.load import load_scenario
 from swarmlink import Session, loopback
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -41,13 +42,15 @@ def test_plots_from_a_recording(workers, port, fleet, tmp_path):
     assert bare.shape != drawn.shape or not np.allclose(bare, drawn)
 
 
-def test_scenario_name_comes_from_the_recording_metadata(port, fleet, tmp_path):
-    path = tmp_path / "meta.mcap"
+def test_scenario_comes_from_the_recording(port, fleet, tmp_path):
+    stored = load_scenario("obstacle-field", {"robots": "3"}, seed=4)
     with Session(loopback(port, fleet=fleet), "test") as session:
-        with recorder.Recorder(session, path, metadata={"scenario": "corridor"}):
-            pass
-    scenario = plots.scenario_of(path, None)
-    assert scenario is not None and scenario.name.startswith("corridor")
+        recorder.Recorder(session, tmp_path / "named.mcap", metadata={"scenario": "corridor"}).close()
+        recorder.Recorder(session, tmp_path / "stored.mcap", scenario=stored).close()
+    named = plots.scenario_of(tmp_path / "named.mcap", None)
+    assert named is not None and named.name.startswith("corridor")
+    assert plots.scenario_of(tmp_path / "stored.mcap", None) == stored  # the resolved scenario, exactly
+    assert plots.scenario_of(tmp_path / "stored.mcap", "corridor").name.startswith("corridor")  # argument wins
 
 
 def test_min_separation_series_is_the_closest_pair():
@@ -71,6 +74,25 @@ def test_a_robot_only_counts_while_it_is_recorded():
         run.paths["c"].append((0.1 * k, 0.5, 0.0))
     t, d = plots.min_separation_series(run, 0.1)
     assert np.allclose(d[t <= 0.2 + 1e-9], 0.5) and np.allclose(d[t > 0.2 + 1e-9], 3.0)
+
+
+def test_active_spans_merge_consecutive_samples():
+    t = np.arange(8) * 0.1
+    active = np.array([False, True, True, False, False, True, True, True])
+    spans = plots.active_spans(t, active)
+    assert len(spans) == 2
+    assert spans[0] == pytest.approx((0.1, 0.2)) and spans[1] == pytest.approx((0.5, 0.3))
+    assert plots.active_spans(t, np.zeros(8, dtype=bool)) == []
+
+
+def test_formation_shape_edges():
+    ids = ["r1", "r2", "r3"]
+    assert plots._shape_edges(None, None, ids) == []  # separate goals: nothing to connect
+    assert plots._shape_edges(None, "r1", ids) == [("r1", "r2"), ("r1", "r3")]
+    corridor = load_scenario("corridor")
+    topology = {tuple(sorted((i, j))) for i, nbrs in corridor.formation.topology.items() for j in nbrs}
+    assert set(plots._shape_edges(corridor, None, ids)) == topology and topology
+    assert plots._shape_edges(load_scenario("circle-swap"), "r1", ids) == []
 
 
 def test_missing_recording_is_a_clear_error(tmp_path):

@@ -4,7 +4,11 @@ fake fleet over Zenoh read back with the standard ``mcap`` reader."""
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -19,6 +23,7 @@ from link_worker import SAMPLES
 from swarmlink import Keys, loopback
 from swarmlink.messages import MESSAGE_TYPES
 
+REPO = Path(__file__).resolve().parents[1]
 jsonschema = pytest.importorskip("jsonschema")
 
 
@@ -57,7 +62,8 @@ def record(workers, port, fleet, path: Path, seconds: float, metadata=None, *fle
 @pytest.mark.integration
 def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
     path = tmp_path / "run.mcap"
-    record(workers, port, fleet, path, 2.0, {"scenario": "corridor"}, "--join", "r4@0.5", "--leave", "r2@1.0")
+    record(workers, port, fleet, path, 2.0, {"scenario": "corridor"},
+           "--join", "r4@0.5", "--leave", "r2@1.0", "--lockstep")
 
     with open(path, "rb") as stream:
         reader = make_reader(stream)
@@ -71,7 +77,9 @@ def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
             for kind, topics in (("robots", ("state", "scan", "cmd")), ("agents", ("state", "plan", "status"))):
                 for topic in topics:
                     assert f"swarm/{fleet}/{kind}/{robot}/{topic}" in channels
-        assert f"swarm/{fleet}/world/status" in channels
+        assert f"swarm/{fleet}/world/status" in channels and f"swarm/{fleet}/world/tick" in channels
+        by_schema = {summary.schemas[c.schema_id].name for c in channels.values()}
+        assert by_schema == {t.SCHEMA for t in RECORDED_TYPES}  # every type was heard and written
 
         counts: Counter[str] = Counter()
         validators = {sid: jsonschema.Draft202012Validator(json.loads(s.data)) for sid, s in summary.schemas.items()}
@@ -98,6 +106,31 @@ def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
     rebuilt = list(recorder.read_recording(path, {"swarm.AgentState"}))
     assert rebuilt and all(type(r.message).__name__ == "AgentState" for r in rebuilt)
     assert isinstance(rebuilt[0].message.state, tuple) and len(rebuilt[0].message.state) == 4
+
+
+def test_sigterm_finishes_a_valid_file(port, fleet, tmp_path):
+    path = tmp_path / "term.mcap"
+    code = (
+        "import pathlib; from swarmlink import loopback; from deploy import recorder; "
+        "print('start', flush=True); "
+        f"recorder.main(loopback({port}, fleet={fleet!r}), pathlib.Path({str(path)!r}), 30.0)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "start"
+        deadline = time.monotonic() + 10.0
+        while not path.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and len(summary.schemas) == len(RECORDED_TYPES)
 
 
 def test_stop_event_finishes_a_valid_file(port, fleet, tmp_path):

@@ -29,6 +29,18 @@ def test_leg_ik_inverts_fk_for_both_types():
     assert np.all(np.isfinite(kinematics.inverse(far, geom)))
 
 
+def test_analytic_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(4)
+    geom = kinematics.LegGeometry.from_types([XG, XG_BLACK])
+    q = rng.uniform(-1.0, 1.0, (2, 4, 3))
+    jac = kinematics.jacobian(q, geom)
+    for j in range(3):
+        dq = np.zeros(3)
+        dq[j] = 1e-6
+        fd = (kinematics.forward(q + dq, geom) - kinematics.forward(q - dq, geom)) / 2e-6
+        assert np.allclose(jac[..., j], fd, atol=1e-8)
+
+
 def _mean_velocity(w: World, rid: str, seconds: float, step: float = 0.05) -> tuple[float, float, float]:
     """Body-frame mean (vx, vy) m/s and yaw rate rad/s from actual displacement."""
     i = w.index(rid)
@@ -68,20 +80,43 @@ def test_random_command_tracking_meets_target_on_a_short_bench():
     assert report["tracking_error_radps"] <= 0.05
 
 
-def test_shove_is_detected_as_a_fall_and_recovered():
+def test_shove_is_detected_as_one_fall():
     with _world(RobotSpec("a")) as w:
         w.set_command("a", "walk", 0.0, 0.0, 0.0)
         w.step(1.0)
-        w.push("a", (0.0, 6.0, 0.0))
+        assert w.robot_state("a").error == "none"
+        w.push("a", (0.0, 4.0, 0.0))  # a hard sideways shove knocks it over
         w.step(1.0)
         s = w.robot_state("a")
         assert s.error == "fallen" and s.mode == "recovery"
-        assert w.ground_truth_summary().falls == 1
-        w.step(5.0)
+        w.step(4.0)
+        summary = w.ground_truth_summary()
+    assert summary.falls == 1  # one episode, one fall, however long it lies there
+    assert summary.fall_events[0].robot == "a" and 1.0 < summary.fall_events[0].time < 1.5
+
+
+def test_recovery_stands_a_robot_up_from_its_belly():
+    with _world(RobotSpec("a")) as w:
+        w.set_command("a", "damp")
+        w.step(1.5)
+        w.set_command("a", "recovery")
+        w.step(1.0)
+        assert w.robot_state("a").mode == "recovery"
+        w.step(3.5)
         s = w.robot_state("a")
         assert s.mode == "stand" and s.error == "none"
         assert abs(s.position[2] - XG.stand_height) < 0.02
-        assert w.ground_truth_summary().falls == 1  # one episode, one fall
+
+
+def test_robot_on_its_back_reports_not_upright():
+    with _world(RobotSpec("a")) as w:
+        w.set_command("a", "walk", 0.0, 0.0, 0.0)
+        w.step(1.0)
+        w.push("a", (0.0, -6.0, 0.0))
+        w.step(3.0)
+        s = w.robot_state("a")
+    assert abs(s.rpy[0]) > 2.0  # upside down
+    assert s.mode == "recovery" and s.error == "not-upright"
 
 
 def test_damp_collapses_and_stand_up_recovers():

@@ -12,7 +12,7 @@ from deploy.scenario import Box, Cylinder, MovingObstacle, RobotSpec, Scenario
 from deploy.scenario import World as Arena
 from simhost.mjcf import scenario_xml
 from simhost.robots import XG, XG_BLACK
-from simhost.world import World, moving_obstacle_xy
+from simhost.world import World, WorldConfig, moving_obstacle_xy
 
 
 def _scenario(*robots: RobotSpec, **arena) -> Scenario:
@@ -107,3 +107,19 @@ def test_moving_obstacle_follows_its_waypoints():
         w.step(2.0)
         body = w.model.body("moving/0").id
         assert w.data.xpos[body][:2] == pytest.approx((1.0, 0.0), abs=0.01)
+
+
+def test_kinematic_mode_is_opt_in_and_moves_bases_directly():
+    assert WorldConfig().locomotion == "legged"
+    with pytest.raises(ValueError):
+        World(_scenario(RobotSpec("a")), WorldConfig(locomotion="teleport"))
+    sc = _scenario(RobotSpec("a"), RobotSpec("b", start=(1.5, 0.0, math.pi)), walls=False)
+    with World(sc, WorldConfig(locomotion="kinematic")) as w:
+        for rid in ("a", "b"):
+            w.set_command(rid, "walk", 0.5, 0.0, 0.0)
+        w.step(3.0)
+        s = w.robot_state("a")
+        summary = w.ground_truth_summary()
+    assert s.velocity[0] == pytest.approx(0.5, abs=1e-6)
+    assert s.position[2] == pytest.approx(XG.stand_height)
+    assert summary.robot_robot_collisions >= 1  # they pass through each other, contact counted

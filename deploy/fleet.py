@@ -1,0 +1,675 @@
+"""Fleet files (TOML, format version 1): which robot runs where, and how it connects.
+
+A fleet file names the fleet namespace and the scenario, where the simulator runs (if
+any), and for every robot its host, its driver (``simhost`` or a named hardware driver),
+its connection settings and its controller. Settings cascade, most specific first::
+
+    [robots.<id>]  >  [types.<robot type>]  >  [all]  >  built-in defaults
+
+Tables (``link``, ``controller_overrides``) merge key by key; lists replace. The robot
+type comes from the scenario (``RobotSpec.type``), never from the fleet file.
+
+Errors are :class:`FleetError` (a :class:`deploy.scenario_file.ScenarioError`) and read
+``lab.toml:14: robots.r2.link.mode: unknown mode 'peers' (valid: peer, client, router)``;
+the line locator and the strict table reader are the scenario file's own.
+
+``agent_command`` / ``sim_command`` give the exact ``swarm`` command lines for a host;
+``agent_config`` builds the agent's :class:`agent.process.AgentConfig` directly (for
+``swarm agent --fleet-file``); ``link_env`` gives the ``SWARM_*`` environment for a
+systemd ``EnvironmentFile``. The format is documented in ``docs/deployment.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+from deploy.scenario import Scenario
+from deploy.scenario_file import ScenarioError, _Locator, _Table
+from swarmlink.config import (
+    ENV_CONFIG, ENV_CONNECT, ENV_FLEET, ENV_LISTEN, ENV_MODE, ENV_MULTICAST, MODES,
+    LinkConfig, LinkConfigError, check_name,
+)
+
+__all__ = [
+    "FLEET_FORMAT_VERSION",
+    "SIMHOST",
+    "CONTROLLERS",
+    "FleetError",
+    "LinkSettings",
+    "Level",
+    "SimDeployment",
+    "HardwareDriver",
+    "Fleet",
+    "RobotDeployment",
+    "load_fleet",
+    "parse_fleet_text",
+    "resolve",
+    "resolve_all",
+    "agent_command",
+    "sim_command",
+    "driver_command",
+    "agent_config",
+    "link_config",
+    "link_env",
+    "env_file_text",
+    "describe",
+    "profile_path",
+    "profiles",
+]
+
+FLEET_FORMAT_VERSION = 1
+SIMHOST = "simhost"
+CONTROLLERS = ("sapie", "analytic", "nominal")
+DEFAULT_HOST = "localhost"
+DEFAULT_CONTROLLER = "analytic"
+_PROFILE_PACKAGE = "deploy"
+_PROFILE_DIR = "profiles"
+_DRIVER_NAME = re.compile(r"^[a-z0-9_-]{1,32}$")
+# Controller keys with their own field in the fleet file (or their own CLI flag).
+_RESERVED_OVERRIDES = {"safety_filter": "controller"}
+
+
+class FleetError(ScenarioError):
+    """A fleet file that cannot be used; ``str(err)`` is ``file:line: field: reason``."""
+
+
+# ------------------------------------------------------------------ data classes
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """Connection settings of one cascade level; ``None``: not set at this level.
+
+    ``mode``: Zenoh mode. ``connect``/``listen``: Zenoh endpoints (``tcp/10.0.0.2:7447``).
+    ``multicast``: multicast scouting. ``profile``: a profile name from ``deploy/profiles``
+    (``lan-peer``); ``config``: a Zenoh json5 file (absolute, or relative to the fleet file).
+    At most one of ``profile``/``config`` per level; a more specific level's choice wins.
+    """
+
+    mode: str | None = None
+    connect: tuple[str, ...] | None = None
+    listen: tuple[str, ...] | None = None
+    multicast: bool | None = None
+    profile: str | None = None
+    config: Path | None = None
+
+    def over(self, base: "LinkSettings") -> "LinkSettings":
+        """These settings on top of ``base`` (a set profile/config replaces both)."""
+        zenoh_file = {"profile": self.profile, "config": self.config}
+        if self.profile is None and self.config is None:
+            zenoh_file = {"profile": base.profile, "config": base.config}
+        return LinkSettings(
+            mode=self.mode if self.mode is not None else base.mode,
+            connect=self.connect if self.connect is not None else base.connect,
+            listen=self.listen if self.listen is not None else base.listen,
+            multicast=self.multicast if self.multicast is not None else base.multicast,
+            **zenoh_file,
+        )
+
+
+@dataclass(frozen=True)
+class Level:
+    """One cascade level (``[all]``, ``[types.X]`` or ``[robots.ID]``); ``None``: unset."""
+
+    host: str | None = None
+    driver: str | None = None
+    controller: str | None = None
+    deadlock_resolution: bool | None = None
+    link: LinkSettings = field(default_factory=LinkSettings)
+    controller_overrides: Mapping[str, Any] = field(default_factory=dict)
+    line: int | None = None  # where the level's table starts in the file
+
+
+@dataclass(frozen=True)
+class SimDeployment:
+    """Where ``swarm sim`` runs and how it connects (``[sim]``)."""
+
+    host: str = DEFAULT_HOST
+    link: LinkSettings = field(default_factory=LinkSettings)
+
+
+@dataclass(frozen=True)
+class HardwareDriver:
+    """A named hardware driver (``[drivers.NAME]``): the program that stands in for
+    ``swarm sim`` on the robot's own computer. ``command``: argv, ``{robot}`` is replaced
+    by the robot id; it reads its connection from the ``SWARM_*`` environment."""
+
+    name: str
+    command: tuple[str, ...]
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class Fleet:
+    """A parsed, checked fleet file. ``scenario``: the resolved scenario every process of
+    the fleet loads; ``scenario_args``: the ``SCENARIO [-p k=v]… [--seed N]`` arguments
+    that load it."""
+
+    source: Path
+    version: int
+    name: str
+    scenario_spec: str
+    params: Mapping[str, str]
+    seed: int | None
+    lockstep: bool
+    scenario: Scenario
+    sim: SimDeployment | None
+    drivers: Mapping[str, HardwareDriver]
+    all: Level
+    types: Mapping[str, Level]
+    robots: Mapping[str, Level]
+
+    @property
+    def scenario_args(self) -> tuple[str, ...]:
+        args = [self.scenario_spec]
+        for key, value in self.params.items():
+            args += ["-p", f"{key}={value}"]
+        if self.seed is not None:
+            args += ["--seed", str(self.seed)]
+        return tuple(args)
+
+
+@dataclass(frozen=True)
+class RobotDeployment:
+    """One robot's effective settings after the cascade (robot > type > all > defaults).
+
+    ``config_file``: the Zenoh json5 file the profile or config names (absolute).
+    ``controller_overrides``: ControllerConfig keys set by the fleet file (validated).
+    """
+
+    robot_id: str
+    robot_type: str
+    host: str
+    driver: str
+    controller: str
+    deadlock_resolution: bool
+    mode: str
+    connect: tuple[str, ...]
+    listen: tuple[str, ...]
+    multicast: bool | None
+    profile: str | None
+    config_file: Path | None
+    controller_overrides: Mapping[str, Any]
+
+    @property
+    def simulated(self) -> bool:
+        return self.driver == SIMHOST
+
+
+# ------------------------------------------------------------------- profiles
+
+
+def profiles() -> dict[str, Path]:
+    """Name -> path of every Zenoh profile shipped in ``deploy/profiles/``."""
+    folder = resources.files(_PROFILE_PACKAGE).joinpath(_PROFILE_DIR)
+    if not folder.is_dir():
+        return {}
+    return {
+        entry.name[: -len(".json5")]: Path(str(entry))
+        for entry in sorted(folder.iterdir(), key=lambda e: e.name)
+        if entry.name.endswith(".json5")
+    }
+
+
+def profile_path(name: str) -> Path:
+    """The json5 file of the shipped profile ``name``; ValueError naming the valid ones."""
+    known = profiles()
+    if name not in known:
+        raise ValueError(f"unknown profile {name!r} (valid: {', '.join(known) or 'none shipped'})")
+    return known[name]
+
+
+# ------------------------------------------------------------------- the reader
+
+
+def _read_link(t: _Table, base_dir: Path) -> LinkSettings:
+    mode = t.string("mode", None, choices=MODES, what="mode") if t.has("mode") else None
+    connect = _endpoints(t, "connect")
+    listen = _endpoints(t, "listen")
+    multicast = t.boolean("multicast") if t.has("multicast") else None
+    profile = config = None
+    if t.has("profile") and t.has("config"):
+        raise ScenarioError("give either 'profile' or 'config', not both", path=t.path + ("config",))
+    if t.has("profile"):
+        profile = t.string("profile")
+        try:
+            profile_path(profile)
+        except ValueError as err:
+            raise ScenarioError(str(err), path=t.path + ("profile",)) from None
+    if t.has("config"):
+        config = (base_dir / t.string("config")).resolve()
+        if not config.is_file():
+            raise ScenarioError(f"Zenoh config file not found: {config}", path=t.path + ("config",))
+    t.seen.update(("mode", "profile", "config", "multicast"))
+    t.finish()
+    return LinkSettings(mode=mode, connect=connect, listen=listen, multicast=multicast,
+                        profile=profile, config=config)
+
+
+def _endpoints(t: _Table, key: str) -> tuple[str, ...] | None:
+    if not t.has(key):
+        t.seen.add(key)
+        return None
+    values = t.strings(key)
+    for k, value in enumerate(values):
+        # proto/address[:port][?metadata][#config]: what Zenoh accepts as a locator.
+        if not re.match(r"^[a-z0-9]+/\S+$", value):
+            raise ScenarioError(
+                f"bad endpoint {value!r} (expected PROTO/ADDRESS, e.g. tcp/10.0.0.2:7447)",
+                path=t.path + (key, k),
+            )
+    return values
+
+
+def _read_overrides(t: _Table) -> dict[str, Any]:
+    from agent.config import ControllerConfig
+
+    for key in t.data:
+        if key in _RESERVED_OVERRIDES:
+            raise ScenarioError(
+                f"set the safety filter with {_RESERVED_OVERRIDES[key]!r} one level up, not here",
+                path=t.path + (key,),
+            )
+        try:
+            ControllerConfig.from_overrides({key: t.data[key]})
+        except (ValueError, TypeError) as err:
+            raise ScenarioError(str(err), path=t.path + (key,)) from None
+        t.seen.add(key)
+    return dict(t.data)
+
+
+def _read_level(t: _Table, base_dir: Path, locator: _Locator) -> Level:
+    host = t.string("host") if t.has("host") else None
+    driver = t.string("driver") if t.has("driver") else None
+    controller = t.string("controller", None, choices=CONTROLLERS, what="controller") if t.has("controller") else None
+    deadlock = t.boolean("deadlock_resolution") if t.has("deadlock_resolution") else None
+    link = _read_link(t.table("link", {}), base_dir)
+    overrides = _read_overrides(t.table("controller_overrides", {}))
+    t.seen.update(("host", "driver", "controller", "deadlock_resolution"))
+    t.finish()
+    if driver is not None and driver != SIMHOST and not _DRIVER_NAME.match(driver):
+        raise ScenarioError(f"bad driver name {driver!r} (use 1-32 of a-z, 0-9, _ and -)", path=t.path + ("driver",))
+    return Level(host=host, driver=driver, controller=controller, deadlock_resolution=deadlock,
+                 link=link, controller_overrides=overrides, line=locator.line_of(t.path))
+
+
+def _read_levels(t: _Table, base_dir: Path, locator: _Locator) -> dict[str, Level]:
+    levels = {}
+    for key in t.data:
+        levels[key] = _read_level(t.table(key), base_dir, locator)
+    return levels
+
+
+def _read_drivers(t: _Table) -> dict[str, HardwareDriver]:
+    drivers = {}
+    for name in t.data:
+        d = t.table(name)
+        if name == SIMHOST or not _DRIVER_NAME.match(name):
+            raise ScenarioError(f"bad driver name {name!r} (use 1-32 of a-z, 0-9, _ and -; not 'simhost')",
+                                path=d.path)
+        command = d.strings("command")
+        if not command:
+            raise ScenarioError("needs at least the program", path=d.path + ("command",))
+        drivers[name] = HardwareDriver(name, command, d.string("description", ""))
+        d.finish()
+        t.seen.add(name)
+    return drivers
+
+
+def _scenario_spec(spec: str, base_dir: Path) -> str:
+    """A scenario file path is taken relative to the fleet file; names stay names."""
+    if spec.endswith(".toml") or "/" in spec:
+        return str((base_dir / spec).resolve())
+    return spec
+
+
+def _params(t: _Table) -> dict[str, str]:
+    params = {}
+    for key, value in t.data.items():
+        if isinstance(value, bool):
+            value = str(value).lower()
+        elif not isinstance(value, (int, float, str)):
+            raise ScenarioError("expected a string or number", path=t.path + (key,))
+        params[key] = str(value)
+        t.seen.add(key)
+    return params
+
+
+def _fleet_from_data(data: dict[str, Any], source: Path, locator: _Locator) -> Fleet:
+    from deploy.load import load_scenario
+
+    base_dir = source.parent
+    top = _Table(data, ())
+    version = top._raw("version", None)
+    if version is None:
+        raise ScenarioError("missing required key 'version' (this build reads version = 1)", path=("version",))
+    if not isinstance(version, int) or isinstance(version, bool) or version != FLEET_FORMAT_VERSION:
+        raise ScenarioError(
+            f"unsupported fleet format version {version!r} (this build reads {FLEET_FORMAT_VERSION})",
+            path=("version",),
+        )
+    name = top.string("fleet")
+    try:
+        check_name("fleet", name)
+    except LinkConfigError as err:
+        raise ScenarioError(str(err), path=("fleet",)) from None
+    spec = _scenario_spec(top.string("scenario"), base_dir)
+    params = _params(top.table("params", {}))
+    seed = top.integer("seed", None, minimum=0)
+    lockstep = top.boolean("lockstep", False)
+    try:
+        scenario = load_scenario(spec, params, seed)
+    except ScenarioError as err:
+        raise ScenarioError(f"cannot load the scenario: {err}", path=("scenario",)) from None
+    sim = None
+    if top.has("sim"):
+        s = top.table("sim")
+        sim = SimDeployment(host=s.string("host", DEFAULT_HOST), link=_read_link(s.table("link", {}), base_dir))
+        s.finish()
+    top.seen.add("sim")
+    drivers = _read_drivers(top.table("drivers", {}))
+    all_level = _read_level(top.table("all", {}), base_dir, locator)
+    types = _read_levels(top.table("types", {}), base_dir, locator)
+    robots = _read_levels(top.table("robots", {}), base_dir, locator)
+    top.finish()
+    fleet = Fleet(source=source, version=version, name=name, scenario_spec=spec, params=params, seed=seed,
+                  lockstep=lockstep, scenario=scenario, sim=sim, drivers=drivers, all=all_level,
+                  types=types, robots=robots)
+    _check_fleet(fleet)
+    return fleet
+
+
+def _check_fleet(fleet: Fleet) -> None:
+    """Cross-checks: known robots and types, known drivers, one simulator for simulated robots."""
+    known_types = {r.type for r in fleet.scenario.robots}
+    for rtype in fleet.types:
+        if rtype not in known_types:
+            raise ScenarioError(
+                f"no robot of type {rtype!r} in scenario {fleet.scenario.name!r} (types: {', '.join(sorted(known_types))})",
+                path=("types", rtype),
+            )
+    ids = fleet.scenario.robot_ids
+    for rid in fleet.robots:
+        if rid not in ids:
+            raise ScenarioError(
+                f"no robot {rid!r} in scenario {fleet.scenario.name!r} (robots: {', '.join(ids)})",
+                path=("robots", rid),
+            )
+    simulated = []
+    for rid in ids:
+        where, driver = _driver_source(fleet, rid)
+        if driver != SIMHOST and driver not in fleet.drivers:
+            raise ScenarioError(
+                f"unknown driver {driver!r} (valid: simhost{''.join(', ' + d for d in fleet.drivers)};"
+                f" declare hardware drivers in [drivers.{driver}])",
+                path=where + ("driver",),
+            )
+        if driver == SIMHOST:
+            simulated.append(rid)
+    if simulated and len(simulated) != len(ids):
+        raise ScenarioError(
+            f"robots {', '.join(simulated)} use simhost but others do not: simhost simulates every robot"
+            " of the scenario, so a fleet is either all simulated or all hardware",
+            path=_driver_source(fleet, simulated[0])[0] + ("driver",),
+        )
+    if simulated and fleet.sim is None:
+        raise ScenarioError("robots use driver 'simhost' but there is no [sim] table saying where it runs",
+                            path=("sim",))
+
+
+def _driver_source(fleet: Fleet, robot_id: str) -> tuple[tuple, str]:
+    """(the path of the level that sets the robot's driver, the driver)."""
+    rtype = fleet.scenario.robot(robot_id).type
+    for path, level in _levels(fleet, robot_id, rtype):
+        if level.driver is not None:
+            return path, level.driver
+    return ("all",), SIMHOST
+
+
+def _levels(fleet: Fleet, robot_id: str, rtype: str) -> list[tuple[tuple, Level]]:
+    """Cascade levels, most specific first."""
+    levels = []
+    if robot_id in fleet.robots:
+        levels.append((("robots", robot_id), fleet.robots[robot_id]))
+    if rtype in fleet.types:
+        levels.append((("types", rtype), fleet.types[rtype]))
+    levels.append((("all",), fleet.all))
+    return levels
+
+
+def _syntax_error(err: tomllib.TOMLDecodeError, source: str) -> FleetError:
+    match = re.search(r"\(at line (\d+), column \d+\)", str(err))
+    reason = re.sub(r"\s*\(at line \d+, column \d+\)", "", str(err)) or "invalid TOML"
+    return FleetError(f"TOML syntax error: {reason}", source=source, line=int(match.group(1)) if match else None)
+
+
+def parse_fleet_text(text: str, source: str | Path = "fleet.toml") -> Fleet:
+    """Parse and check fleet TOML ``text``; ``source`` names it in errors and anchors
+    relative paths (scenario file, Zenoh config files)."""
+    source = Path(source)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise _syntax_error(err, str(source)) from None
+    locator = _Locator(text)
+    try:
+        return _fleet_from_data(data, source.resolve(), locator)
+    except ScenarioError as err:
+        raise FleetError(err.reason, path=err.path, source=str(source), line=locator.line_of(err.path) or 1) from None
+
+
+def load_fleet(path: str | Path) -> Fleet:
+    """Read, parse and check the fleet file at ``path``."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise FleetError(f"cannot read fleet file: {err}", source=str(path)) from None
+    return parse_fleet_text(text, path)
+
+
+# ------------------------------------------------------------------ the cascade
+
+
+def resolve(fleet: Fleet, robot_id: str) -> RobotDeployment:
+    """``robot_id``'s effective settings: robot > type > all > built-in defaults."""
+    if robot_id not in fleet.scenario.robot_ids:
+        raise FleetError(
+            f"no robot {robot_id!r} in scenario {fleet.scenario.name!r} (robots: {', '.join(fleet.scenario.robot_ids)})",
+            source=str(fleet.source),
+        )
+    rtype = fleet.scenario.robot(robot_id).type
+    levels = [level for _, level in _levels(fleet, robot_id, rtype)]
+
+    def first(attr: str, default: Any) -> Any:
+        return next((getattr(l, attr) for l in levels if getattr(l, attr) is not None), default)
+
+    link = LinkSettings()
+    overrides: dict[str, Any] = {}
+    for level in reversed(levels):  # least specific first, so specific levels write last
+        link = level.link.over(link)
+        overrides.update(level.controller_overrides)
+    return RobotDeployment(
+        robot_id=robot_id,
+        robot_type=rtype,
+        host=first("host", DEFAULT_HOST),
+        driver=first("driver", SIMHOST),
+        controller=first("controller", DEFAULT_CONTROLLER),
+        deadlock_resolution=first("deadlock_resolution", True),
+        mode=link.mode or "peer",
+        connect=link.connect or (),
+        listen=link.listen or (),
+        multicast=link.multicast,
+        profile=link.profile,
+        config_file=_zenoh_file(link),
+        controller_overrides=overrides,
+    )
+
+
+def resolve_all(fleet: Fleet) -> dict[str, RobotDeployment]:
+    """Every robot's deployment, in scenario order."""
+    return {rid: resolve(fleet, rid) for rid in fleet.scenario.robot_ids}
+
+
+def _zenoh_file(link: LinkSettings) -> Path | None:
+    if link.profile is not None:
+        return profile_path(link.profile)
+    return link.config
+
+
+# ------------------------------------------------------------------ what to run
+
+
+def _connection_flags(fleet: Fleet, mode: str, connect, listen, multicast, config_file) -> list[str]:
+    flags = ["--mode", mode]
+    for endpoint in connect:
+        flags += ["--connect", endpoint]
+    for endpoint in listen:
+        flags += ["--listen", endpoint]
+    if config_file is not None:
+        flags += ["--config", str(config_file)]
+    if multicast is False:
+        flags.append("--no-multicast")
+    # multicast True needs no flag: the profile (or Zenoh's default) turns it on.
+    flags += ["--fleet", fleet.name]
+    return flags
+
+
+def _format_override(value: Any) -> str:
+    return json.dumps(value) if isinstance(value, bool) else str(value)
+
+
+def agent_command(fleet: Fleet, robot_id: str, program: tuple[str, ...] = ("swarm",)) -> list[str]:
+    """The exact ``swarm agent`` command line that runs ``robot_id``'s controller on its host.
+
+    Controller overrides other than the safety filter and deadlock resolution become
+    ``--set KEY=VALUE`` (one per key, sorted). ``program``: how to call swarm, e.g.
+    ``("python3", "-m", "swarm")``.
+    """
+    d = resolve(fleet, robot_id)
+    cmd = [*program, "agent", *fleet.scenario_args, "--robot", robot_id, "--controller", d.controller]
+    if not d.deadlock_resolution:
+        cmd.append("--no-deadlock-resolution")
+    if fleet.lockstep:
+        cmd.append("--lockstep")
+    for key in sorted(d.controller_overrides):
+        cmd += ["--set", f"{key}={_format_override(d.controller_overrides[key])}"]
+    cmd += _connection_flags(fleet, d.mode, d.connect, d.listen, d.multicast, d.config_file)
+    return cmd
+
+
+def sim_command(fleet: Fleet, program: tuple[str, ...] = ("swarm",), results: Path | None = None) -> list[str]:
+    """The ``swarm sim`` command line for the ``[sim]`` host; ValueError for a hardware fleet."""
+    if fleet.sim is None or not all(d.simulated for d in resolve_all(fleet).values()):
+        raise FleetError("this fleet runs hardware drivers, not simhost: there is no simulator to start",
+                         source=str(fleet.source))
+    link = fleet.sim.link
+    cmd = [*program, "sim", *fleet.scenario_args]
+    if fleet.lockstep:
+        cmd.append("--lockstep")
+    if results is not None:
+        cmd += ["--results", str(results)]
+    cmd += _connection_flags(fleet, link.mode or "peer", link.connect or (), link.listen or (), link.multicast,
+                             _zenoh_file(link))
+    return cmd
+
+
+def driver_command(fleet: Fleet, robot_id: str) -> list[str]:
+    """The hardware driver's argv for ``robot_id`` (``{robot}`` filled in); it takes its
+    connection from :func:`link_env`. FleetError for a simulated robot."""
+    d = resolve(fleet, robot_id)
+    if d.simulated:
+        raise FleetError(f"robot {robot_id!r} is simulated by simhost: it has no driver process",
+                         source=str(fleet.source))
+    return [part.replace("{robot}", robot_id) for part in fleet.drivers[d.driver].command]
+
+
+def link_config(fleet: Fleet, robot_id: str) -> LinkConfig:
+    """The LinkConfig ``robot_id``'s agent (and hardware driver) joins the fleet with."""
+    d = resolve(fleet, robot_id)
+    return LinkConfig(mode=d.mode, connect=d.connect, listen=d.listen, multicast=d.multicast,
+                      config_file=d.config_file, fleet=fleet.name)
+
+
+def link_env(fleet: Fleet, robot_id: str) -> dict[str, str]:
+    """``SWARM_*`` variables carrying ``robot_id``'s connection (systemd EnvironmentFile)."""
+    d = resolve(fleet, robot_id)
+    env = {ENV_FLEET: fleet.name, ENV_MODE: d.mode}
+    if d.connect:
+        env[ENV_CONNECT] = ",".join(d.connect)
+    if d.listen:
+        env[ENV_LISTEN] = ",".join(d.listen)
+    if d.multicast is not None:
+        env[ENV_MULTICAST] = "true" if d.multicast else "false"
+    if d.config_file is not None:
+        env[ENV_CONFIG] = str(d.config_file)
+    return env
+
+
+def env_file_text(fleet: Fleet, robot_id: str) -> str:
+    """An EnvironmentFile for ``swarm-agent@ROBOT.service`` (see ``deploy/systemd``)."""
+    env = link_env(fleet, robot_id)
+    env["SWARM_SCENARIO_ARGS"] = _words(fleet.scenario_args)
+    d = resolve(fleet, robot_id)
+    extra = ["--controller", d.controller]
+    if not d.deadlock_resolution:
+        extra.append("--no-deadlock-resolution")
+    if fleet.lockstep:
+        extra.append("--lockstep")
+    for key in sorted(d.controller_overrides):
+        extra += ["--set", f"{key}={_format_override(d.controller_overrides[key])}"]
+    env["SWARM_AGENT_ARGS"] = _words(extra)
+    lines = [f"# swarm agent {robot_id} of fleet {fleet.name} (from {fleet.source.name})"]
+    lines += [f"{key}={shlex.quote(value)}" for key, value in env.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _words(args) -> str:
+    """Arguments for an unbraced ``$VAR`` in a unit's ExecStart, which systemd splits on
+    whitespace (and does not unquote): so no argument may hold whitespace."""
+    for arg in args:
+        if not arg or any(ch.isspace() for ch in arg):
+            raise FleetError(f"argument {arg!r} cannot be passed through a systemd EnvironmentFile "
+                             "(empty or holds whitespace)")
+    return " ".join(args)
+
+
+def agent_config(fleet: Fleet, robot_id: str, link: LinkConfig | None = None):
+    """The :class:`agent.process.AgentConfig` of ``robot_id`` (for ``swarm agent --fleet-file``).
+
+    ``link``: replaces the fleet file's connection (e.g. after environment/flags on top).
+    """
+    from agent.config import config_for_scenario
+    from agent.process import AgentConfig
+
+    d = resolve(fleet, robot_id)
+    overrides = dict(d.controller_overrides)
+    overrides["safety_filter"] = d.controller
+    if not d.deadlock_resolution:
+        overrides["deadlock_resolution"] = False
+    return AgentConfig(
+        scenario=fleet.scenario,
+        robot_id=robot_id,
+        link=link or link_config(fleet, robot_id),
+        controller=config_for_scenario(fleet.scenario, overrides),
+        lockstep=fleet.lockstep,
+    )
+
+
+def describe(fleet: Fleet) -> list[str]:
+    """One line per process of the fleet: where it runs and what it runs (for ``--dry-run``)."""
+    lines = []
+    if fleet.sim is not None and all(d.simulated for d in resolve_all(fleet).values()):
+        lines.append(f"{fleet.sim.host}: {shlex.join(sim_command(fleet))}")
+    for rid, d in resolve_all(fleet).items():
+        if not d.simulated:
+            lines.append(f"{d.host}: {shlex.join(driver_command(fleet, rid))}")
+        lines.append(f"{d.host}: {shlex.join(agent_command(fleet, rid))}")
+    return lines

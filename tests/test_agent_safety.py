@@ -1,0 +1,166 @@
+"""The safety-filter contract and the analytic (hand-written CBF) and nominal filters."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agent import dynamics
+from agent.config import ControllerConfig
+from agent.safety import (
+    FilterResult,
+    Observation,
+    SafetyFilter,
+    barrier_now,
+    input_bounds,
+    make_filter,
+    solve_filter_qp,
+)
+
+CFG = ControllerConfig()
+
+
+def _obs(state, neighbours=(), points=(), point_vel=None):
+    nb = np.array(neighbours, dtype=float).reshape(-1, 4)
+    pts = np.array(points, dtype=float).reshape(-1, 2)
+    return Observation(
+        state=np.array(state, dtype=float),
+        neighbour_states=nb,
+        neighbour_velocities=dynamics.velocity(nb).reshape(-1, 2),
+        obstacle_points=pts,
+        obstacle_velocities=np.zeros_like(pts) if point_vel is None else np.array(point_vel, dtype=float).reshape(-1, 2),
+    )
+
+
+def test_make_filter_by_name():
+    for name in ("nominal", "analytic"):
+        f = make_filter(name, CFG)
+        assert isinstance(f, SafetyFilter) and f.name == name
+    with pytest.raises(ValueError, match="valid"):
+        make_filter("magic", CFG)
+
+
+def test_sapie_is_loaded_lazily_or_fails_clearly():
+    # Without a trained model (or before models.runtime exists) it must say why.
+    try:
+        f = make_filter("sapie", CFG)
+    except (RuntimeError, ValueError, FileNotFoundError) as exc:
+        assert len(str(exc)) > 20
+    else:
+        assert isinstance(f, SafetyFilter) and f.name == "sapie"
+
+
+def test_nominal_filter_passes_through_within_bounds():
+    f = make_filter("nominal", CFG)
+    res = f.filter(_obs([0, 0, 0, 0.5], neighbours=[[0.7, 0, np.pi, 0.5]]), np.array([0.5, 0.2]))
+    assert isinstance(res, FilterResult)
+    np.testing.assert_allclose(res.u, [0.5, 0.2])
+    assert not res.active and res.correction == 0.0 and res.h < 0.5
+    clipped = f.filter(_obs([0, 0, 0, 0.5]), np.array([10.0, -10.0]))
+    lo, hi = input_bounds(np.array([0, 0, 0, 0.5]), CFG)
+    np.testing.assert_allclose(clipped.u, np.clip([10.0, -10.0], lo, hi))
+
+
+@pytest.mark.parametrize("name", ["nominal", "analytic"])
+def test_output_is_finite_and_bounded_for_any_input(name):
+    f = make_filter(name, CFG)
+    rng = np.random.default_rng(5)
+    for k in range(60):
+        state = [*rng.uniform(-1, 1, 2), rng.uniform(-4, 4), rng.uniform(CFG.v_min, CFG.v_max)]
+        nb = [[*rng.uniform(-2, 2, 2), rng.uniform(-4, 4), rng.uniform(0, 0.8)] for _ in range(rng.integers(0, 4))]
+        pts = rng.uniform(-2, 2, (rng.integers(0, 30), 2))
+        u_nom = rng.normal(size=2) * 3
+        if k % 7 == 0:
+            u_nom[k % 2] = np.nan
+        res = f.filter(_obs(state, nb, pts), u_nom)
+        lo, hi = input_bounds(np.array(state), CFG)
+        assert res.u.shape == (2,) and np.all(np.isfinite(res.u))
+        assert np.all(res.u >= lo - 1e-9) and np.all(res.u <= hi + 1e-9)
+        assert np.isfinite(res.h) and np.isfinite(res.correction)
+
+
+def test_analytic_filter_inactive_when_far():
+    f = make_filter("analytic", CFG)
+    res = f.filter(_obs([0, 0, 0, 0.5], neighbours=[[0, 2.5, 0, 0.5]]), np.array([0.3, 0.1]))
+    assert not res.active and not res.braking
+    np.testing.assert_allclose(res.u, [0.3, 0.1])
+
+
+def test_analytic_filter_brakes_for_a_wall_ahead():
+    f = make_filter("analytic", CFG)
+    wall = [[0.8, y] for y in np.linspace(-1, 1, 21)]
+    res = f.filter(_obs([0, 0, 0, 0.8], points=wall), np.array([1.0, 0.0]))
+    assert res.active and res.u[0] < 0
+
+
+def _simulate_pair(filter_name, steps, starts, accelerate=True, cfg=CFG):
+    """Two robots on the planning model, each wanting to drive straight (û = full speed
+    ahead), both filtered; returns the smallest centre distance."""
+    f = make_filter(filter_name, cfg)
+    x = [np.array(s, dtype=float) for s in starts]
+    closest = np.inf
+    for _ in range(steps):
+        u = []
+        for i in range(2):
+            other = x[1 - i]
+            obs = _obs(x[i], neighbours=[other])
+            u_nom = np.array([cfg.a_max if accelerate else 0.0, 0.0])
+            u.append(f.filter(obs, u_nom).u)
+        x = [dynamics.step(x[i], u[i], cfg.dt) for i in range(2)]
+        for xi in x:
+            xi[3] = np.clip(xi[3], cfg.v_min, cfg.v_max)
+        closest = min(closest, float(np.linalg.norm(x[0][:2] - x[1][:2])))
+    return closest
+
+
+def test_head_on_pair_never_violates_the_safety_distance():
+    closest = _simulate_pair("analytic", 60, [[-2.0, 0.0, 0.0, 0.8], [2.0, 0.0, np.pi, 0.8]])
+    assert closest >= CFG.safety_distance_m
+    # Without a filter the same pair collides: the test can fail.
+    assert _simulate_pair("nominal", 60, [[-2.0, 0.0, 0.0, 0.8], [2.0, 0.0, np.pi, 0.8]]) < CFG.safety_distance_m
+
+
+def test_slightly_offset_head_on_pair_is_safe():
+    closest = _simulate_pair("analytic", 60, [[-2.0, 0.05, 0.0, 0.8], [2.0, -0.05, np.pi, 0.8]])
+    assert closest >= CFG.safety_distance_m
+
+
+def test_crossing_obstacle_is_avoided():
+    """A point obstacle crossing the robot's path at 1 m/s: the robot stops short of it."""
+    f = make_filter("analytic", CFG)
+    x = np.array([-2.0, 0.0, 0.0, 0.5])
+    obstacle = np.array([0.0, 2.5])
+    vel = np.array([0.0, -1.0])
+    closest = np.inf
+    for _ in range(60):
+        res = f.filter(_obs(x, points=[obstacle], point_vel=[vel]), np.array([0.3, 0.0]))
+        x = dynamics.step(x, res.u, CFG.dt)
+        x[3] = np.clip(x[3], CFG.v_min, CFG.v_max)
+        obstacle = obstacle + vel * CFG.dt
+        closest = min(closest, float(np.linalg.norm(x[:2] - obstacle)))
+    assert closest >= CFG.obstacle_clearance_m
+
+
+def test_barrier_is_velocity_aware():
+    far_slow, _ = barrier_now(_obs([0, 0, 0, 0.1], points=[[1.0, 0.0]]), CFG)
+    far_fast, _ = barrier_now(_obs([0, 0, 0, 0.8], points=[[1.0, 0.0]]), CFG)
+    assert far_fast[0] < far_slow[0]
+    # Driving away from it, speed does not hurt.
+    away, _ = barrier_now(_obs([0, 0, np.pi, 0.8], points=[[1.0, 0.0]]), CFG)
+    assert away[0] == pytest.approx(1.0 - CFG.obstacle_clearance_m - CFG.cbf_margin_m)
+
+
+def test_two_variable_qp_is_exact():
+    # min (a-1)^2 + (w-1)^2 s.t. a + w <= 1 (i.e. -a - w >= -1): optimum (0.5, 0.5).
+    u = solve_filter_qp(np.array([1.0, 1.0]), np.array([[-1.0, -1.0]]), np.array([-1.0]),
+                        np.array([-2.0, -2.0]), np.array([2.0, 2.0]), 1.0)
+    np.testing.assert_allclose(u, [0.5, 0.5], atol=1e-9)
+    # Infeasible together with the box.
+    assert solve_filter_qp(np.zeros(2), np.array([[1.0, 0.0]]), np.array([5.0]),
+                           np.array([-1.0, -1.0]), np.array([1.0, 1.0]), 1.0) is None
+
+
+def test_filter_contract_is_frozen():
+    res = make_filter("analytic", CFG).filter(_obs([0, 0, 0, 0.0]), np.zeros(2))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        res.h = 1.0  # type: ignore[misc]
