@@ -67,6 +67,9 @@ class ControllerConfig:
     solver: str = "sqp-daqp"
     """MPC solver: "sqp-daqp" (CasADi sqpmethod + DAQP, default), "sqp-qrqp",
     "sqp-osqp", "ipopt" (warm-started IPOPT). See agent.mpc for measurements."""
+    mpc_jit: bool = False
+    """Compile the MPC's CasADi functions to C at start: ~35% faster solves, ~5 s of
+    compiling per agent at start (needs a C compiler). Off by default."""
     sqp_max_iter: int = 6
     """SQP iterations per control step (real-time iteration style; warm-started)."""
     ipopt_max_iter: int = 60

@@ -142,7 +142,10 @@ class MpcClf:
 
     def _make_solver(self, name: str) -> ca.Function:
         cfg = self.config
-        common = {"print_time": False, "error_on_fail": False}
+        common: dict = {"print_time": False, "error_on_fail": False}
+        if cfg.mpc_jit:
+            # Compile the NLP's functions to C (needs a C compiler; costs ~seconds at start).
+            common.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
         if name == "ipopt":
             opts = {
                 **common,

@@ -503,7 +503,7 @@ def resolve(fleet: Fleet, robot_id: str) -> RobotDeployment:
         driver=first("driver", SIMHOST),
         controller=first("controller", DEFAULT_CONTROLLER),
         deadlock_resolution=first("deadlock_resolution", True),
-        mode=link.mode or "peer",
+        mode=link.mode or _file_mode(_zenoh_file(link)),
         connect=link.connect or (),
         listen=link.listen or (),
         multicast=link.multicast,
@@ -516,6 +516,18 @@ def resolve(fleet: Fleet, robot_id: str) -> RobotDeployment:
 def resolve_all(fleet: Fleet) -> dict[str, RobotDeployment]:
     """Every robot's deployment, in scenario order."""
     return {rid: resolve(fleet, rid) for rid in fleet.scenario.robot_ids}
+
+
+_FILE_MODE = re.compile(r'^\s*mode\s*:\s*"(peer|client|router)"', re.MULTILINE)
+
+
+def _file_mode(path: Path | None) -> str:
+    """The top-level ``mode:`` a json5 file sets (else peer). Needed because LinkConfig
+    always writes its mode over the file, so an unset mode must carry the file's."""
+    if path is None:
+        return "peer"
+    match = _FILE_MODE.search(path.read_text(encoding="utf-8"))
+    return match.group(1) if match else "peer"
 
 
 def _zenoh_file(link: LinkSettings) -> Path | None:
@@ -576,8 +588,9 @@ def sim_command(fleet: Fleet, program: tuple[str, ...] = ("swarm",), results: Pa
         cmd.append("--lockstep")
     if results is not None:
         cmd += ["--results", str(results)]
-    cmd += _connection_flags(fleet, link.mode or "peer", link.connect or (), link.listen or (), link.multicast,
-                             _zenoh_file(link))
+    zenoh_file = _zenoh_file(link)
+    cmd += _connection_flags(fleet, link.mode or _file_mode(zenoh_file), link.connect or (), link.listen or (),
+                             link.multicast, zenoh_file)
     return cmd
 
 

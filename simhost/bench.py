@@ -48,7 +48,7 @@ class BenchConfig:
 
     robots: int = 20
     robot_type: str = "xg"
-    duration_s: float = 30.0
+    duration_s: float = 120.0
     segment_s: float = 4.0
     settle_s: float = 1.0
     sample_s: float = 0.05

@@ -140,8 +140,6 @@ class World:
         self._place_robots()
         self.scanner = Scanner(self.model, self.data, self._trunk_body, self.cfg.scan, scenario.seed)
         self.ground_truth = GroundTruth(self.model, scenario, self.cfg.ground_truth)
-        self._servo = None
-        self._obs = self._observe()
         self._closed = False
 
     # ------------------------------------------------------------- set-up
@@ -310,7 +308,6 @@ class World:
         m, d = self.model, self.data
         tick_dt = self.steps_per_tick * self.dt
         obs = self._observe()
-        self._obs = obs
         self.battery.update(
             d.actuator_force[self._act], d.qvel[self._joint_dof], tick_dt if self._steps else 0.0
         )

@@ -86,6 +86,25 @@ def _bench_mesh(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_sim(args: argparse.Namespace) -> int:
+    from simhost.bench import BenchConfig, main
+    from simhost.gait import GaitConfig
+    from simhost.mjcf import PhysicsConfig
+    from simhost.world import WorldConfig
+
+    world = WorldConfig(
+        physics=PhysicsConfig(timestep=args.physics_dt),
+        gait=GaitConfig(rate_hz=args.control_rate),
+        locomotion="kinematic" if args.kinematic else "legged",
+    )
+    report = main(BenchConfig(
+        robots=args.robots, robot_type=args.type, duration_s=args.duration, seed=args.seed,
+        json_out=str(args.json) if args.json else None, world=world,
+    ))
+    _print_json(report)
+    return 0
+
+
 def _router(args: argparse.Namespace) -> int:
     from swarmlink.router import main
 
@@ -309,6 +328,16 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     link.add_argument("--rounds", type=int, default=3)
     link.add_argument("--json", type=Path, metavar="OUT")
     link.set_defaults(run=_bench_link)
+    sim = kinds.add_parser("sim", help="MuJoCo world: real-time factor and velocity tracking error")
+    sim.add_argument("--robots", type=int, default=20)
+    sim.add_argument("--type", choices=("xg", "xg-black"), default="xg")
+    sim.add_argument("--duration", type=float, default=120.0, help="simulated s")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--physics-dt", type=float, default=0.002, metavar="S")
+    sim.add_argument("--control-rate", type=float, default=100.0, metavar="HZ", help="gait controller rate")
+    sim.add_argument("--kinematic", action="store_true", help="kinematic mode (base driven directly), not the default")
+    sim.add_argument("--json", type=Path, metavar="OUT")
+    sim.set_defaults(run=_bench_sim)
     mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")
     mesh.add_argument("--peers", type=int, default=20)
     mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")

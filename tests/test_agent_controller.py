@@ -1,0 +1,128 @@
+"""Controller.step end to end, and small closed-loop runs on the planning model."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from agent.config import ControllerConfig, config_for_scenario
+from agent.controller import ControlOutput, Controller
+from agent.neighbours import NeighbourInfo
+from agent.perception import Obstacles
+from agent.planning_sim import simulate
+from deploy.scenario import Formation, RobotSpec, Scenario
+
+
+def _goal_scenario():
+    return Scenario("one", (RobotSpec("a", start=(0.0, 0.0, 0.0), goal=(3.0, 0.0)), RobotSpec("b", start=(0.0, 2.0, 0.0), goal=(3.0, 2.0))))
+
+
+def _assert_finite(out: ControlOutput):
+    assert math.isfinite(out.forward_speed) and math.isfinite(out.yaw_rate)
+    assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.plan))
+    for field in dataclasses.fields(out.status):
+        value = getattr(out.status, field.name)
+        if isinstance(value, float):
+            assert math.isfinite(value), field.name
+
+
+def test_step_outputs_command_plan_and_status():
+    sc = _goal_scenario()
+    cfg = config_for_scenario(sc)
+    ctl = Controller(cfg, "a", sc)
+    nb = {"b": NeighbourInfo(state=np.array([0.0, 2.0, 0.0, 0.0]), time_s=0.0)}
+    out = ctl.step(np.array([0.0, 0.0, 0.0, 0.0]), nb, Obstacles(), 0.0)
+    out = ctl.step(np.array([0.0, 0.0, 0.0, 0.0]), nb, Obstacles(), 0.1)
+    _assert_finite(out)
+    assert out.plan.shape == (cfg.horizon + 1, 4)
+    np.testing.assert_allclose(out.plan[0], [0.0, 0.0, 0.0, 0.0])
+    assert out.forward_speed == pytest.approx(0.0 + out.u[0] * cfg.dt)  # v_cmd = v + a dt
+    assert cfg.v_min <= out.forward_speed <= cfg.v_max and abs(out.yaw_rate) <= cfg.omega_max
+    assert out.reference is not None  # every robot with its own goal is its own leader
+    assert out.status.neighbours == 1 and out.status.mpc_solve_ms > 0
+
+
+def test_non_finite_state_gives_a_stop():
+    sc = _goal_scenario()
+    ctl = Controller(config_for_scenario(sc), "a", sc)
+    out = ctl.step(np.array([np.nan, 0.0, 0.0, 0.3]), {}, None, 0.0)
+    assert out.forward_speed == 0.0 and out.yaw_rate == 0.0
+    assert out.plan.shape == (0, 4) and out.status.mpc_fallback
+
+
+def test_non_finite_neighbour_and_obstacles_are_ignored():
+    sc = _goal_scenario()
+    ctl = Controller(config_for_scenario(sc), "a", sc)
+    nb = {"b": NeighbourInfo(state=np.array([np.nan, 2.0, 0.0, 0.0]), time_s=0.0)}
+    obs = Obstacles(points=np.array([[np.nan, 1.0], [1.0, 1.0]]), velocities=np.array([[0.0, np.inf], [0.0, 0.0]]))
+    out = ctl.step(np.array([0.0, 0.0, 0.0, 0.2]), nb, obs, 0.0)
+    _assert_finite(out)
+    assert out.status.neighbours == 0
+
+
+def _run(sc, seconds, **overrides):
+    cfg = config_for_scenario(sc, overrides)
+    return simulate(sc, cfg, seconds), cfg
+
+
+def test_two_robots_head_on_swap_without_violating_the_safety_distance():
+    sc = Scenario("swap", (RobotSpec("a", start=(-3, 0, 0), goal=(3, 0)), RobotSpec("b", start=(3, 0, math.pi), goal=(-3, 0))))
+    result, cfg = _run(sc, 30.0)
+    assert result.min_separation_m >= cfg.safety_distance_m
+    final = result.outputs[-1]
+    assert all(o.status.at_goal for o in final.values())
+    assert sum(o.status.deadlocks_detected for o in final.values()) >= 1  # the symmetric jam happened...
+    assert sum(o.status.deadlocks_resolved for o in final.values()) >= 1  # ...and was resolved
+
+
+def test_head_on_without_deadlock_resolution_stays_stuck_but_safe():
+    sc = Scenario("swap", (RobotSpec("a", start=(-3, 0, 0), goal=(3, 0)), RobotSpec("b", start=(3, 0, math.pi), goal=(-3, 0))))
+    result, cfg = _run(sc, 20.0, deadlock_resolution=False)
+    assert result.min_separation_m >= cfg.safety_distance_m
+    final = result.outputs[-1]
+    assert not any(o.status.at_goal for o in final.values())
+    assert all(o.status.deadlocks_detected >= 1 for o in final.values())
+
+
+def test_four_robot_crossing_reaches_goals_safely():
+    robots = tuple(
+        RobotSpec(f"r{i}", start=(4 * math.cos(a), 4 * math.sin(a), a + math.pi), goal=(-4 * math.cos(a), -4 * math.sin(a)))
+        for i, a in enumerate(np.arange(4) * math.pi / 2)
+    )
+    result, cfg = _run(Scenario("cross", robots), 40.0)
+    assert result.min_separation_m >= cfg.safety_distance_m
+    assert all(o.status.at_goal for o in result.outputs[-1].values())
+
+
+def test_three_robot_formation_reaches_goal_in_formation():
+    robots = (RobotSpec("l", start=(0, 0, 0)), RobotSpec("f1", start=(-1.5, 0.5, 0)), RobotSpec("f2", start=(-0.5, -1.5, 0)))
+    formation = Formation(
+        leader="l",
+        offsets={"l": (0, 0), "f1": (-1, 1), "f2": (-1, -1)},
+        topology={"l": (), "f1": ("l",), "f2": ("l", "f1")},
+        hears_leader=("f1",),
+        waypoints=((4.0, 0.0), (8.0, 3.0)),
+    )
+    result, cfg = _run(Scenario("form", robots, formation=formation), 35.0)
+    assert result.min_separation_m >= cfg.safety_distance_m
+    final = result.outputs[-1]
+    assert all(o.status.at_goal for o in final.values())
+    pos = result.final_positions()
+    heading = math.atan2(3.0, 4.0)  # last leg of the path
+    rot = np.array([[math.cos(heading), -math.sin(heading)], [math.sin(heading), math.cos(heading)]])
+    np.testing.assert_allclose(pos["l"], [8.0, 3.0], atol=0.3)
+    for rid, off in (("f1", (-1, 1)), ("f2", (-1, -1))):
+        np.testing.assert_allclose(pos[rid], pos["l"] + rot @ np.array(off), atol=0.3)
+
+
+def test_formation_passes_a_crossing_obstacle_safely():
+    from deploy.scenario import MovingObstacle, World
+
+    robots = (RobotSpec("l", start=(-4, 0.5, 0)), RobotSpec("f", start=(-4, -0.5, 0)))
+    formation = Formation(leader="l", offsets={"l": (0, 0), "f": (0, -1)}, topology={"f": ()}, hears_leader=("f",), waypoints=((4.0, 0.5),))
+    mover = MovingObstacle(waypoints=((0.0, 3.2), (0.0, -3.2)), speed=1.0, radius=0.3, start_time_s=5.0)
+    result, cfg = _run(Scenario("chair", robots, world=World(moving=(mover,)), formation=formation), 25.0)
+    assert result.min_clearance_m >= cfg.obstacle_clearance_m
+    assert result.min_separation_m >= cfg.safety_distance_m
+    assert all(o.status.at_goal for o in result.outputs[-1].values())

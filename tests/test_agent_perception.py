@@ -1,0 +1,88 @@
+"""Scan to world obstacle points: geometry, neighbour removal, down-sampling, velocities."""
+
+import math
+
+import numpy as np
+
+from agent.config import ControllerConfig
+from agent.perception import ObstacleTracker, cluster_consecutive, downsample, remove_neighbours, scan_to_points
+
+CFG = ControllerConfig()
+ANGLES = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+
+
+def _scan_of_circle(pose, centre, radius, range_max=10.0):
+    """Ranges of a 360-beam scan from pose (x, y, yaw) that sees one circle."""
+    ranges = np.full(len(ANGLES), range_max)
+    c = np.asarray(centre, dtype=float) - pose[:2]
+    for k, a in enumerate(ANGLES + pose[2]):
+        d = np.array([math.cos(a), math.sin(a)])
+        b = d @ c
+        disc = b * b - (c @ c - radius**2)
+        if disc >= 0 and b - math.sqrt(disc) > 0:
+            ranges[k] = b - math.sqrt(disc)
+    return ranges
+
+
+def test_scan_points_are_in_the_world_frame():
+    pose = np.array([1.0, 2.0, math.pi / 2])
+    pts = scan_to_points(np.array([1.0, 2.0, 10.0]), np.array([0.0, math.pi / 2, 0.3]), pose, 10.0, 3.0)
+    # Beam 0 (body forward) points along world +y; beam 1 (body left) along world -x;
+    # the third beam hits nothing.
+    np.testing.assert_allclose(pts, [[1.0, 3.0], [-1.0, 2.0]], atol=1e-12)
+
+
+def test_sensing_radius_and_neighbour_removal():
+    pts = scan_to_points(np.array([1.0, 2.5, 3.5]), np.zeros(3), np.zeros(3), 10.0, 3.0)
+    assert len(pts) == 2
+    keep = remove_neighbours(pts, np.array([[2.5, 0.1]]), CFG.neighbour_removal_radius_m)
+    np.testing.assert_array_equal(keep, [True, False])
+
+
+def test_downsample_keeps_the_nearest_point_per_cell():
+    pts = np.array([[1.01, 0.01], [1.05, 0.05], [2.0, 0.0]])
+    idx = downsample(pts, np.zeros(3), 0.1)
+    assert sorted(idx.tolist()) == [0, 2]
+
+
+def test_clusters_split_at_gaps_and_close_the_loop():
+    pts = np.array([[1.0, 0.0], [1.0, 0.1], [3.0, 0.0], [3.0, 0.1], [1.0, -0.1]])
+    labels = cluster_consecutive(pts, 0.3)
+    assert labels[0] == labels[1] == labels[4] and labels[2] == labels[3] and labels[0] != labels[2]
+
+
+def test_moving_cylinder_is_seen_moving_and_a_wall_is_static():
+    tracker = ObstacleTracker(CFG)
+    pose = np.zeros(3)
+    velocity = np.array([-0.5, 0.2])
+    out = None
+    for k in range(8):
+        centre = np.array([2.0, 0.5]) + velocity * 0.1 * k
+        out = tracker.update(_scan_of_circle(pose, centre, 0.3), ANGLES, pose, 10.0, 0.1 * k)
+    assert len(out.points) > 0
+    est = out.velocities.mean(axis=0)
+    assert np.linalg.norm(est - velocity) < 0.15
+    # A long wall (a big cluster) stays static even when the robot moves along it.
+    tracker = ObstacleTracker(CFG)
+    for k in range(5):
+        pose = np.array([0.3 * k, 0.0, 0.0])
+        wall_y = 1.0
+        ranges = np.full(len(ANGLES), 10.0)
+        up = np.sin(ANGLES) > 0.05
+        ranges[up] = wall_y / np.sin(ANGLES[up])
+        out = tracker.update(ranges, ANGLES, pose, 10.0, 0.1 * k)
+    assert np.allclose(out.velocities, 0.0)
+
+
+def test_static_cylinder_has_zero_velocity_and_limits_apply():
+    tracker = ObstacleTracker(CFG)
+    for k in range(4):
+        out = tracker.update(_scan_of_circle(np.zeros(3), (1.5, 0.0), 0.4), ANGLES, np.zeros(3), 10.0, 0.1 * k)
+    assert np.allclose(out.velocities, 0.0)
+    assert len(out.points) <= CFG.max_obstacle_points
+    assert np.all(np.linalg.norm(out.points, axis=1) <= CFG.sensing_radius_m)
+
+
+def test_bad_pose_gives_no_obstacles():
+    out = ObstacleTracker(CFG).update(np.ones(360), ANGLES, np.array([np.nan, 0, 0]), 10.0, 0.0)
+    assert out.points.shape == (0, 2) and out.velocities.shape == (0, 2)
