@@ -42,11 +42,11 @@ class ControllerConfig:
     weight_omega: float = 0.3
     """Control-effort weight on omega^2, s^2/rad^2."""
     clf_weight_pos: float = 1.0
-    """CLF weight on position error, 1/m^2 (V = e^T P e)."""
+    """CLF weight on the squared position error (V = e^T P e, in m^2 for weight 1)."""
     clf_weight_heading: float = 0.1
-    """CLF weight on heading error (wrapped), 1/rad^2."""
+    """CLF weight on the squared (wrapped) heading error, m^2/rad^2."""
     clf_weight_speed: float = 0.2
-    """CLF weight on speed error, s^2/m^2."""
+    """CLF weight on the squared speed error, s^2."""
     clf_lookahead_m: float = 0.3
     """The CLF position error is taken at a point this far ahead of the robot centre
     (and of the nominal one), so a unicycle can decrease a lateral error by steering, m.
@@ -164,7 +164,7 @@ class ControllerConfig:
     """The robot 'wants to move' when V exceeds this (units of V)."""
     deadlock_detect_s: float = 1.5
     """'Wants to move, cannot' must last this long to count as a deadlock, s."""
-    deadlock_hold_s: float = 2.0
+    deadlock_hold_s: float = 4.0
     """The rotated nominal state is held this long, s."""
     deadlock_rotation_rad: float = 2.0 * math.pi / 3.0
     """Rotation angle of T (positive: counter-clockwise on every robot), rad."""

@@ -115,7 +115,8 @@ class Controller:
     ) -> ControlOutput:
         """One control tick at time t s.
 
-        own_state: (px m, py m, theta rad, v m/s) of this robot, world frame.
+        own_state: (px m, py m, theta rad, v m/s) of this robot, world frame (v: the
+            forward speed, clipped to [v_min, v_max] for planning).
         neighbours: every other agent heard, by id (states, velocities, optional plans).
             Those in this robot's topology (c_ij = 1) and the leader's reference enter the
             nominal state; all within the sensing radius enter the safety filter.
@@ -129,6 +130,9 @@ class Controller:
             return self._stop_output("non-finite state", t0)
         x = x.copy()
         x[2] = float(dynamics.wrap_angle(x[2]))
+        # A measured speed outside the planning model's range (a legged robot's speed
+        # estimate is noisy, and it may step backwards) would make the MPC infeasible.
+        x[3] = float(np.clip(x[3], cfg.v_min, cfg.v_max))
         valid = {k: v for k, v in neighbours.items() if k != self.robot_id and v.is_finite()}
 
         xhat, reference_now, at_goal_ref = self._nominal(x, valid, t)

@@ -20,6 +20,14 @@ Solvers (``ControllerConfig.solver``):
   "ipopt"     interior point, warm-started.
 Every solver is built and solved once at construction so the first control step has no
 cold-start spike. A failed, non-finite or late solve gives the braking plan.
+
+Measured (``agent.bench``: horizon 12, dt 0.1 s, 5-robot formation, 4 neighbours each, 1000
+steps, analytic filter; this 2-core machine shared with other jobs, load ~3), MPC solve
+ms p50/p95/p99/max: sqp-daqp 1.14/1.55/1.88/3.67; sqp-qrqp 1.53/4.58/6.75/187.80 (long
+active-set tails, 1 late fallback); sqp-osqp 3.85/4.67/7.81/12.00; ipopt (warm-started)
+3.93/10.22/15.88/18.04. ``mpc_jit`` (C-compiled functions) took sqp-daqp from about 0.87
+to 0.55 ms median on a single-robot run, for ~5 s of compiling at start. The full
+control step with sqp-daqp: 2.44/3.40/4.30/6.96 ms.
 """
 
 from __future__ import annotations
@@ -223,7 +231,6 @@ class MpcClf:
             return self._fallback(x0, xhat, "bad input shape", t0)
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(xhat))):
             return self._fallback(x0, xhat, "non-finite input", t0)
-        # Heading of the nominal state unwrapped next to the robot's (V is periodic anyway).
         p = np.concatenate([x0, xhat.reshape(-1)])
         args = {
             "x0": self._initial_guess(x0),

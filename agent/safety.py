@@ -22,6 +22,7 @@ path, so a robot stops short of a crossing obstacle's path instead of running al
 
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
 from abc import ABC, abstractmethod
@@ -162,9 +163,6 @@ class Others:
     D: np.ndarray
     cooperative: np.ndarray
 
-    def subset(self, idx: np.ndarray) -> "Others":
-        return Others(self.pos[idx], self.vel[idx], self.D[idx], self.cooperative[idx])
-
 
 def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     """Neighbours and obstacle points within the sensing radius (finite entries only)."""
@@ -190,8 +188,13 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
 
 def _braking_distance(speed: np.ndarray, tau: np.ndarray, decel: float) -> np.ndarray:
     """Distance covered after tau s braking at decel m/s^2 from speed >= 0 (broadcast)."""
-    t_stop = speed / decel
-    return np.where(tau < t_stop, speed * tau - 0.5 * decel * tau**2, 0.5 * speed**2 / decel)
+    t = np.minimum(tau, speed / decel)
+    return t * (speed - 0.5 * decel * t)
+
+
+@functools.lru_cache(maxsize=8)
+def _tau(lookahead_s: float, samples: int) -> np.ndarray:
+    return np.linspace(0.0, lookahead_s, samples)
 
 
 def backup_barrier(
@@ -202,25 +205,23 @@ def backup_barrier(
     h = min over tau in [0, cbf_lookahead_s] of |p_me(tau) - p_other(tau)| - D: the
     smallest distance margin while the robot brakes at ``cbf_brake_decel`` along its
     heading (its backup manoeuvre); others keep their velocity, except cooperating robots
-    when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far the others have moved since
-    the observation (0 now, dt for the next step).
+    when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far
+    the others have moved since the observation (0 now, dt for the next step).
     """
     b = config.cbf_brake_decel
-    tau = np.linspace(0.0, config.cbf_lookahead_s, config.cbf_samples)  # (K,)
-    speed = np.abs(v)[:, None]
-    s_me = np.sign(v)[:, None] * _braking_distance(speed, tau[None, :], b)  # (C,K)
+    tau = _tau(config.cbf_lookahead_s, config.cbf_samples)  # (K,)
+    s_me = np.sign(v)[:, None] * _braking_distance(np.abs(v)[:, None], tau, b)  # (C,K)
     me_x = p[:, 0:1] + s_me * np.cos(theta)[:, None]
     me_y = p[:, 1:2] + s_me * np.sin(theta)[:, None]
-    o_speed = np.linalg.norm(others.vel, axis=1)  # (N,)
-    o_dir = others.vel / np.maximum(o_speed, 1e-9)[:, None]
     t_abs = elapsed + tau  # (K,)
-    s_o = np.where(
-        others.cooperative[:, None],
-        _braking_distance(o_speed[:, None], t_abs[None, :], b),
-        o_speed[:, None] * t_abs[None, :],
-    )  # (N,K)
-    o_x = others.pos[:, 0:1] + s_o * o_dir[:, 0:1]
-    o_y = others.pos[:, 1:2] + s_o * o_dir[:, 1:2]
+    if np.any(others.cooperative):
+        o_speed = np.hypot(others.vel[:, 0], others.vel[:, 1])[:, None]
+        braked = _braking_distance(o_speed, t_abs, b) / np.maximum(o_speed, 1e-9)  # time-equivalent
+        move = np.where(others.cooperative[:, None], braked, t_abs[None, :])  # (N,K) s
+    else:
+        move = np.broadcast_to(t_abs, (len(others.D), len(tau)))
+    o_x = others.pos[:, 0:1] + move * others.vel[:, 0:1]
+    o_y = others.pos[:, 1:2] + move * others.vel[:, 1:2]
     dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
     dy = me_y[:, None, :] - o_y[None, :, :]
     return np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
@@ -322,7 +323,7 @@ class AnalyticFilter(SafetyFilter):
         tol = cfg.filter_tolerance_m
         u = u_box
         solved = True
-        for iteration in range(cfg.filter_iterations):
+        for _ in range(cfg.filter_iterations):
             cand = np.vstack([u, u + self._EPS])
             hn = barrier_next(state, cand, others, cfg)
             margin = hn[0] - target

@@ -73,7 +73,7 @@ _PROFILE_PACKAGE = "deploy"
 _PROFILE_DIR = "profiles"
 _DRIVER_NAME = re.compile(r"^[a-z0-9_-]{1,32}$")
 # Controller keys with their own field in the fleet file (or their own CLI flag).
-_RESERVED_OVERRIDES = {"safety_filter": "controller"}
+_RESERVED_OVERRIDES = {"safety_filter": "controller", "deadlock_resolution": "deadlock_resolution"}
 
 
 class FleetError(ScenarioError):
@@ -274,7 +274,7 @@ def _read_overrides(t: _Table) -> dict[str, Any]:
     for key in t.data:
         if key in _RESERVED_OVERRIDES:
             raise ScenarioError(
-                f"set the safety filter with {_RESERVED_OVERRIDES[key]!r} one level up, not here",
+                f"set {key} with {_RESERVED_OVERRIDES[key]!r} one level up, not here",
                 path=t.path + (key,),
             )
         try:
@@ -413,11 +413,13 @@ def _check_fleet(fleet: Fleet) -> None:
             )
         if driver == SIMHOST:
             simulated.append(rid)
-    if simulated and len(simulated) != len(ids):
+    hardware = [rid for rid in ids if rid not in simulated]
+    if simulated and hardware:
+        where, driver = _driver_source(fleet, hardware[0])
         raise ScenarioError(
-            f"robots {', '.join(simulated)} use simhost but others do not: simhost simulates every robot"
-            " of the scenario, so a fleet is either all simulated or all hardware",
-            path=_driver_source(fleet, simulated[0])[0] + ("driver",),
+            f"{hardware[0]} uses {driver!r} but {', '.join(simulated)} use simhost: simhost simulates every"
+            " robot of the scenario, so a fleet is either all simulated or all hardware",
+            path=where + ("driver",),
         )
     if simulated and fleet.sim is None:
         raise ScenarioError("robots use driver 'simhost' but there is no [sim] table saying where it runs",
@@ -518,7 +520,8 @@ def resolve_all(fleet: Fleet) -> dict[str, RobotDeployment]:
     return {rid: resolve(fleet, rid) for rid in fleet.scenario.robot_ids}
 
 
-_FILE_MODE = re.compile(r'^\s*mode\s*:\s*"(peer|client|router)"', re.MULTILINE)
+_FILE_MODE = re.compile(r'(?<![\w"])"?mode"?\s*:\s*"(peer|client|router)"')
+_JSON5_COMMENT = re.compile(r"//[^\n]*|/\*.*?\*/", re.DOTALL)
 
 
 def _file_mode(path: Path | None) -> str:
@@ -526,7 +529,7 @@ def _file_mode(path: Path | None) -> str:
     always writes its mode over the file, so an unset mode must carry the file's."""
     if path is None:
         return "peer"
-    match = _FILE_MODE.search(path.read_text(encoding="utf-8"))
+    match = _FILE_MODE.search(_JSON5_COMMENT.sub("", path.read_text(encoding="utf-8")))
     return match.group(1) if match else "peer"
 
 
@@ -554,8 +557,31 @@ def _connection_flags(fleet: Fleet, mode: str, connect, listen, multicast, confi
     return flags
 
 
+def _toml_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word: a string
+
+
 def _format_override(value: Any) -> str:
-    return json.dumps(value) if isinstance(value, bool) else str(value)
+    """VALUE of ``--set KEY=VALUE``: a TOML literal, strings bare where that reads back."""
+    if isinstance(value, str):
+        return value if _toml_value(value) == value else json.dumps(value)
+    return json.dumps(value) if isinstance(value, bool) else repr(value)
+
+
+def parse_set_items(items: list[str]) -> dict[str, Any]:
+    """``["v_max=0.6", "solver=ipopt", "deadlock_resolution=false"]`` -> typed controller
+    overrides (each VALUE read as a TOML value, else as a string): what ``--set`` gives
+    ``agent.config.config_for_scenario``. ValueError for an item without ``=``."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        overrides[key.strip()] = _toml_value(value.strip())
+    return overrides
 
 
 def agent_command(fleet: Fleet, robot_id: str, program: tuple[str, ...] = ("swarm",)) -> list[str]:

@@ -186,6 +186,7 @@ class LaunchConfig:
     plots_dir: Path | None = None
     log_dir: Path | None = None
     wall_timeout_s: float = 3600.0
+    extra_agent_args: tuple[str, ...] = ()
 
 
 class FleetWatch:
@@ -226,7 +227,7 @@ def main(config: LaunchConfig, stop=None) -> dict:
     from swarmlink.messages import AgentStatus, WorldStatus
 
     stop = stop or threading.Event()
-    agent_args = []
+    agent_args = list(config.extra_agent_args)
     if config.controller:
         agent_args += ["--controller", config.controller]
     if not config.deadlock_resolution:

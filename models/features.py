@@ -33,7 +33,7 @@ import numpy as np
 # them; obstacle points leave out the relative heading (a scan point has none).
 NEIGHBOUR_FEATURES = (
     "w", "bx", "by", "dist", "ux", "uy", "rvx", "rvy", "closing", "tangential",
-    "wbx", "wby", "cos_dheading", "sin_dheading",
+    "wbx", "wby", "gap", "brake_gap", "cos_dheading", "sin_dheading",
 )
 OBSTACLE_FEATURES = NEIGHBOUR_FEATURES[:-2]
 
@@ -49,6 +49,10 @@ class FeatureSpec:
     distance_eps_m: regularises |r| near 0 so unit vectors stay finite, m.
     max_neighbours / max_obstacle_points: padded slots per channel at run time (nearest
     kept). The exported graph has a dynamic element dimension; these fix the buffers.
+    neighbour_clearance_m / obstacle_clearance_m: the distance D the labels keep to each
+    kind of element (safety distance or obstacle clearance, plus the CBF margin), m.
+    brake_decel_m_s2: deceleration b of the braking-gap feature, m/s^2; neighbours are
+    assumed to brake too, so their gap uses 2 b.
     """
 
     sensing_radius_m: float = 3.0
@@ -58,12 +62,17 @@ class FeatureSpec:
     distance_eps_m: float = 1.0e-3
     max_neighbours: int = 16
     max_obstacle_points: int = 32
+    neighbour_clearance_m: float = 0.65
+    obstacle_clearance_m: float = 0.40
+    brake_decel_m_s2: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0 < self.fade_band_m <= self.sensing_radius_m:
             raise ValueError("need 0 < fade_band_m <= sensing_radius_m")
         if self.length_scale_m <= 0 or self.speed_scale_m_s <= 0 or self.distance_eps_m <= 0:
             raise ValueError("scales must be > 0")
+        if self.brake_decel_m_s2 <= 0:
+            raise ValueError("brake_decel_m_s2 must be > 0")
         if self.max_neighbours < 1 or self.max_obstacle_points < 1:
             raise ValueError("need at least one padded slot per channel")
 
@@ -103,6 +112,8 @@ def element_features(
     mask: Any,
     spec: FeatureSpec,
     heading: Any,
+    clearance: Any,
+    inv_2b: Any,
 ) -> tuple[Any, tuple]:
     """Body-frame features of elements, and what their reverse pass needs.
 
@@ -112,6 +123,9 @@ def element_features(
     mask: (..., E) 1 for a real element, 0 for a padded slot.
     heading: (..., E) element heading rad (neighbours; anything for obstacle points, whose
     channel drops the last two features).
+    clearance: (..., E) distance D to keep to each element, m; inv_2b: (..., E) 1/(2 b) of
+    its braking gap, s^2/m. gap = d - D; brake_gap = d - D - max(0, closing)^2 / (2 b)
+    (the distance left after braking the closing speed; C1).
     Returns features (..., E, F) with F = len(NEIGHBOUR_FEATURES) — exactly 0 for padded
     slots and for elements at/after the sensing radius — and a cache for
     :func:`element_features_vjp`.
@@ -129,14 +143,18 @@ def element_features(
     closing = -(ux * rvx + uy * rvy)  # > 0 when approaching, m/s
     tangential = ux * rvy - uy * rvx
     cd, sd = xp.cos(heading - theta), xp.sin(heading - theta)
+    closing_pos = closing * (closing > 0.0)
+    gap = dist - clearance
+    brake_gap = gap - closing_pos * closing_pos * inv_2b
     w, dw = fade_weight(xp, dist, spec)
     L, V = 1.0 / spec.length_scale_m, 1.0 / spec.speed_scale_m_s
     raw = xp.stack([pbx * L, pby * L, dist * L, ux, uy, rvx * V, rvy * V, closing * V,
-                    tangential * V, wbx * V, wby * V, cd, sd], -1)
+                    tangential * V, wbx * V, wby * V, gap * L, brake_gap * L, cd, sd], -1)
     m = mask * 1.0
     wm = (w * m)[..., None]
     feats = xp.concatenate([wm, wm * raw], -1)
-    cache = (c, s, pbx, pby, wbx, wby, dist, ux, uy, rvx, rvy, cd, sd, w, dw, m, raw)
+    cache = (c, s, pbx, pby, wbx, wby, dist, ux, uy, rvx, rvy, cd, sd, w, dw, m, raw,
+             closing_pos, inv_2b)
     return feats, cache
 
 
@@ -146,7 +164,8 @@ def element_features_vjp(xp: Any, grad: Any, cache: tuple, spec: FeatureSpec
     (dh/drx, dh/dry, dh/dtheta, dh/dv), each (..., E) (per-element shares; sum over E for
     the robot's theta and v). rel is the element position minus the robot position, so
     dh/d(robot position) = -sum_E dh/drel and dh/d(element position) = dh/drel."""
-    c, s, pbx, pby, wbx, wby, dist, ux, uy, rvx, rvy, cd, sd, w, dw, m, raw = cache
+    (c, s, pbx, pby, wbx, wby, dist, ux, uy, rvx, rvy, cd, sd, w, dw, m, raw,
+     closing_pos, inv_2b) = cache
     L, V = 1.0 / spec.length_scale_m, 1.0 / spec.speed_scale_m_s
     g_raw = grad[..., 1:] * (w * m)[..., None]
     g_w = (grad[..., 0] + (grad[..., 1:] * raw).sum(-1)) * m
@@ -157,7 +176,11 @@ def element_features_vjp(xp: Any, grad: Any, cache: tuple, spec: FeatureSpec
     g_rvx, g_rvy = g_raw[..., 5] * V, g_raw[..., 6] * V
     g_cl, g_tg = g_raw[..., 7] * V, g_raw[..., 8] * V
     g_wbx, g_wby = g_raw[..., 9] * V, g_raw[..., 10] * V
-    g_cd, g_sd = g_raw[..., 11], g_raw[..., 12]
+    g_gap, g_bgap = g_raw[..., 11] * L, g_raw[..., 12] * L
+    g_cd, g_sd = g_raw[..., 13], g_raw[..., 14]
+    # gap = d - D, brake_gap = d - D - max(0, closing)^2 / (2 b)
+    g_d = g_d + g_gap + g_bgap
+    g_cl = g_cl - g_bgap * 2.0 * closing_pos * inv_2b
     # closing = -(u . rv), tangential = u x rv
     g_ux = g_ux - g_cl * rvx + g_tg * rvy
     g_uy = g_uy - g_cl * rvy - g_tg * rvx
@@ -177,6 +200,17 @@ def element_features_vjp(xp: Any, grad: Any, cache: tuple, spec: FeatureSpec
     g_ry = s * g_pbx + c * g_pby
     g_theta = (g_pbx * pby - g_pby * pbx + g_wbx * wby - g_wby * wbx + g_cd * sd - g_sd * cd)
     return g_rx, g_ry, g_theta, g_v
+
+
+def channel_constants(xp: Any, nb_mask: Any, ob_mask: Any, spec: FeatureSpec
+                      ) -> tuple[Any, Any]:
+    """(clearance, inv_2b), each (..., K + M): the per-element constants of
+    element_features for neighbours followed by obstacle points."""
+    clearance = xp.concatenate([nb_mask * 0.0 + spec.neighbour_clearance_m,
+                                ob_mask * 0.0 + spec.obstacle_clearance_m], -1)
+    inv_2b = xp.concatenate([nb_mask * 0.0 + 1.0 / (4.0 * spec.brake_decel_m_s2),
+                             ob_mask * 0.0 + 1.0 / (2.0 * spec.brake_decel_m_s2)], -1)
+    return clearance, inv_2b
 
 
 def own_features(v: Any, spec: FeatureSpec) -> Any:

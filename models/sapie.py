@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from models.features import FeatureSpec, element_features, element_features_vjp, own_features
+from models.features import (FeatureSpec, channel_constants, element_features,
+                             element_features_vjp, own_features)
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,9 @@ class SapieCBF(nn.Module):
         vel = torch.cat([nb_vel, ob_vel], dim=1)
         heading = torch.cat([nb_state[..., 2], ob_mask * 0.0], dim=1)
         mask = torch.cat([nb_mask, ob_mask], dim=1)
-        feats, cache = element_features(torch, rel, vel, theta, v, mask, spec, heading)
+        clearance, inv_2b = channel_constants(torch, nb_mask, ob_mask, spec)
+        feats, cache = element_features(torch, rel, vel, theta, v, mask, spec, heading,
+                                        clearance, inv_2b)
         n_ob = spec.n_obstacle_features
         pn, pre_n, share_n = self._channel(self.nb_encoder, feats[:, :k])
         po, pre_o, share_o = self._channel(self.ob_encoder, feats[:, k:, :n_ob])

@@ -59,7 +59,7 @@ class LossWeights:
     w_safe: float = 1.0
     w_unsafe: float = 1.0
     w_deriv: float = 1.0
-    sigma: float = 1.0e-3
+    sigma: float = 1.0e-4
 
 
 @dataclass(frozen=True)
@@ -74,13 +74,13 @@ class TrainConfig:
     """
 
     seed: int = 0
-    steps: int = 3000
+    steps: int = 2000
     batch: int = 512
     deriv_batch: int = 256
     lr: float = 3.0e-3
     lr_final: float = 1.0e-4
     threads: int = 2
-    time_limit_s: float = 900.0
+    time_limit_s: float = 840.0
     out_dir: Path = DEFAULT_OUT_DIR
     progress: bool = True
     export: bool = True
@@ -93,6 +93,17 @@ class TrainConfig:
     fade_band_m: float = 0.75
     runtime_max_neighbours: int = 16
     runtime_max_obstacle_points: int = 32
+
+
+def feature_spec(config: TrainConfig, ctrl: ControllerConfig) -> FeatureSpec:
+    """The feature spec for this controller geometry (what the labels use)."""
+    return FeatureSpec(
+        sensing_radius_m=ctrl.sensing_radius_m, fade_band_m=config.fade_band_m,
+        max_neighbours=config.runtime_max_neighbours,
+        max_obstacle_points=config.runtime_max_obstacle_points,
+        neighbour_clearance_m=ctrl.safety_distance_m + ctrl.cbf_margin_m,
+        obstacle_clearance_m=ctrl.obstacle_clearance_m + ctrl.cbf_margin_m,
+        brake_decel_m_s2=ctrl.cbf_brake_decel)
 
 
 def _tensors(s: Scenes) -> dict[str, torch.Tensor]:
@@ -177,7 +188,6 @@ def evaluate_derivative(model: SapieCBF, t: dict[str, torch.Tensor], ctrl: Contr
     return {
         "n": int(psi.numel()),
         "violation_rate": float((psi < -1e-6).float().mean()),
-        "margin_violation_rate": float((psi < 1e-3).float().mean()),
         "infeasible_rate": float((~feasible).float().mean()),
         "filter_active_rate": float(act.float().mean()),
         "mean_correction": float(corr.mean()),
@@ -228,9 +238,7 @@ def main(config: TrainConfig, controller: ControllerConfig | None = None) -> dic
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(config.threads)
 
-    spec = FeatureSpec(sensing_radius_m=ctrl.sensing_radius_m, fade_band_m=config.fade_band_m,
-                       max_neighbours=config.runtime_max_neighbours,
-                       max_obstacle_points=config.runtime_max_obstacle_points)
+    spec = feature_spec(config, ctrl)
     train_s, test_s, deriv_s = make_datasets(config.seed, config.data, ctrl)
     n_hold = max(1, len(deriv_s) // 10)
     deriv_test_s, deriv_train_s = deriv_s.subset(np.arange(n_hold)), deriv_s.subset(
@@ -299,7 +307,8 @@ def main(config: TrainConfig, controller: ControllerConfig | None = None) -> dic
             "max_obstacle_points": 2 * config.data.scene.max_obstacle_points,
             **evaluate_classification(model, gen_t, config.eval_batch)}
     report["timing_s"] = {"data": t_data, "train": t_train}
-    report["config"] = _jsonable(config)
+    report["config"] = {k: v for k, v in _jsonable(config).items()
+                        if k not in ("out_dir", "progress")}
     report["controller"] = _safety_dict(ctrl)
     if config.export:
         report["export"] = _export(model, config, ctrl, report)
@@ -323,7 +332,7 @@ def _export(model: SapieCBF, config: TrainConfig, ctrl: ControllerConfig,
                             "derivative_test": report["derivative_test"],
                             "loss": _jsonable(config.loss)}})
     write_metadata(metadata_path(path), meta)
-    return {"model": str(path), "metadata": str(metadata_path(path)), "sha256": sha,
+    return {"model": path.name, "metadata": metadata_path(path).name, "sha256": sha,
             "onnx_parity": _onnx_parity(model, path)}
 
 
@@ -342,3 +351,30 @@ def _onnx_parity(model: SapieCBF, path: Path, n: int = 64) -> dict[str, float]:
         want = model(*(t[k] for k in _INPUTS), with_grad=True)
     return {name: float(np.max(np.abs(g - w.numpy())))
             for name, g, w in zip(("h", "grad_state", "hdot_others"), got, want)}
+
+
+def parse_args(argv: list[str] | None = None) -> TrainConfig:
+    """CLI flags of ``swarm train`` / ``python3 -m models.train`` -> TrainConfig."""
+    import argparse
+
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="swarm train", description="Train the SAPIE-CBF.")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--steps", type=int, default=d.steps)
+    ap.add_argument("--out", type=Path, default=d.out_dir, help="output folder")
+    ap.add_argument("--n-train", type=int, default=d.data.n_train)
+    ap.add_argument("--threads", type=int, default=d.threads)
+    ap.add_argument("--time-limit", type=float, default=d.time_limit_s, help="seconds")
+    ap.add_argument("--no-progress", action="store_true")
+    a = ap.parse_args(argv)
+    return dataclasses.replace(
+        d, seed=a.seed, steps=a.steps, out_dir=a.out, threads=a.threads,
+        time_limit_s=a.time_limit, progress=not a.no_progress,
+        data=dataclasses.replace(d.data, n_train=a.n_train))
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    rep = main(parse_args())
+    print(json.dumps({k: rep.get(k) for k in ("test", "derivative_test",
+                                               "generalisation_test", "timing_s")}, indent=2))

@@ -25,11 +25,11 @@ def add_connection_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--fleet", help="fleet namespace (env SWARM_FLEET, default 'default')")
 
 
-def link_config_from(args: argparse.Namespace):
-    """defaults < environment < command line."""
+def link_config_from(args: argparse.Namespace, base=None):
+    """defaults (or ``base``, e.g. from a fleet file) < environment < command line."""
     from swarmlink.config import LinkConfig
 
-    config = LinkConfig.from_env()
+    config = base if base is not None else LinkConfig.from_env()
     return config.with_overrides(
         mode=args.mode,
         connect=tuple(args.connect) if args.connect else None,
@@ -40,8 +40,9 @@ def link_config_from(args: argparse.Namespace):
     )
 
 
-def add_scenario_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scenario", metavar="SCENARIO", help="a TOML file, a shipped scenario or a family name")
+def add_scenario_args(parser: argparse.ArgumentParser, optional: bool = False) -> None:
+    parser.add_argument("scenario", metavar="SCENARIO", nargs="?" if optional else None,
+                        help="a TOML file, a shipped scenario or a family name")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
                         help="family parameter (repeatable)")
     parser.add_argument("--seed", type=int, help="random seed (obstacle fields, noise)")
@@ -130,15 +131,31 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 def _agent(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from agent.config import config_for_scenario
     from agent.process import AgentConfig, main
+    from deploy.fleet import agent_config, link_config, load_fleet, parse_set_items
+    from swarmlink.config import LinkConfig
 
-    scenario = load_scenario_from(args)
-    overrides = {}
+    overrides = parse_set_items(args.set)
     if args.controller:
         overrides["safety_filter"] = args.controller
     if args.no_deadlock_resolution:
         overrides["deadlock_resolution"] = False
+    if args.fleet_file:  # fleet file < environment < flags
+        fleet = load_fleet(args.fleet_file)
+        link = link_config_from(args, LinkConfig.from_env(link_config(fleet, args.robot)))
+        config = agent_config(fleet, args.robot, link)
+        if overrides:
+            config = dataclasses.replace(config, controller=config.controller.replace(**overrides))
+        if args.lockstep:
+            config = dataclasses.replace(config, lockstep=True)
+        return main(config)
+    if not args.scenario:
+        raise ValueError("swarm agent needs a SCENARIO or --fleet-file")
+    scenario = load_scenario_from(args)
+    scenario.robot(args.robot)  # a clear error for an unknown robot id
     config = AgentConfig(
         scenario=scenario,
         robot_id=args.robot,
@@ -146,7 +163,6 @@ def _agent(args: argparse.Namespace) -> int:
         controller=config_for_scenario(scenario, overrides),
         lockstep=args.lockstep,
     )
-    scenario.robot(args.robot)  # a clear error for an unknown robot id
     return main(config)
 
 
@@ -166,11 +182,12 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _launch_config(args: argparse.Namespace, scenario_args: tuple[str, ...], out: Path | None):
+def _launch_config(args: argparse.Namespace, scenario_args: tuple[str, ...], out: Path | None,
+                   extra_agent_args: tuple[str, ...] = ()):
     from deploy.launch import LaunchConfig
     from deploy.load import load_scenario
 
-    scenario = load_scenario(scenario_args[0], parse_params(getattr(args, "param", [])), getattr(args, "seed", None))
+    scenario = load_scenario(scenario_args[0], parse_params(_params_in(scenario_args)), _seed_in(scenario_args))
     record = args.record if args.record is not None else (out / "run.mcap" if out else None)
     return LaunchConfig(
         scenario=scenario,
@@ -182,7 +199,34 @@ def _launch_config(args: argparse.Namespace, scenario_args: tuple[str, ...], out
         record=record,
         plots_dir=(out / "plots") if out else None,
         log_dir=(out / "logs") if out else None,
+        extra_agent_args=extra_agent_args,
     )
+
+
+def _params_in(scenario_args: tuple[str, ...]) -> list[str]:
+    return [scenario_args[i + 1] for i, a in enumerate(scenario_args[:-1]) if a == "-p"]
+
+
+def _seed_in(scenario_args: tuple[str, ...]) -> int | None:
+    return next((int(scenario_args[i + 1]) for i, a in enumerate(scenario_args[:-1]) if a == "--seed"), None)
+
+
+def _fleet_file(spec: str):
+    """The parsed fleet file if SPEC is one (a TOML with a top-level ``fleet`` key), else None."""
+    import tomllib
+
+    path = Path(spec)
+    if path.suffix != ".toml" or not path.is_file():
+        return None
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError:
+        return None  # the scenario parser reports the syntax error with its line
+    if "fleet" not in table or "robots" in table:
+        return None
+    from deploy.fleet import load_fleet
+
+    return load_fleet(path)
 
 
 def _print_summary(summary: dict) -> None:
@@ -203,12 +247,17 @@ def _launch(args: argparse.Namespace) -> int:
     from deploy.launch import main
     from deploy.load import load_scenario  # noqa: F401  (fail early on a bad scenario)
 
-    scenario_args = [args.scenario]
-    for item in args.param:
-        scenario_args += ["-p", item]
-    if args.seed is not None:
-        scenario_args += ["--seed", str(args.seed)]
-    summary = main(_launch_config(args, tuple(scenario_args), args.out))
+    fleet = _fleet_file(args.scenario)
+    if fleet is not None:  # every robot of the fleet file, here, on loopback
+        config = _launch_config(args, tuple(fleet.scenario_args), args.out, ("--fleet-file", args.scenario))
+    else:
+        scenario_args = [args.scenario]
+        for item in args.param:
+            scenario_args += ["-p", item]
+        if args.seed is not None:
+            scenario_args += ["--seed", str(args.seed)]
+        config = _launch_config(args, tuple(scenario_args), args.out)
+    summary = main(config)
     _print_summary(summary)
     return 130 if summary["interrupted"] else 0
 
@@ -241,8 +290,10 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     sim.set_defaults(run=_sim)
 
     agent = sub.add_parser("agent", help="run one robot's controller")
-    add_scenario_args(agent)
+    add_scenario_args(agent, optional=True)
     agent.add_argument("--robot", required=True, metavar="ID")
+    agent.add_argument("--fleet-file", type=Path, metavar="FLEET.toml", help="take scenario, controller and connection from a fleet file")
+    agent.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="controller override (repeatable)")
     agent.add_argument("--controller", choices=("sapie", "analytic", "nominal"), help="safety filter")
     agent.add_argument("--no-deadlock-resolution", action="store_true")
     agent.add_argument("--lockstep", action="store_true", help="follow the simulator's ticks")

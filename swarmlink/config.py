@@ -41,13 +41,14 @@ def check_name(kind: str, value: str) -> str:
 class LinkConfig:
     """How a process joins the fleet network.
 
-    ``mode``: Zenoh mode (peer, client or router). ``connect``/``listen``: Zenoh endpoints
+    ``mode``: Zenoh mode (peer, client or router); None keeps the json5 file's mode, or
+    Zenoh's default (peer). ``connect``/``listen``: Zenoh endpoints
     such as ``tcp/127.0.0.1:7447``. ``multicast``: multicast scouting on or off (``None``
     keeps the json5 file's or Zenoh's default). ``config_file``: a Zenoh json5 file.
     ``fleet``: the namespace every key lives under.
     """
 
-    mode: str = "peer"
+    mode: str | None = None
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     multicast: bool | None = None
@@ -56,7 +57,7 @@ class LinkConfig:
     extra: Mapping[str, str] = field(default_factory=dict)  # json5 path -> json5 value
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
+        if self.mode is not None and self.mode not in MODES:
             raise LinkConfigError(f"invalid mode {self.mode!r}: choose one of {', '.join(MODES)}")
         check_name("fleet", self.fleet)
         if self.config_file is not None and not Path(self.config_file).is_file():
@@ -89,10 +90,11 @@ class LinkConfig:
     def to_json5_entries(self) -> dict[str, str]:
         """The json5 (path, value) pairs this config writes over the file."""
         entries: dict[str, str] = {
-            "mode": json.dumps(self.mode),
             # Timestamps let advanced publishers cache the latest sample for late joiners.
             "timestamping/enabled": json.dumps({"router": True, "peer": True, "client": True}),
         }
+        if self.mode is not None:
+            entries["mode"] = json.dumps(self.mode)
         if self.connect:
             entries["connect/endpoints"] = json.dumps(list(self.connect))
         if self.listen:

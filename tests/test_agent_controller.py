@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.config import ControllerConfig, config_for_scenario
+from agent.config import config_for_scenario
 from agent.controller import ControlOutput, Controller
 from agent.neighbours import NeighbourInfo
 from agent.perception import Obstacles
@@ -126,3 +126,14 @@ def test_formation_passes_a_crossing_obstacle_safely():
     assert result.min_clearance_m >= cfg.obstacle_clearance_m
     assert result.min_separation_m >= cfg.safety_distance_m
     assert all(o.status.at_goal for o in result.outputs[-1].values())
+
+
+def test_measured_speed_outside_the_model_range_is_planned_from_the_bound():
+    sc = _goal_scenario()
+    cfg = config_for_scenario(sc)
+    ctl = Controller(cfg, "a", sc)
+    for k, v in enumerate((-0.4, 1.5)):
+        out = ctl.step(np.array([0.0, 0.0, 0.0, v]), {}, None, 0.1 * k)
+        _assert_finite(out)
+        assert not out.status.mpc_fallback, out.status.mpc_status
+        assert cfg.v_min <= out.forward_speed <= cfg.v_max

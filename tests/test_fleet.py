@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ from deploy.fleet import (
     load_fleet,
     parse_fleet_text,
     profile_path,
+    parse_set_items,
     profiles,
     resolve,
     resolve_all,
@@ -214,6 +214,8 @@ def test_scenario_file_path_is_relative_to_the_fleet_file(tmp_path):
     (BASE + "[all.controller_overrides]\nv_maxx = 1.0\n", 9, "all.controller_overrides.v_maxx", "unknown controller key"),
     (BASE + "[all.controller_overrides]\nsafety_filter = \"sapie\"\n", 9, "all.controller_overrides.safety_filter",
      "'controller' one level up"),
+    (BASE + "[all.controller_overrides]\ndeadlock_resolution = false\n", 9,
+     "all.controller_overrides.deadlock_resolution", "'deadlock_resolution' one level up"),
     (BASE + "[all]\ncontroller = \"mpc\"\n", 9, "all.controller", "unknown controller 'mpc'"),
     (BASE + "[all]\nlink = { profile = \"lan\" }\n", 9, "all.link.profile", "unknown profile 'lan'"),
     (BASE + "[all]\nlink = { connect = [\"10.0.0.1:7447\"] }\n", 9, "all.link.connect[0]", "bad endpoint"),
@@ -389,3 +391,18 @@ def test_systemd_units_verify(tmp_path):
     for unit in tmp_path.iterdir():
         result = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
         assert result.returncode == 0 and not result.stderr.strip(), (unit.name, result.stderr)
+
+
+def test_set_items_read_back_as_the_fleet_overrides(tmp_path):
+    fleet = fleet_of(BASE + """
+[all.controller_overrides]
+v_max = 0.55
+horizon = 14
+solver = "ipopt"
+""", tmp_path)
+    cmd = agent_command(fleet, "r1")
+    items = [cmd[k + 1] for k, arg in enumerate(cmd) if arg == "--set"]
+    assert items == ["horizon=14", "solver=ipopt", "v_max=0.55"]
+    assert parse_set_items(items) == resolve(fleet, "r1").controller_overrides
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_set_items(["v_max"])

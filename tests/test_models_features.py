@@ -21,7 +21,9 @@ def _random_elements(rng, b=3, e=6):
     v = rng.uniform(0.0, 0.8, (b, 1))
     mask = (rng.uniform(size=(b, e)) > 0.3).astype(float)
     heading = rng.uniform(-np.pi, np.pi, (b, e))
-    return rel, vel, theta, v, mask, heading
+    clearance = rng.uniform(0.4, 0.65, (b, e))
+    inv_2b = rng.uniform(0.25, 0.5, (b, e))
+    return rel, vel, theta, v, mask, heading, clearance, inv_2b
 
 
 def test_fade_is_one_inside_zero_outside_and_c1():
@@ -39,20 +41,22 @@ def test_fade_is_one_inside_zero_outside_and_c1():
 def test_numpy_and_torch_features_agree():
     rng = np.random.default_rng(0)
     args = _random_elements(rng)
-    f_np, _ = element_features(np, *args[:5], SPEC, args[5])
-    f_t, _ = element_features(torch, *(torch.as_tensor(a) for a in args[:5]), SPEC,
-                              torch.as_tensor(args[5]))
+    f_np, _ = element_features(np, *args[:5], SPEC, *args[5:])
+    t = [torch.as_tensor(a) for a in args]
+    f_t, _ = element_features(torch, *t[:5], SPEC, *t[5:])
     np.testing.assert_allclose(f_np, f_t.numpy(), atol=1e-12)
     assert f_np.shape[-1] == SPEC.n_neighbour_features
 
 
 def test_reverse_pass_matches_autograd():
     rng = np.random.default_rng(1)
-    rel, vel, theta, v, mask, heading = (torch.as_tensor(a) for a in _random_elements(rng))
+    rel, vel, theta, v, mask, heading, clear, inv_2b = (
+        torch.as_tensor(a) for a in _random_elements(rng))
     rel.requires_grad_(True)
     theta.requires_grad_(True)
     v.requires_grad_(True)
-    feats, cache = element_features(torch, rel, vel, theta, v, mask, SPEC, heading)
+    feats, cache = element_features(torch, rel, vel, theta, v, mask, SPEC, heading, clear,
+                                    inv_2b)
     weights = torch.as_tensor(rng.normal(size=feats.shape))
     gr, gth, gv = torch.autograd.grad((feats * weights).sum(), (rel, theta, v))
     g_rx, g_ry, g_theta, g_v = element_features_vjp(torch, weights, cache, SPEC)
@@ -66,7 +70,7 @@ def test_padded_and_far_elements_are_neutral():
     vel = np.ones_like(rel)
     mask = np.array([[1.0, 1.0, 0.0]])
     f, _ = element_features(np, rel, vel, np.zeros((1, 1)), np.full((1, 1), 0.5), mask, SPEC,
-                            np.zeros((1, 3)))
+                            np.zeros((1, 3)), np.full((1, 3), 0.5), np.full((1, 3), 0.25))
     assert np.any(f[0, 0] != 0.0)
     assert np.all(f[0, 1] == 0.0)  # beyond the sensing radius
     assert np.all(f[0, 2] == 0.0)  # padded slot
