@@ -23,11 +23,11 @@ cold-start spike. A failed, non-finite or late solve gives the braking plan.
 
 Measured (``agent.bench``: horizon 12, dt 0.1 s, 5-robot formation, 4 neighbours each, 1000
 steps, analytic filter; this 2-core machine shared with other jobs, load ~3), MPC solve
-ms p50/p95/p99/max: sqp-daqp 1.14/1.55/1.88/3.67; sqp-qrqp 1.53/4.58/6.75/187.80 (long
-active-set tails, 1 late fallback); sqp-osqp 3.85/4.67/7.81/12.00; ipopt (warm-started)
-3.93/10.22/15.88/18.04. ``mpc_jit`` (C-compiled functions) took sqp-daqp from about 0.87
-to 0.55 ms median on a single-robot run, for ~5 s of compiling at start. The full
-control step with sqp-daqp: 2.44/3.40/4.30/6.96 ms.
+ms p50/p95/p99/max: sqp-daqp 0.90/1.10/1.23/2.67; sqp-qrqp 1.42/3.87/6.01/184.93 (long
+active-set tails, 1 late fallback); sqp-osqp 3.80/4.18/5.40/9.47; ipopt (warm-started)
+4.83/14.58/29.11/148.46 (1 late fallback). ``mpc_jit`` (C-compiled functions) gives
+sqp-daqp 0.67/0.84/1.01/3.74 for ~5 s of compiling at start. The full control step
+with sqp-daqp + analytic filter: 1.68/2.18/2.51/6.81 ms.
 """
 
 from __future__ import annotations

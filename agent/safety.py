@@ -322,12 +322,13 @@ class AnalyticFilter(SafetyFilter):
         target = np.where(h >= 0.0, (1.0 - cfg.cbf_alpha * cfg.dt) * h, h)
         tol = cfg.filter_tolerance_m
         u = u_box
-        solved = True
+        solved, verified = True, False
         for _ in range(cfg.filter_iterations):
             cand = np.vstack([u, u + self._EPS])
             hn = barrier_next(state, cand, others, cfg)
             margin = hn[0] - target
             if np.all(margin >= -tol):
+                verified = True
                 break
             G = (hn[1:] - hn[0]).T / self._EPS.diagonal()  # (N, 2) d h_next / d u
             rows = np.argsort(margin)[: cfg.filter_max_constraints]
@@ -338,7 +339,8 @@ class AnalyticFilter(SafetyFilter):
                 solved = False
                 break
             u = u_new
-        margin = barrier_next(state, u[None, :], others, cfg)[0] - target
+        if solved and not verified:
+            margin = barrier_next(state, u[None, :], others, cfg)[0] - target
         braking = not solved or bool(np.any(margin < -tol))
         if braking:
             u = self._least_violating_brake(state, u_box, others, target, lo, hi)

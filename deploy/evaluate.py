@@ -14,7 +14,7 @@ from pathlib import Path
 
 from agent.config import config_for_scenario
 from deploy.launch import Fleet, FleetSpec
-from deploy.load import load_scenario
+from deploy.load import load_scenario, scenario_args
 from deploy.scoring import ideal_makespan
 from swarmlink import Received, Session
 from swarmlink.bench import percentiles
@@ -40,6 +40,7 @@ class EvalConfig:
     deadlock_resolution: bool = True
     json_out: Path | None = None
     log_dir: Path | None = None
+    record: Path | None = None
     wall_timeout_s: float = 1800.0
 
 
@@ -68,15 +69,6 @@ class StatusCollector:
             self.last[s.robot_id] = s
 
 
-def scenario_args(config: EvalConfig) -> tuple[str, ...]:
-    args = [config.scenario]
-    for key, value in config.params.items():
-        args += ["-p", f"{key}={value}"]
-    if config.seed is not None:
-        args += ["--seed", str(config.seed)]
-    return tuple(args)
-
-
 def main(config: EvalConfig) -> dict:
     """Run the evaluation; returns (and writes) the result object."""
     if config.controller is not None and config.controller not in CONTROLLERS:
@@ -91,7 +83,7 @@ def main(config: EvalConfig) -> dict:
         results_path = Path(tmp) / "sim.json"
         spec = FleetSpec(
             scenario=scenario,
-            scenario_args=scenario_args(config),
+            scenario_args=scenario_args(config.scenario, config.params, config.seed),
             lockstep=True,
             agent_args=tuple(agent_args),
             sim_args=("--results", str(results_path)),
@@ -101,8 +93,13 @@ def main(config: EvalConfig) -> dict:
         started = time.monotonic()
         with Fleet(spec) as fleet, Session(fleet.link_for_tools, "eval") as session:
             session.subscribe(session.keys.all_agents("status"), AgentStatus, collector)
-            fleet.start()
-            _wait_for_sim(fleet, config.wall_timeout_s)
+            recorder = _recorder(session, config.record, scenario)
+            try:
+                fleet.start()
+                _wait_for_sim(fleet, config.wall_timeout_s)
+            finally:
+                if recorder is not None:
+                    recorder.close()
         wall = time.monotonic() - started
         if not results_path.exists():
             raise EvalError("the simulator ended without results" + _see_logs(config))
@@ -112,6 +109,14 @@ def main(config: EvalConfig) -> dict:
         Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(config.json_out).write_text(json.dumps(report, indent=2) + "\n")
     return report
+
+
+def _recorder(session: Session, path: Path | None, scenario):
+    if path is None:
+        return None
+    from deploy.recorder import Recorder
+
+    return Recorder(session, path, scenario=scenario)
 
 
 def _see_logs(config: EvalConfig) -> str:

@@ -30,6 +30,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
+from deploy.load import scenario_args
 from deploy.scenario import Scenario
 from deploy.scenario_file import ScenarioError, _Locator, _Table
 from swarmlink.config import (
@@ -168,12 +169,7 @@ class Fleet:
 
     @property
     def scenario_args(self) -> tuple[str, ...]:
-        args = [self.scenario_spec]
-        for key, value in self.params.items():
-            args += ["-p", f"{key}={value}"]
-        if self.seed is not None:
-            args += ["--seed", str(self.seed)]
-        return tuple(args)
+        return scenario_args(self.scenario_spec, self.params, self.seed)
 
 
 @dataclass(frozen=True)

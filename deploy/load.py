@@ -110,3 +110,14 @@ def list_scenarios() -> list[ScenarioInfo]:
             description = f"(does not load: {err.reason})"
         out.append(ScenarioInfo(stem, "file", description))
     return out
+
+
+def scenario_args(spec: str, params: dict | None = None, seed: int | None = None) -> tuple[str, ...]:
+    """The ``SCENARIO [-p KEY=VALUE]... [--seed N]`` arguments that make another process
+    load the identical scenario (``swarm sim``/``swarm agent`` take them)."""
+    args = [spec]
+    for key, value in (params or {}).items():
+        args += ["-p", f"{key}={value}"]
+    if seed is not None:
+        args += ["--seed", str(seed)]
+    return tuple(args)

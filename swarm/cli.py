@@ -169,17 +169,37 @@ def _agent(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from deploy.evaluate import EvalConfig, main
 
+    if args.matrix or len(args.scenario) > 1:
+        return _eval_matrix(args)
+    if args.param and ":" in args.scenario[0]:
+        raise ValueError("give family parameters either with -p or as SPEC:key=value, not both")
     report = main(EvalConfig(
-        scenario=args.scenario,
+        scenario=args.scenario[0],
         params=parse_params(args.param),
         seed=args.seed,
         controller=args.controller,
         deadlock_resolution=not args.no_deadlock_resolution,
         json_out=args.json,
         log_dir=args.logs,
+        record=args.record,
     ))
     _print_json({k: v for k, v in report.items() if k not in ("formation_series", "final_poses")})
     return 0
+
+
+def _eval_matrix(args: argparse.Namespace) -> int:
+    from deploy.matrix import MatrixConfig, main, print_table
+
+    if args.param:
+        raise ValueError("in matrix mode give parameters per scenario as SPEC:key=value,key=value")
+    seeds: tuple = tuple(range(args.repeat)) if args.repeat else (args.seed,)
+    controllers = tuple(args.controllers.split(",")) if args.controllers else (args.controller or "sapie",)
+    rows = main(MatrixConfig(
+        scenarios=tuple(args.scenario), controllers=controllers, seeds=seeds,
+        out_dir=args.out or Path("out/matrix"), plots=args.plots,
+    ))
+    print_table(rows)
+    return 0 if all("error" not in r for r in rows) else 1
 
 
 def _launch_config(args: argparse.Namespace, scenario_args: tuple[str, ...], out: Path | None,
@@ -251,12 +271,9 @@ def _launch(args: argparse.Namespace) -> int:
     if fleet is not None:  # every robot of the fleet file, here, on loopback
         config = _launch_config(args, tuple(fleet.scenario_args), args.out, ("--fleet-file", args.scenario))
     else:
-        scenario_args = [args.scenario]
-        for item in args.param:
-            scenario_args += ["-p", item]
-        if args.seed is not None:
-            scenario_args += ["--seed", str(args.seed)]
-        config = _launch_config(args, tuple(scenario_args), args.out)
+        from deploy.load import scenario_args
+
+        config = _launch_config(args, scenario_args(args.scenario, parse_params(args.param), args.seed), args.out)
     summary = main(config)
     _print_summary(summary)
     return 130 if summary["interrupted"] else 0
@@ -311,11 +328,21 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     launch.set_defaults(run=_launch)
 
     ev = sub.add_parser("eval", help="headless lockstep run with real agent processes; JSON out")
-    add_scenario_args(ev)
+    ev.add_argument("scenario", nargs="+", metavar="SCENARIO",
+                    help="a TOML file, a shipped scenario or a family; several (SPEC[:k=v,...]) make a matrix")
+    ev.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE", help="family parameter")
+    ev.add_argument("--seed", type=int)
     ev.add_argument("--controller", choices=("sapie", "analytic", "nominal"))
     ev.add_argument("--no-deadlock-resolution", action="store_true")
     ev.add_argument("--json", type=Path, metavar="OUT")
     ev.add_argument("--logs", type=Path, metavar="DIR", help="keep every process's log here")
+    ev.add_argument("--record", type=Path, metavar="OUT.mcap", help="record the run to MCAP")
+    matrix = ev.add_argument_group("matrix mode (controllers x scenarios x seeds)")
+    matrix.add_argument("--matrix", action="store_true", help="matrix mode even for one scenario")
+    matrix.add_argument("--controllers", metavar="A,B", help="comma-separated controllers")
+    matrix.add_argument("--repeat", type=int, metavar="N", help="seeds 0..N-1")
+    matrix.add_argument("--out", type=Path, metavar="DIR", help="results.json/.csv/.md (default out/matrix)")
+    matrix.add_argument("--plots", action="store_true", help="record each cell and write its PNGs")
     ev.set_defaults(run=_eval)
 
 
