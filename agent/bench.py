@@ -20,6 +20,7 @@ import numpy as np
 from agent.config import SOLVERS, ControllerConfig
 from agent.planning_sim import simulate
 from deploy.scenario import Cylinder, Formation, RobotSpec, Scenario, World
+from swarmlink.bench import percentiles
 
 log = logging.getLogger(__name__)
 
@@ -47,19 +48,6 @@ def bench_scenario() -> Scenario:
         )
     )
     return Scenario(name="bench-control", robots=robots, world=world, formation=formation)
-
-
-def percentiles(values: Sequence[float]) -> dict[str, float]:
-    """{p50, p95, p99, max} of values (ms); zeros for an empty sequence."""
-    arr = np.asarray(values, dtype=float)
-    if arr.size == 0:
-        return {"p50": 0.0, "p95": 0.0, "p99": 0.0, "max": 0.0}
-    return {
-        "p50": float(np.percentile(arr, 50)),
-        "p95": float(np.percentile(arr, 95)),
-        "p99": float(np.percentile(arr, 99)),
-        "max": float(np.max(arr)),
-    }
 
 
 def _run(config: ControllerConfig, duration_s: float) -> dict:

@@ -8,6 +8,18 @@ Lockstep (evaluation): on ``world/tick`` k it publishes its state for tick k, wa
 (bounded) for the other live agents' tick-k states, computes and answers with the
 command for tick k. Real time: it runs every ``dt`` on its own clock with the newest data.
 When its robot's state is older than ``state_deadline_s`` it commands a stop and says so.
+
+Faults it tolerates:
+- A neighbour whose data stops (its agent died, or a partition) is still physically
+  there: its last known position stays an obstacle for the safety filter, inside a
+  radius that grows with the time since it was last heard (``lost_neighbour_points``),
+  and scan points near it are kept (only *fresh* neighbours' scan points are removed).
+  A neighbour heard again is used as a neighbour again.
+- Clock skew between hosts: in real time, neighbours' data is aged with this process's
+  own receive clock, never with the sender's stamps (``sim_time_s`` of another host).
+  In lockstep every stamp is the simulator's tick time, one clock for all.
+- A restart mid-run: the leader's reference resumes from the robot's position on its
+  path instead of the path's start (``resume_reference``).
 """
 
 from __future__ import annotations
@@ -35,8 +47,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """state_deadline_s: robot data older than this is stale (stop). neighbour_wait_s: in
-    lockstep, how long to wait for the other agents' states of a tick (wall s)."""
+    """state_deadline_s: robot data older than this is stale (stop). neighbour_deadline_s:
+    a neighbour not heard for this long is *lost* (kept as an obstacle, see
+    ``lost_neighbour_points``). neighbour_wait_s: in lockstep, how long to wait for the other
+    agents' states of a tick (wall s).
+
+    A lost neighbour's last position is kept as a ring of static obstacle points of radius
+    ``lost_neighbour_radius_m`` (None: ``safety_distance_m - obstacle_clearance_m``, so the
+    filter keeps the same centre distance as for a neighbour it hears), growing at
+    ``lost_neighbour_speed_m_s`` (None: the controller's ``v_max``) per second since it was
+    last heard, by at most ``lost_neighbour_growth_max_m``: after its agent dies a robot
+    walks at most its driver's watchdog (0.5 s) at v_max before it stands. Points are
+    ``lost_neighbour_spacing_m`` apart on the ring (less than the obstacle clearance, so
+    the robot cannot slip between them)."""
 
     scenario: Scenario
     robot_id: str
@@ -48,6 +71,41 @@ class AgentConfig:
     neighbour_wait_s: float = 2.0
     tick_wait_s: float = 0.5
     stand_at_goal: bool = True
+    lost_neighbour_radius_m: float | None = None
+    lost_neighbour_speed_m_s: float | None = None
+    lost_neighbour_growth_max_m: float = 0.5
+    lost_neighbour_spacing_m: float = 0.25
+    resume_reference: bool = True
+
+
+def lost_neighbour_points(position: np.ndarray, age_s: float, radius_m: float, speed_m_s: float,
+                          growth_max_m: float, spacing_m: float) -> np.ndarray:
+    """Static obstacle points (M, 2) world m standing for a neighbour last heard ``age_s`` s
+    ago at ``position`` (x, y) world m: its centre and a ring of radius
+    ``radius_m + min(speed_m_s * age_s, growth_max_m)``, at most ``spacing_m`` apart."""
+    ring = radius_m + min(max(speed_m_s * max(age_s, 0.0), 0.0), growth_max_m)
+    count = max(6, int(math.ceil(2.0 * math.pi * ring / spacing_m)))
+    angles = 2.0 * math.pi * np.arange(count) / count
+    centre = np.asarray(position, dtype=float).reshape(2)
+    points = centre + ring * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return np.vstack([centre[None, :], points])
+
+
+def resume_reference(reference, position: np.ndarray) -> float:
+    """Move a leader's reference to the point of its path nearest ``position`` (world m),
+    never backwards; returns the arc length s (m). A restarted agent whose robot is already
+    part-way along its path then continues instead of walking back to the start."""
+    p = np.asarray(position, dtype=float).reshape(-1)[:2]
+    best_s, best_d = reference.s, math.inf
+    for i, length in enumerate(reference.seg_len):
+        a = reference.points[i]
+        seg = reference.points[i + 1] - a
+        frac = float(np.clip(np.dot(p - a, seg) / max(length**2, 1e-12), 0.0, 1.0))
+        d = float(np.linalg.norm(a + frac * seg - p))
+        if d < best_d:
+            best_s, best_d = float(reference.cum[i] + frac * length), d
+    reference.s = max(reference.s, best_s)
+    return reference.s
 
 
 def planning_state(state: RobotState) -> tuple[np.ndarray, np.ndarray]:
@@ -93,6 +151,8 @@ class Agent:
         self._token = self.session.announce("agent", rid)
         self.ticks_done = 0
         self.stale_ticks = 0
+        self.lost: dict[str, float] = {}  # lost neighbour id -> age (s) at the last step
+        self._resumed = not (config.resume_reference and self.controller.reference is not None)
 
     def __enter__(self) -> "Agent":
         return self
@@ -119,39 +179,70 @@ class Agent:
             return None
         return received
 
-    def _neighbours(self) -> dict[str, NeighbourInfo]:
+    def _data_time(self, t: float, sender_time_s: float, received: Received) -> float:
+        """The time (on this agent's clock ``t``) a neighbour's sample describes. Lockstep:
+        the sender's stamp is the simulator's tick time, shared by all. Real time: the
+        sender's clock may be skewed by seconds, so age the sample with the local receive
+        clock (transport latency, milliseconds on a LAN, is neglected)."""
+        if self.config.lockstep:
+            return sender_time_s
+        return t - received.age()
+
+    def _neighbours(self, t: float) -> tuple[dict[str, NeighbourInfo], dict[str, tuple[np.ndarray, float]]]:
+        """(fresh neighbours by id, lost neighbours by id -> (last position (2,) m, age s))."""
         keys = self.session.keys
-        plans = {keys.parse_id(k): r.message for k, r in self.peer_plans.all_latest().items()}
+        plans = {keys.parse_id(k): r for k, r in self.peer_plans.all_latest().items()}
         out: dict[str, NeighbourInfo] = {}
+        lost: dict[str, tuple[np.ndarray, float]] = {}
         for key, received in self.peer_states.all_latest().items():
             rid = keys.parse_id(key)
             if rid is None or rid == self.robot_id:
                 continue
-            if received.age() > self.config.neighbour_deadline_s:
-                continue  # lost: the scan still sees it (obstacle points near it are kept)
             msg = received.message
-            plan = plans.get(rid)
+            age = received.age()
+            if age > self.config.neighbour_deadline_s:
+                lost[rid] = (np.array(msg.state[:2], dtype=float), age)
+                continue
+            plan_rx = plans.get(rid)
+            plan = plan_rx.message if plan_rx is not None else None
             out[rid] = NeighbourInfo(
                 state=np.array(msg.state),
-                time_s=msg.sim_time_s,
+                time_s=self._data_time(t, msg.sim_time_s, received),
                 velocity=np.array(msg.velocity),
                 plan=np.array(plan.states) if plan is not None and plan.states else None,
-                plan_time_s=plan.sim_time_s if plan is not None else 0.0,
+                plan_time_s=self._data_time(t, plan.sim_time_s, plan_rx) if plan is not None else 0.0,
                 plan_dt=plan.dt if plan is not None else self.config.controller.dt,
                 reference=np.array(msg.reference) if msg.reference is not None else None,
             )
-        return out
+        return out, lost
 
-    def _update_obstacles(self, pose: np.ndarray, neighbours: dict[str, NeighbourInfo]) -> None:
+    def _lost_points(self, lost: dict[str, tuple[np.ndarray, float]]) -> np.ndarray:
+        cfg, ctrl = self.config, self.config.controller
+        radius = cfg.lost_neighbour_radius_m
+        if radius is None:
+            radius = max(ctrl.safety_distance_m - ctrl.obstacle_clearance_m, cfg.lost_neighbour_spacing_m)
+        speed = ctrl.v_max if cfg.lost_neighbour_speed_m_s is None else cfg.lost_neighbour_speed_m_s
+        parts = [lost_neighbour_points(pos, age, radius, speed, cfg.lost_neighbour_growth_max_m,
+                                       cfg.lost_neighbour_spacing_m) for pos, age in lost.values()]
+        return np.vstack(parts) if parts else np.zeros((0, 2))
+
+    def _update_obstacles(self, pose: np.ndarray, neighbours: dict[str, NeighbourInfo],
+                          lost: dict[str, tuple[np.ndarray, float]]) -> Obstacles:
+        """Scan obstacles (points near *fresh* neighbours removed: a lost neighbour's scan
+        points stay) plus the lost neighbours' conservative points."""
         received = self.scan.latest()
-        if received is None or received.header.seq == self._last_scan_seq:
-            return
-        self._last_scan_seq = received.header.seq
-        scan = received.message
-        ranges = np.asarray(scan.ranges)
-        angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
-        centres = np.array([n.state[:2] for n in neighbours.values()]).reshape(-1, 2)
-        self.obstacles = self.tracker.update(ranges, angles, pose, scan.range_max, scan.sim_time_s, centres)
+        if received is not None and received.header.seq != self._last_scan_seq:
+            self._last_scan_seq = received.header.seq
+            scan = received.message
+            ranges = np.asarray(scan.ranges)
+            angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
+            centres = np.array([n.state[:2] for n in neighbours.values()]).reshape(-1, 2)
+            self.obstacles = self.tracker.update(ranges, angles, pose, scan.range_max, scan.sim_time_s, centres)
+        extra = self._lost_points(lost)
+        if not len(extra):
+            return self.obstacles
+        return Obstacles(points=np.vstack([self.obstacles.points, extra]),
+                         velocities=np.vstack([self.obstacles.velocities, np.zeros_like(extra)]))
 
     # ------------------------------------------------ one control step
     def publish_own_state(self, tick: int, t: float) -> tuple[np.ndarray, RobotState] | None:
@@ -167,9 +258,15 @@ class Agent:
         return x, own.message
 
     def control(self, tick: int, t: float, x: np.ndarray) -> ControlOutput:
-        neighbours = self._neighbours()
-        self._update_obstacles(x[:3], neighbours)
-        out = self.controller.step(x, neighbours, self.obstacles, t)
+        if not self._resumed:
+            self._resumed = True
+            s = resume_reference(self.controller.reference, x[:2])
+            if s > 0.0:
+                log.info("%s: reference resumed %.2f m along its path", self.robot_id, s)
+        neighbours, lost = self._neighbours(t)
+        self._note_lost(lost)
+        obstacles = self._update_obstacles(x[:3], neighbours, lost)
+        out = self.controller.step(x, neighbours, obstacles, t)
         if len(out.plan):
             self._plan_pub.publish(Plan(self.robot_id, t, self.config.controller.dt,
                                         tuple(tuple(float(v) for v in s) for s in out.plan), tick))
@@ -179,6 +276,13 @@ class Agent:
         self._publish_status(t, out, robot_stale=False)
         self.ticks_done += 1
         return out
+
+    def _note_lost(self, lost: dict[str, tuple[np.ndarray, float]]) -> None:
+        for rid in set(lost) - set(self.lost):
+            log.warning("%s: lost neighbour %s; keeping it as an obstacle", self.robot_id, rid)
+        for rid in set(self.lost) - set(lost):
+            log.info("%s: neighbour %s heard again", self.robot_id, rid)
+        self.lost = {rid: age for rid, (_, age) in lost.items()}
 
     def command_stop(self, tick: int, t: float) -> None:
         """Robot data is stale: hold still and say so."""

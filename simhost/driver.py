@@ -2,7 +2,16 @@
 
 ``RobotDriver`` holds the plumbing: it subscribes ``robots/<id>/cmd``, rejects and counts
 invalid commands, clamps to the robot's limits, runs the command watchdog, announces the
-robot's liveliness and publishes ``robots/<id>/state`` and ``robots/<id>/scan``. A driver
+robot's liveliness and publishes ``robots/<id>/state`` and ``robots/<id>/scan``.
+
+One commander at a time: the robot follows one command stream (publisher name and
+incarnation from the envelope). While that stream is fresh (within the watchdog), commands
+from any other stream are rejected and counted as ``foreign_source``: a second peer
+flooding ``robots/<id>/cmd`` cannot take over a robot whose agent is commanding it. When the
+stream falls silent past the watchdog (its agent died) the robot stands, and the next
+stream to speak takes over (the restarted agent). The envelope is not authenticated; the
+real guard against a hostile peer is the access-control configuration
+(``swarmlink.security``), which stops its commands before they reach the driver. A driver
 for real hardware subclasses it and implements three methods: ``read_state``,
 ``read_scan`` and ``send_velocity``. See docs/hardware-driver.md.
 """
@@ -51,6 +60,7 @@ class AppliedCommand:
     wz: float
     tick: int
     received_at: float  # driver clock, s
+    source: tuple[str, int] = ("", 0)  # (publisher name, incarnation) of the command stream
 
 
 def clamp_command(cmd: Command, limits: CommandLimits) -> tuple[float, float, float, bool]:
@@ -74,6 +84,8 @@ class RobotDriver(ABC):
         self._watchdog_tripped = True  # no command yet: stand
         self.rejected: Counter[str] = Counter()
         self.clamped = 0
+        self.accepted = 0
+        self.commanders = 0  # how many times a new command stream took over
         keys = session.keys
         self._state_pub = session.publisher(keys.robot(robot_id, "state"), RobotState, STATE)
         self._scan_pub = session.publisher(keys.robot(robot_id, "scan"), Scan, STATE)
@@ -103,9 +115,19 @@ class RobotDriver(ABC):
             self.rejected["invalid"] += 1  # the codec already drops these; belt and braces
             return
         vx, vy, wz, clamped = clamp_command(cmd, self.config.limits)
+        source = (received.header.source, received.header.incarnation)
+        now = self._clock()
         with self._lock:
+            current = self._latest
+            if current is not None and source != current.source and now - current.received_at <= self.config.watchdog_s:
+                self.rejected["foreign_source"] += 1
+                return
+            if current is None or source != current.source:
+                self.commanders += 1
+                log.info("%s: commanded by %s (incarnation %d)", self.robot_id, *source)
             self.clamped += clamped
-            self._latest = AppliedCommand(cmd.mode, vx, vy, wz, cmd.tick, self._clock())
+            self.accepted += 1
+            self._latest = AppliedCommand(cmd.mode, vx, vy, wz, cmd.tick, now, source)
 
     def latest_command(self) -> AppliedCommand | None:
         with self._lock:

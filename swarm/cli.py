@@ -106,6 +106,20 @@ def _bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_control(args: argparse.Namespace) -> int:
+    from agent.bench import main
+    from agent.config import ControllerConfig
+
+    overrides = {"safety_filter": args.controller} if args.controller else {}
+    report = main(ControllerConfig.from_overrides(overrides), filters=tuple(args.filters.split(",")),
+                  solvers=tuple(args.solvers.split(",")) if args.solvers else None, duration_s=args.duration)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    _print_json(report)
+    return 0
+
+
 def _router(args: argparse.Namespace) -> int:
     from swarmlink.router import main
 
@@ -416,6 +430,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--kinematic", action="store_true", help="kinematic mode (base driven directly), not the default")
     sim.add_argument("--json", type=Path, metavar="OUT")
     sim.set_defaults(run=_bench_sim)
+    control = kinds.add_parser("control", help="the full control step: nominal state + MPC + filter")
+    control.add_argument("--controller", choices=("sapie", "analytic", "nominal"), help="filter of the headline figures")
+    control.add_argument("--filters", default="nominal,analytic,sapie", help="filters to time")
+    control.add_argument("--solvers", metavar="A,B", help="MPC solvers to compare (sqp-daqp,sqp-qrqp,sqp-osqp,ipopt)")
+    control.add_argument("--duration", type=float, default=20.0, help="simulated s per filter")
+    control.add_argument("--json", type=Path, metavar="OUT")
+    control.set_defaults(run=_bench_control)
     mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")
     mesh.add_argument("--peers", type=int, default=20)
     mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")

@@ -43,11 +43,11 @@ def sample_state(i: int = 0) -> AgentState:
     return AgentState("r1", 0.1 * i, (1.25, -3.5, 0.75, 0.5), (0.4, 0.1))
 
 
-def percentiles(values: list[float]) -> dict[str, float]:
-    """p50/p95/p99/max of ``values`` (nearest-rank)."""
-    if not values:
-        return {"p50": float("nan"), "p95": float("nan"), "p99": float("nan"), "max": float("nan")}
-    ordered = sorted(values)
+def percentiles(values) -> dict[str, float | None]:
+    """p50/p95/p99/max of ``values`` (nearest-rank); None for each when there are none."""
+    if len(values) == 0:
+        return {"p50": None, "p95": None, "p99": None, "max": None}
+    ordered = sorted(float(v) for v in values)
 
     def rank(p: float) -> float:
         return ordered[min(len(ordered) - 1, max(0, int(round(p / 100.0 * len(ordered) + 0.5)) - 1))]

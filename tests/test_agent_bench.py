@@ -16,6 +16,6 @@ def test_bench_report_shape():
 
 
 def test_percentiles():
-    assert percentiles([]) == {"p50": 0.0, "p95": 0.0, "p99": 0.0, "max": 0.0}
+    assert percentiles([]) == {"p50": None, "p95": None, "p99": None, "max": None}
     stats = percentiles(list(range(101)))
     assert stats["p50"] == 50 and stats["max"] == 100
