@@ -38,6 +38,7 @@ class EvalConfig:
     seed: int | None = None
     controller: str | None = None
     deadlock_resolution: bool = True
+    overrides: dict[str, str] = field(default_factory=dict)  # controller KEY=VALUE for every agent
     json_out: Path | None = None
     log_dir: Path | None = None
     record: Path | None = None
@@ -74,9 +75,16 @@ def main(config: EvalConfig) -> dict:
     if config.controller is not None and config.controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {config.controller!r} (valid: {', '.join(CONTROLLERS)})")
     scenario = load_scenario(config.scenario, config.params, config.seed)
-    overrides = {"safety_filter": config.controller} if config.controller else {}
-    controller_config = config_for_scenario(scenario, overrides)
+    from deploy.fleet import parse_set_items
+
+    sets = [f"{k}={v}" for k, v in config.overrides.items()]
+    overrides = parse_set_items(sets)
+    if config.controller:
+        overrides["safety_filter"] = config.controller
+    controller_config = config_for_scenario(scenario, overrides)  # fails early on a bad key
     agent_args = ["--controller", controller_config.safety_filter]
+    for item in sets:
+        agent_args += ["--set", item]
     if not config.deadlock_resolution:
         agent_args.append("--no-deadlock-resolution")
     with tempfile.TemporaryDirectory(prefix="swarm-eval-") as tmp:

@@ -193,6 +193,7 @@ def _eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         controller=args.controller,
         deadlock_resolution=not args.no_deadlock_resolution,
+        overrides=parse_params(args.set),
         json_out=args.json,
         log_dir=args.logs,
         record=args.record,
@@ -348,6 +349,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--seed", type=int)
     ev.add_argument("--controller", choices=("sapie", "analytic", "nominal"))
     ev.add_argument("--no-deadlock-resolution", action="store_true")
+    ev.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="controller override for every agent")
     ev.add_argument("--json", type=Path, metavar="OUT")
     ev.add_argument("--logs", type=Path, metavar="DIR", help="keep every process's log here")
     ev.add_argument("--record", type=Path, metavar="OUT.mcap", help="record the run to MCAP")
