@@ -27,12 +27,31 @@ class ControllerConfig:
     """Lowest forward speed, m/s (0: the planner never reverses)."""
     v_max: float = 0.8
     """Highest forward speed, m/s."""
-    a_min: float = -1.5
-    """Strongest deceleration, m/s^2 (negative)."""
+    a_min: float = -1.0
+    """Strongest deceleration, m/s^2 (negative). The legged robot's locomotion slews its
+    forward-speed reference at 1.0 m/s^2 (simhost.gait.CommandLimits.accel_x): a plan
+    braking harder is not what the robot does, and the filter's braking barrier would
+    promise stops the robot cannot make."""
     a_max: float = 1.0
-    """Strongest acceleration, m/s^2."""
+    """Strongest acceleration, m/s^2 (the locomotion's slew limit, as a_min)."""
     omega_max: float = 1.5
-    """Yaw-rate bound |omega| <= omega_max, rad/s."""
+    """Yaw-rate bound |omega| <= omega_max, rad/s (the locomotion's max_wz)."""
+    yaw_accel_max: float = 0.0
+    """When > 0, the yaw-rate command changes by at most yaw_accel_max*dt per tick, rad/s^2
+    (in the MPC, the filter's box and the command), like the locomotion's own yaw slew
+    (CommandLimits.accel_wz = 2.5). 0 (default) leaves the slew to the robot: measured in
+    paper-scenario-1 (MuJoCo, lockstep), 2.5 left the filter too little steering to get
+    round obstacles and jammed the formation (0/5 reached) where 0 reached 5/5."""
+
+    # --- planning state from the robot --------------------------------------------------
+    speed_feedback_gain: float = 0.2
+    """The planning speed is v_cmd_prev + gain*(v_meas - v_cmd_prev): the locomotion tracks
+    the previous forward command, and the measured speed (a displacement-window estimate,
+    lagging ~0.1 s and noisy on a trotting trunk) only corrects it slowly. 1 plans from
+    the measurement alone (command = v_meas + a*dt, which random-walks with the noise)."""
+    speed_reset_error_m_s: float = 0.3
+    """When |v_meas - v_cmd_prev| exceeds this, the locomotion is not tracking (blocked,
+    standing, recovering): plan from the measurement, m/s."""
 
     # --- MPC-CLF (paper eq. 3) ---------------------------------------------------------
     beta: float = 0.8
@@ -93,6 +112,24 @@ class ControllerConfig:
     reference_max_lead_m: float = 1.5
     """The leader's reference stops advancing when it is this far ahead of the leader
     (full speed up to half of it), so it never runs away from a blocked formation, m."""
+    follower_frame: str = "path"
+    """Formation-frame heading psi of followers that do not hear the leader: "path" (the
+    heading of the formation's route segment nearest the leader position estimated from
+    the neighbours, the same piecewise-constant heading the leader's reference carries),
+    or "neighbours" (the circular mean of the neighbours' measured headings: a follower
+    2-3 m out on the wedge then moves by lever x heading noise, and two such followers
+    that are each other's neighbours chase each other's turns)."""
+    nominal_heading: str = "formation"
+    """Nominal heading thetâ: "formation" (the formation frame's heading psi: the leader
+    reference's for robots that hear it, else the route's, see follower_frame) or "mean"
+    (the paper's weighted circular mean of the neighbours' and reference headings: it has
+    no anchor, followers that are each other's neighbours drift together, measured
+    -0.4..-0.6 rad at the goal, and the CLF's look-ahead turns that into 0.1-0.2 m of
+    position error)."""
+    settle_tolerance_m: float = 0.1
+    """A robot counts as at its goal (and may stand) only within the smaller of this and
+    the scenario's goal tolerance of its nominal position, m: standing freezes any
+    remaining error."""
     plan_max_age_s: float = 0.5
     """A neighbour's published plan older than this is ignored (constant velocity used), s."""
 
@@ -185,6 +222,12 @@ class ControllerConfig:
             problems.append("need a_min < 0 < a_max")
         if self.omega_max <= 0:
             problems.append("omega_max must be > 0")
+        if self.yaw_accel_max < 0:
+            problems.append("yaw_accel_max must be >= 0")
+        if not 0 <= self.speed_feedback_gain <= 1:
+            problems.append("need 0 <= speed_feedback_gain <= 1")
+        if self.speed_reset_error_m_s <= 0:
+            problems.append("speed_reset_error_m_s must be > 0")
         if not 0 < self.beta * self.dt < 1:
             problems.append("need 0 < beta*dt < 1")
         if not 0 < self.cbf_alpha * self.dt <= 1:
@@ -193,6 +236,12 @@ class ControllerConfig:
             problems.append("need cbf_lookahead_s >= v_max / cbf_brake_decel and cbf_samples >= 2")
         if self.cbf_brake_decel <= 0 or self.cbf_brake_decel > -self.a_min + 1e-9:
             problems.append("need 0 < cbf_brake_decel <= -a_min")
+        if self.nominal_heading not in ("formation", "mean"):
+            problems.append('nominal_heading must be "formation" or "mean"')
+        if self.settle_tolerance_m <= 0:
+            problems.append("settle_tolerance_m must be > 0")
+        if self.follower_frame not in ("path", "neighbours"):
+            problems.append('follower_frame must be "path" or "neighbours"')
         if self.safety_filter not in ("analytic", "sapie", "nominal"):
             problems.append('safety_filter must be "analytic", "sapie" or "nominal"')
         if self.solver not in SOLVERS:

@@ -20,10 +20,10 @@ from agent.config import ControllerConfig
 from agent.deadlock import DeadlockResolver
 from agent.mpc import MpcClf, clf_value
 from agent.neighbours import NeighbourInfo, constant_velocity, predict
-from agent.nominal import Role, nominal_state, role_from_scenario
+from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario, rotation
 from agent.perception import Obstacles
-from agent.reference import Reference
-from agent.safety import Observation, braking_input, make_filter
+from agent.reference import Reference, nearest_segment_heading
+from agent.safety import Observation, braking_input, input_bounds, make_filter
 from deploy.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -104,6 +104,13 @@ class Controller:
         self.filter = make_filter(config.safety_filter, config)
         self.deadlock = DeadlockResolver(config)
         self.goal_tolerance_m = scenario.goal_tolerance_m
+        # The formation's route (leader start, waypoints), world m: the frame of followers
+        # that do not hear the leader (``follower_frame = "path"``).
+        self.route = np.array([self.role.start[:2], *self.role.waypoints], dtype=float).reshape(-1, 2)
+        self._frame_heading: float | None = None
+        # The last command (forward speed m/s, yaw rate rad/s): what the locomotion tracks.
+        self._v_cmd: float | None = None
+        self._w_cmd: float | None = None
 
     # --- the step ------------------------------------------------------------------------------
     def step(
@@ -130,9 +137,7 @@ class Controller:
             return self._stop_output("non-finite state", t0)
         x = x.copy()
         x[2] = float(dynamics.wrap_angle(x[2]))
-        # A measured speed outside the planning model's range (a legged robot's speed
-        # estimate is noisy, and it may step backwards) would make the MPC infeasible.
-        x[3] = float(np.clip(x[3], cfg.v_min, cfg.v_max))
+        x[3] = self._planning_speed(float(x[3]))
         valid = {k: v for k, v in neighbours.items() if k != self.robot_id and v.is_finite()}
 
         xhat, reference_now, at_goal_ref = self._nominal(x, valid, t)
@@ -145,20 +150,25 @@ class Controller:
         if dl.active:
             xhat = self.deadlock.perturb(x, xhat)
 
-        plan = self.mpc.solve(x, xhat)
+        plan = self.mpc.solve(x, xhat, self._w_cmd)
         t_filter = time.perf_counter()
         result = self.filter.filter(self._observation(x, valid, obstacles), plan.u)
         filter_ms = (time.perf_counter() - t_filter) * 1e3
         u = np.asarray(result.u, dtype=float)
         if u.shape != (2,) or not np.all(np.isfinite(u)):
             log.warning("filter %s returned a non-finite input; braking", self.filter.name)
-            u = braking_input(x, cfg)
+            u = braking_input(x, cfg, self._w_cmd)
+        # The robot slews omega whatever we send: command what it will do (a filter that
+        # ignores Observation.yaw_rate_command is clipped here).
+        lo, hi = input_bounds(x, cfg, self._w_cmd)
+        u = np.array([u[0], float(np.clip(u[1], lo[1], hi[1]))])
         forward_speed, yaw_rate = self._command(x, u)
+        self._v_cmd, self._w_cmd = forward_speed, yaw_rate
         inputs = np.vstack([u[None, :], plan.inputs[1:]])
         states = dynamics.rollout(x, inputs, cfg.dt)
         states[:, 3] = np.clip(states[:, 3], cfg.v_min, cfg.v_max)
 
-        at_goal = at_goal_ref and formation_error <= self.goal_tolerance_m
+        at_goal = at_goal_ref and formation_error <= min(self.goal_tolerance_m, cfg.settle_tolerance_m)
         status = ControlStatus(
             formation_error_m=formation_error,
             j_clf=_finite(plan.effort),
@@ -193,6 +203,45 @@ class Controller:
         )
 
     # --- parts -----------------------------------------------------------------------------------
+    def _planning_speed(self, v_meas: float) -> float:
+        """The speed state v of the plan, m/s: the last forward command (the locomotion
+        tracks it), corrected by ``speed_feedback_gain`` towards the measured speed
+        ``v_meas``; the measurement alone at the first tick or when the two differ by more
+        than ``speed_reset_error_m_s`` (the robot is not tracking its command)."""
+        cfg = self.config
+        # A measured speed outside the planning model's range (a legged robot's speed
+        # estimate is noisy, and it may step backwards) would make the MPC infeasible.
+        v_meas = float(np.clip(v_meas, cfg.v_min, cfg.v_max))
+        if self._v_cmd is None or abs(v_meas - self._v_cmd) > cfg.speed_reset_error_m_s:
+            return v_meas
+        v = self._v_cmd + cfg.speed_feedback_gain * (v_meas - self._v_cmd)
+        return float(np.clip(v, cfg.v_min, cfg.v_max))
+
+    def _follower_frame(self, neighbours: Mapping[str, NeighbourInfo]) -> float | None:
+        """Formation heading psi (rad) of a follower that does not hear the leader, from the
+        route: the heading of the route segment nearest the leader position estimated from
+        the neighbours (p_j - R(psi) Δ_j, averaged). None: use the paper's neighbour mean."""
+        role = self.role
+        if self.config.follower_frame != "path" or not role.formation or len(self.route) < 2:
+            return None
+        ids = [j for j in role.neighbours if j in neighbours]
+        if not ids:
+            return None
+        pos = np.array([np.asarray(neighbours[j].state, dtype=float)[:2] for j in ids])
+        offs = np.array([role.offsets.get(j, (0.0, 0.0)) for j in ids], dtype=float)
+        psi = self._frame_heading
+        if psi is None:
+            heads = np.array([[float(neighbours[j].state[2])] for j in ids])
+            psi = float(circular_mean(heads, np.ones(len(ids)))[0])
+        for _ in range(2):  # the leader estimate depends on psi: a short fixed-point iteration
+            leader = np.mean(pos - offs @ rotation(np.array(psi)).T, axis=0)
+            heading = nearest_segment_heading(self.route, leader)
+            if heading is None:
+                return None
+            psi = heading
+        self._frame_heading = psi
+        return psi
+
     def _nominal(
         self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], t: float
     ) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
@@ -217,9 +266,11 @@ class Controller:
             if j in neighbours:
                 states.append(predict(neighbours[j], t, cfg.dt, N, cfg.plan_max_age_s))
                 offsets.append(role.offset_between(j))
+        frame = None
         if not role.hears_leader and states:
             # Followers that do not hear the leader: done when the neighbours stand still.
             finished = all(abs(float(s[0, 3])) < cfg.deadlock_speed_m_s for s in states)
+            frame = self._follower_frame(neighbours)
         xhat = nominal_state(
             np.array(states) if states else np.zeros((0, N + 1, 4)),
             np.array(offsets) if offsets else np.zeros((0, 2)),
@@ -227,6 +278,8 @@ class Controller:
             ref_future,
             role.offset_between(role.leader_id),
             cfg.leader_weight if ref_future is not None else 0.0,
+            frame_heading=frame,
+            formation_heading=cfg.nominal_heading == "formation" and (ref_future is not None or frame is not None),
         )
         if xhat is not None:
             xhat[:, 2] = x[2] + dynamics.wrap_angle(xhat[:, 2] - x[2])  # nearest branch
@@ -249,6 +302,7 @@ class Controller:
             neighbour_velocities=np.array(vels).reshape(-1, 2),
             obstacle_points=np.asarray(obs.points, dtype=float).reshape(-1, 2),
             obstacle_velocities=np.asarray(obs.velocities, dtype=float).reshape(-1, 2),
+            yaw_rate_command=self._w_cmd,
         )
 
     def _command(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
@@ -260,6 +314,7 @@ class Controller:
 
     def _stop_output(self, reason: str, t0: float) -> ControlOutput:
         log.warning("controller %s: %s; commanding a stop", self.robot_id, reason)
+        self._v_cmd, self._w_cmd = 0.0, 0.0
         status = ControlStatus(
             formation_error_m=0.0,
             j_clf=0.0,

@@ -4,6 +4,7 @@
     s.t.  x_{k+1} = step(x_k, u_k)                    (agent.dynamics, single shooting)
           V(e_{k+1}) <= (1 - β dt) V(e_k) + s_k,  s_k >= 0   (discrete CLF, softened)
           v_min <= v_{k+1} <= v_max,  u_min <= u_k <= u_max
+          |ω_k - ω_{k-1}| <= yaw_accel_max dt   (ω_{-1}: last command; the robot's yaw slew)
 
 e_k = x_k - x̂_k with the nominal state's future x̂_k (from neighbours' plans or constant
 velocity, computed by the caller). The CLF (``clf_value``) is the paper's V = e^T P e
@@ -123,6 +124,7 @@ class MpcClf:
         S = ca.SX.sym("S", N)
         x0 = ca.SX.sym("x0", 4)
         Xhat = ca.SX.sym("Xhat", 4, N + 1)
+        w_prev = ca.SX.sym("w_prev")  # the yaw rate commanded last tick, rad/s
         x = x0
         v_rows, clf_rows = [], []
         v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
@@ -137,15 +139,18 @@ class MpcClf:
             v_prev = v_next
         slack_cost = cfg.slack_penalty * (ca.sum1(S) + ca.sumsqr(S))
         objective = effort + slack_cost + cfg.terminal_weight * v_prev
+        # Yaw-rate slew: omega_k - omega_{k-1} (omega_{-1} the last command), linear rows.
+        slew_rows = [U[1, 0] - w_prev] + [U[1, k] - U[1, k - 1] for k in range(1, N)]
         w = ca.vertcat(ca.vec(U), S)
-        p = ca.vertcat(x0, ca.vec(Xhat))
-        g = ca.vertcat(*v_rows, *clf_rows)
+        p = ca.vertcat(x0, ca.vec(Xhat), w_prev)
+        g = ca.vertcat(*v_rows, *clf_rows, *slew_rows)
         self._nlp = {"x": w, "p": p, "f": objective, "g": g}
         self._effort_fn = ca.Function("effort", [w], [effort])
         self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
         self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])
-        self.lbg = np.concatenate([np.full(N, cfg.v_min), np.full(N, -np.inf)])
-        self.ubg = np.concatenate([np.full(N, cfg.v_max), np.zeros(N)])
+        slew = cfg.yaw_accel_max * dt if cfg.yaw_accel_max > 0 else np.inf
+        self.lbg = np.concatenate([np.full(N, cfg.v_min), np.full(N, -np.inf), np.full(N, -slew)])
+        self.ubg = np.concatenate([np.full(N, cfg.v_max), np.zeros(N), np.full(N, slew)])
         self._solver = self._make_solver(cfg.solver)
 
     def _make_solver(self, name: str) -> ca.Function:
@@ -221,8 +226,12 @@ class MpcClf:
         S = np.concatenate([S[1:], S[-1:]])
         return np.concatenate([U.reshape(-1), S])
 
-    def solve(self, x0: np.ndarray, xhat: np.ndarray) -> MpcResult:
-        """Plan from state x0 (4,) towards the nominal future xhat (N+1, 4)."""
+    def solve(self, x0: np.ndarray, xhat: np.ndarray, omega_prev: float | None = None) -> MpcResult:
+        """Plan from state x0 (4,) towards the nominal future xhat (N+1, 4).
+
+        omega_prev: the yaw rate commanded last tick (rad/s); the first input then changes
+        it by at most ``yaw_accel_max * dt``. None: no limit on the first step.
+        """
         t0 = time.perf_counter()
         cfg, N = self.config, self.N
         x0 = np.asarray(x0, dtype=float).reshape(-1)
@@ -231,14 +240,19 @@ class MpcClf:
             return self._fallback(x0, xhat, "bad input shape", t0)
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(xhat))):
             return self._fallback(x0, xhat, "non-finite input", t0)
-        p = np.concatenate([x0, xhat.reshape(-1)])
+        lbg, ubg = self.lbg, self.ubg
+        if omega_prev is None or not np.isfinite(omega_prev):
+            omega_prev = 0.0
+            lbg, ubg = lbg.copy(), ubg.copy()
+            lbg[2 * N], ubg[2 * N] = -np.inf, np.inf
+        p = np.concatenate([x0, xhat.reshape(-1), [float(omega_prev)]])
         args = {
             "x0": self._initial_guess(x0),
             "p": p,
             "lbx": self.lbw,
             "ubx": self.ubw,
-            "lbg": self.lbg,
-            "ubg": self.ubg,
+            "lbg": lbg,
+            "ubg": ubg,
         }
         if self._prev_lam_g is not None:
             args["lam_g0"] = self._prev_lam_g

@@ -103,12 +103,16 @@ def nominal_state(
     reference: np.ndarray | None,
     reference_offset: np.ndarray,
     reference_weight: float,
+    frame_heading: np.ndarray | float | None = None,
+    formation_heading: bool = False,
 ) -> np.ndarray | None:
     """x̂_i over time from the paper's equation; None when there is no term at all.
 
     neighbour_states: (K, T, 4) states x_j at T time points (T = 1 for one instant).
     neighbour_offsets: (K, 2) Δ_ij, formation frame, m. neighbour_weights: (K,) c_ij.
     reference: (T, 4) x_r or None. reference_offset: (2,) Δ_ir. reference_weight: s_i.
+    frame_heading: psi (T,) or scalar, rad, overriding the default formation heading.
+    formation_heading: thetâ is psi instead of the mean of the headings.
     Returns (T, 4).
     """
     use_ref = reference is not None and reference_weight > 0
@@ -125,7 +129,9 @@ def nominal_state(
     reference_offset = np.asarray(reference_offset, dtype=float).reshape(2)
     weights = np.asarray(neighbour_weights, dtype=float).reshape(K)
     # Formation heading psi(t): the reference's when heard, else the neighbours' mean.
-    if use_ref:
+    if frame_heading is not None:
+        psi = np.broadcast_to(np.asarray(frame_heading, dtype=float), (T,))
+    elif use_ref:
         psi = reference[:, 2]
     else:
         psi = circular_mean(neighbour_states[:, :, 2], weights)
@@ -150,6 +156,6 @@ def nominal_state(
         total += reference_weight
     out = np.empty((T, 4))
     out[:, 0:2] = pos_sum / total
-    out[:, 2] = np.arctan2(sin_sum, cos_sum)
+    out[:, 2] = psi if formation_heading else np.arctan2(sin_sum, cos_sum)
     out[:, 3] = v_sum / total
     return out

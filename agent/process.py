@@ -129,7 +129,8 @@ class Agent:
         self.controller = Controller(config.controller, rid, config.scenario)
         self.tracker = ObstacleTracker(config.controller)
         self.obstacles = Obstacles()
-        self._last_scan_seq = -1
+        self._last_scan: tuple[int, int] = (0, -1)  # (publisher incarnation, seq) of the scan used
+        self._last_tick = -1
         self.session = Session(config.link, f"agent-{rid}")
         keys = self.session.keys
         self.robot_state = self.session.subscribe(keys.robot(rid, "state"), RobotState, deadline_s=config.state_deadline_s)
@@ -165,8 +166,18 @@ class Agent:
 
     # ------------------------------------------------ inputs
     def _on_tick(self, received: Received[Tick]) -> None:
+        tick = received.message
         with self._tick_cond:
-            self._ticks.append(received.message)
+            if tick.tick < self._last_tick:
+                # The simulator restarted and counts from 0 again: the neighbours' states
+                # of the old run carry higher tick numbers and would pass for this tick's.
+                log.warning("%s: tick went back from %d to %d: simulator restarted", self.robot_id,
+                            self._last_tick, tick.tick)
+                for sub in (self.peer_states, self.peer_plans):
+                    for key in list(sub.all_latest()):
+                        sub.forget(key)
+            self._last_tick = tick.tick
+            self._ticks.append(tick)
             self._tick_cond.notify_all()
 
     def _on_peer_state(self, _received: Received[AgentState]) -> None:
@@ -231,8 +242,8 @@ class Agent:
         """Scan obstacles (points near *fresh* neighbours removed: a lost neighbour's scan
         points stay) plus the lost neighbours' conservative points."""
         received = self.scan.latest()
-        if received is not None and received.header.seq != self._last_scan_seq:
-            self._last_scan_seq = received.header.seq
+        if received is not None and (received.header.incarnation, received.header.seq) != self._last_scan:
+            self._last_scan = (received.header.incarnation, received.header.seq)
             scan = received.message
             ranges = np.asarray(scan.ranges)
             angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))

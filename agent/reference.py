@@ -124,3 +124,19 @@ class Reference:
             speed = self._profile_speed(s, lag)
             s = min(self.length, s + speed * dt)
         return out
+
+
+def nearest_segment_heading(points: np.ndarray, position: np.ndarray) -> float | None:
+    """Heading (rad) of the segment of the polyline ``points`` (n, 2) nearest ``position``
+    (2,), world frame; None for a polyline without a segment."""
+    best, heading = math.inf, None
+    for a, b in zip(points[:-1], points[1:]):
+        ab = b - a
+        length2 = float(ab @ ab)
+        if length2 < 1e-12:
+            continue
+        s = min(1.0, max(0.0, float((position - a) @ ab) / length2))
+        d = float(np.linalg.norm(position - (a + s * ab)))
+        if d < best - 1e-9:
+            best, heading = d, math.atan2(ab[1], ab[0])
+    return heading

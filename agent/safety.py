@@ -46,6 +46,9 @@ class Observation:
     neighbour_velocities: np.ndarray  # (K,2) world-frame velocity m/s
     obstacle_points: np.ndarray  # (M,2) world m (scan points, neighbours removed)
     obstacle_velocities: np.ndarray  # (M,2) world m/s (estimated, zeros if static)
+    # The yaw rate commanded last tick, rad/s (None: unknown). The robot slews its yaw
+    # rate at ``yaw_accel_max``, so the filter may only pick omega within that of it.
+    yaw_rate_command: float | None = None
 
 
 @dataclass(frozen=True)
@@ -88,19 +91,31 @@ def make_filter(name: str, config: ControllerConfig) -> SafetyFilter:
 # --- helpers shared by the filters (also usable by models.runtime) --------------------------
 
 
-def input_bounds(state: np.ndarray, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray]:
+def input_bounds(
+    state: np.ndarray, config: ControllerConfig, yaw_rate_command: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Box (lo, hi) on u = (a, omega) for this tick: input limits, and a also limited so
-    the next speed v + a*dt stays in [v_min, v_max]."""
+    the next speed v + a*dt stays in [v_min, v_max]. With ``yaw_rate_command`` (the last
+    tick's omega, rad/s) omega is also kept within ``yaw_accel_max * dt`` of it (the
+    robot's yaw slew)."""
     v = float(state[3]) if np.isfinite(state[3]) else 0.0
     a_lo = np.clip((config.v_min - v) / config.dt, config.a_min, config.a_max)
     a_hi = np.clip((config.v_max - v) / config.dt, config.a_min, config.a_max)
-    return (np.array([a_lo, -config.omega_max]), np.array([a_hi, config.omega_max]))
+    w_lo, w_hi = -config.omega_max, config.omega_max
+    if yaw_rate_command is not None and np.isfinite(yaw_rate_command) and config.yaw_accel_max > 0:
+        slew = config.yaw_accel_max * config.dt
+        w_prev = float(np.clip(yaw_rate_command, w_lo, w_hi))
+        w_lo, w_hi = max(w_lo, w_prev - slew), min(w_hi, w_prev + slew)
+    return (np.array([a_lo, w_lo]), np.array([a_hi, w_hi]))
 
 
-def braking_input(state: np.ndarray, config: ControllerConfig) -> np.ndarray:
-    """The safe fallback u: strongest allowed deceleration (towards v_min), no turning."""
-    lo, _ = input_bounds(state, config)
-    return np.array([lo[0], 0.0])
+def braking_input(
+    state: np.ndarray, config: ControllerConfig, yaw_rate_command: float | None = None
+) -> np.ndarray:
+    """The safe fallback u: strongest allowed deceleration (towards v_min), turning as
+    little as the yaw slew allows (no turning without ``yaw_rate_command``)."""
+    lo, hi = input_bounds(state, config, yaw_rate_command)
+    return np.array([lo[0], float(np.clip(0.0, lo[1], hi[1]))])
 
 
 def solve_filter_qp(
@@ -265,7 +280,7 @@ class NominalFilter(SafetyFilter):
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
         u_in = _sanitise(u_nom, obs.state, self.config)
-        lo, hi = input_bounds(obs.state, self.config)
+        lo, hi = input_bounds(obs.state, self.config, obs.yaw_rate_command)
         u = np.clip(u_in, lo, hi)
         state = np.asarray(obs.state, dtype=float)
         h_min = _neutral_h(self.config)
@@ -311,7 +326,7 @@ class AnalyticFilter(SafetyFilter):
             u = np.array([cfg.a_min, 0.0])
             return FilterResult(u=u, h=-1.0, active=True, correction=0.0, braking=True)
         u_in = _sanitise(u_nom, state, cfg)
-        lo, hi = input_bounds(state, cfg)
+        lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
         u_box = np.clip(u_in, lo, hi)
         h, others = barrier_now(obs, cfg)
         h_min = float(np.min(h)) if h.size else _neutral_h(cfg)

@@ -261,10 +261,10 @@ class FaultRelay:
                 if wait > 0:
                     await asyncio.sleep(wait)
                 await self._open.wait()
+                self._buffered -= len(data)
+                self._stats["bytes_forwarded"] += len(data)  # counted before the peer can see it
                 writer.write(data)
                 await writer.drain()
-                self._buffered -= len(data)
-                self._stats["bytes_forwarded"] += len(data)
         except (ConnectionError, OSError):
             return
         finally:
@@ -321,6 +321,24 @@ def dropped_packets(namespace_command, timeout_s: float = 10.0) -> int:
         if len(parts) > 2 and parts[2] == "DROP" and parts[0].isdigit():
             total += int(parts[0])
     return total
+
+
+def direct_agent_links(namespace_command, agent_pids: set[int], agent_ports: set[int],
+                       timeout_s: float = 10.0) -> int:
+    """Established TCP connections from an agent process straight to another agent's listen
+    port, i.e. links that bypass the relay (must be 0). Read with ``ss`` in the namespace."""
+    out = subprocess.run(namespace_command(["ss", "-Htnp", "state", "established"]),
+                         capture_output=True, text=True, timeout=timeout_s, check=True).stdout
+    count = 0
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) < 4:
+            continue
+        peer_port = int(parts[3].rsplit(":", 1)[1])
+        pids = {int(chunk.split("=")[1]) for chunk in line.split(",") if chunk.startswith("pid=")}
+        if peer_port in agent_ports and pids & agent_pids:
+            count += 1
+    return count
 
 
 def _netns_lab():
@@ -393,18 +411,14 @@ DELAYS_S = (0.0, 0.050, 0.100)
 JITTER_FRACTION = 0.2  # jitter half-width as a fraction of the delay: 50 ± 10 ms, 100 ± 20 ms
 
 
-def default_faults(full: bool = False, quick: bool = False) -> tuple[LinkFault, ...]:
-    """The cells run per scenario. ``full``: the whole 3 x 3 loss x delay grid (9 cells).
-    Default: each axis alone plus the two combined corners (7 cells: 0/0, 10/0, 30/0,
-    0/50, 0/100, 10/50, 30/100). ``quick``: the clean run and 10 % / 50 ms (2 cells)."""
-    pairs: list[tuple[float, float]]
-    if quick:
-        pairs = [(0.0, 0.0), (0.10, 0.050)]
-    elif full:
-        pairs = [(loss, delay) for loss in LOSSES for delay in DELAYS_S]
-    else:
-        pairs = [(loss, 0.0) for loss in LOSSES] + [(0.0, d) for d in DELAYS_S[1:]] + [(0.10, 0.050), (0.30, 0.100)]
+def default_faults(quick: bool = False) -> tuple[LinkFault, ...]:
+    """The cells run per scenario: the whole 3 x 3 grid of LOSSES x DELAYS_S (9 cells).
+    ``quick``: the clean run and 10 % / 50 ms only (2 cells)."""
+    pairs = [(0.0, 0.0), (0.10, 0.050)] if quick else [(loss, delay) for loss in LOSSES for delay in DELAYS_S]
     return tuple(LinkFault(loss, delay, delay * JITTER_FRACTION) for loss, delay in pairs)
+
+
+QUICK_CASES = DEFAULT_CASES[:1]  # --quick: the crossing only
 
 
 @dataclass(frozen=True)
@@ -485,13 +499,14 @@ def run_cell(case: ScenarioCase, fault: LinkFault, config: FaultMatrixConfig, wo
             for r in routes.values():
                 relay_args += ["--route", f"{r.listen_port}:{r.target_port}"]
             relay = lab.run("fleet", [*py, *relay_args], work / "relay.log", cwd=repo)
+        agents: list[subprocess.Popen] = []
         for k, rid in enumerate(ids):
             connect = [_endpoint(SIM_PORT)] + [_endpoint(routes[(rid, e)].listen_port) for e in ids[:k]]
             argv = [*py, "swarm", "agent", *args, "--robot", rid, *agent_extra, *common,
                     "--listen", _endpoint(AGENT_BASE_PORT + k)]
             for ep in connect:
                 argv += ["--connect", ep]
-            lab.run("fleet", argv, work / f"agent-{rid}.log", cwd=repo)
+            agents.append(lab.run("fleet", argv, work / f"agent-{rid}.log", cwd=repo))
         probe = lab.run("fleet", [*py, "deploy.faults", "probe", "--fleet", fleet, "--config", str(zenoh_config),
                                   "--robots", ",".join(ids), "--timeout", str(config.startup_timeout_s),
                                   *[a for k in range(len(ids)) for a in ("--connect", _endpoint(AGENT_BASE_PORT + k))]],
@@ -518,6 +533,8 @@ def run_cell(case: ScenarioCase, fault: LinkFault, config: FaultMatrixConfig, wo
         if sim.returncode != 0:
             raise CellError(f"simulator exited with {sim.returncode}" + _tail_logs(work))
         row["dropped_packets"] = dropped_packets(ns_cmd) if fault.loss > 0 else 0
+        row["direct_agent_links"] = direct_agent_links(
+            ns_cmd, {p.pid for p in agents}, {AGENT_BASE_PORT + k for k in range(len(ids))})
         lab.stop_all()  # the relay writes its stats on SIGTERM
         if relay is not None and relay_stats_path.exists():
             row["relay_bytes"] = json.loads(relay_stats_path.read_text())["bytes_forwarded"]

@@ -74,9 +74,9 @@ class TrainConfig:
     """
 
     seed: int = 0
-    steps: int = 2000
+    steps: int = 3000
     batch: int = 512
-    deriv_batch: int = 256
+    deriv_batch: int = 128
     lr: float = 3.0e-3
     lr_final: float = 1.0e-4
     threads: int = 2

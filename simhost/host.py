@@ -281,6 +281,8 @@ class SimHost:
             "formation_series": self.scorer.formation_series(),
             "final_poses": {rid: [float(v) for v in p] for rid, p in zip(self.world.robot_ids, self.world.poses())},
             "rejected": {rid: d.rejected_counts() for rid, d in self.drivers.items()},
+            "commands": {rid: {"accepted": d.accepted, "commanders": d.commanders, "clamped": d.clamped}
+                         for rid, d in self.drivers.items()},
         }
 
 

@@ -4,6 +4,9 @@ A sample on the wire is a msgpack array::
 
     [schema: str, version: int, seq: int, stamp: float, source: str, incarnation: int, body: array]
 
+The body lists the fields in declaration order; float vectors travel as packed
+little-endian float64 ``bin`` (plain arrays of floats are accepted too).
+
 ``stamp`` is the sender's clock (s); receivers never compare it with their own clock for
 staleness (hosts may be skewed), they use their local receive time. Every field is checked
 against the dataclass annotation: types, finiteness of floats and size limits. Anything
@@ -14,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
+from array import array
 import types
 import typing
 from dataclasses import dataclass
@@ -149,6 +154,7 @@ class Schema:
     names: tuple[str, ...]
     required: int
     build: Callable[[list], Any]
+    float_vectors: tuple[int, ...]  # body indices sent as packed float64 (little-endian)
 
 
 def compile_schema(cls: type) -> Schema:
@@ -173,7 +179,28 @@ def compile_schema(cls: type) -> Schema:
     lines.append(f"    return cls({', '.join(args)}, **kw)")
     namespace = {"cls": cls, "DecodeError": DecodeError, "check_bool": _check_bool, **checks, **_FAST_HELPERS}
     exec("\n".join(lines), namespace)  # noqa: S102 - source built from our own annotations
-    return Schema(cls, cls.SCHEMA, cls.VERSION, tuple(f.name for f in fields), required, namespace["build"])
+    vectors = tuple(i for i, f in enumerate(fields) if _is_float_vector(hints[f.name]))
+    return Schema(cls, cls.SCHEMA, cls.VERSION, tuple(f.name for f in fields), required, namespace["build"], vectors)
+
+
+def _is_float_vector(annotation: Any) -> bool:
+    """tuple[float, ...], tuple[float, float, ...] (fixed length), or either | None."""
+    args = typing.get_args(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
+        (annotation,) = [a for a in args if a is not type(None)]
+        args = typing.get_args(annotation)
+    return typing.get_origin(annotation) is tuple and bool(args) and all(a is float or a is Ellipsis for a in args)
+
+
+_LITTLE = sys.byteorder == "little"
+
+
+def pack_floats(values: Any) -> bytes:
+    """A float vector as packed little-endian float64: C-speed to encode and to check."""
+    packed = array("d", values)
+    if not _LITTLE:
+        packed.byteswap()
+    return packed.tobytes()
 
 
 def _float(v: Any, name: str) -> float:
@@ -184,6 +211,18 @@ def _float(v: Any, name: str) -> float:
 
 
 def _floats(v: Any, name: str, length: int = -1) -> tuple:
+    if type(v) is bytes:
+        count, rest = divmod(len(v), 8)
+        if rest or count > MAX_SEQUENCE or (length >= 0 and count != length):
+            raise DecodeError("wrong_shape", f"{name}: {len(v)} bytes")
+        values = array("d")
+        values.frombytes(v)
+        if not _LITTLE:
+            values.byteswap()
+        # One C-level sum: inf/nan anywhere (or an absurd overflow) makes it non-finite.
+        if not math.isfinite(sum(values)):
+            raise DecodeError("not_finite", name)
+        return tuple(values)
     if type(v) is list and len(v) <= MAX_SEQUENCE and (length < 0 or len(v) == length):
         try:
             # x - x is 0.0 for finite floats, nan for inf/nan; the sum is 0.0 only if all are.
@@ -214,6 +253,10 @@ def _fast_check(annotation: Any) -> str | None:
     if annotation == tuple[float, ...]:
         return "_floats({v}, {name})"
     args = typing.get_args(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
+        (inner,) = [a for a in args if a is not type(None)]
+        fast = _fast_check(inner)
+        return f"(None if {{v}} is None else {fast})" if fast else None
     if typing.get_origin(annotation) is tuple and args and all(a is float for a in args):
         return f"_floats({{v}}, {{name}}, {len(args)})"
     return None
@@ -221,6 +264,9 @@ def _fast_check(annotation: Any) -> str | None:
 
 def encode(schema: Schema, message: Any, seq: int, stamp: float, source: str, incarnation: int) -> bytes:
     body = [getattr(message, name) for name in schema.names]
+    for i in schema.float_vectors:
+        if body[i] is not None:
+            body[i] = pack_floats(body[i])
     return msgpack.packb([schema.name, schema.version, seq, stamp, source, incarnation, body], use_bin_type=True)
 
 

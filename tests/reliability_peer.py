@@ -13,21 +13,44 @@ SECONDS:
 - ``flood``: publishes ``walk`` Commands for ROBOT_ID (full speed, a fresh stream) as fast
   as it can, a short sleep every 100 to stay bounded at about RATE_HZ (default 5000), and
   prints {"sent": N, "rate_hz": achieved}.
+- ``garbage``: like ``flood``, but raw payloads the codec must reject: NaN and infinite
+  speeds, a wrong schema, a wrong version, a wrong type, an oversized array, random bytes.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
 from collections import Counter
+
+import msgpack
 
 from profile_peer import link_from_json
 from swarmlink import COMMAND, Session
 from swarmlink.messages import Command
 
 BURST = 100
+
+
+def garbage_payloads(robot_id: str) -> list[bytes]:
+    """One of each kind of hostile Command payload (envelope: schema, version, seq, stamp,
+    source, incarnation, body)."""
+
+    def envelope(body, schema="swarm.Command", version=1, seq=1):
+        return msgpack.packb([schema, version, seq, 0.0, "garbage", 7, body])
+
+    return [
+        envelope([robot_id, "walk", float("nan"), 0.0, 0.0]),
+        envelope([robot_id, "walk", float("inf"), 0.0, 0.0]),
+        envelope([robot_id, "walk", 1.0, 0.0, 0.0], schema="swarm.Plan"),
+        envelope([robot_id, "walk", 1.0, 0.0, 0.0], version=99),
+        envelope([robot_id, "walk", "fast", 0.0, 0.0]),
+        envelope([robot_id, "walk", list(range(5000)), 0.0, 0.0]),
+        os.urandom(64),
+    ]
 
 
 def main() -> None:
@@ -64,6 +87,15 @@ def main() -> None:
             while time.monotonic() < end:
                 for _ in range(BURST):
                     pub.publish(Command(robot_id, "walk", 1.0, 0.0, 1.5))
+                sent += BURST
+                ahead = sent / rate - (time.monotonic() - start)
+                if ahead > 0:
+                    time.sleep(ahead)
+        elif role == "garbage":
+            payloads = garbage_payloads(robot_id)
+            while time.monotonic() < end:
+                for i in range(BURST):
+                    session.put_bytes(key, payloads[i % len(payloads)])
                 sent += BURST
                 ahead = sent / rate - (time.monotonic() - start)
                 if ahead > 0:

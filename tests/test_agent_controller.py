@@ -32,12 +32,16 @@ def test_step_outputs_command_plan_and_status():
     cfg = config_for_scenario(sc)
     ctl = Controller(cfg, "a", sc)
     nb = {"b": NeighbourInfo(state=np.array([0.0, 2.0, 0.0, 0.0]), time_s=0.0)}
-    out = ctl.step(np.array([0.0, 0.0, 0.0, 0.0]), nb, Obstacles(), 0.0)
+    first = ctl.step(np.array([0.0, 0.0, 0.0, 0.0]), nb, Obstacles(), 0.0)
+    np.testing.assert_allclose(first.plan[0], [0.0, 0.0, 0.0, 0.0])  # first tick: the measurement
     out = ctl.step(np.array([0.0, 0.0, 0.0, 0.0]), nb, Obstacles(), 0.1)
     _assert_finite(out)
     assert out.plan.shape == (cfg.horizon + 1, 4)
-    np.testing.assert_allclose(out.plan[0], [0.0, 0.0, 0.0, 0.0])
-    assert out.forward_speed == pytest.approx(0.0 + out.u[0] * cfg.dt)  # v_cmd = v + a dt
+    # Later ticks plan from the last command corrected towards the measured speed.
+    np.testing.assert_allclose(out.plan[0, :3], [0.0, 0.0, 0.0])
+    v_plan = first.forward_speed + cfg.speed_feedback_gain * (0.0 - first.forward_speed)
+    assert out.plan[0, 3] == pytest.approx(v_plan)
+    assert out.forward_speed == pytest.approx(v_plan + out.u[0] * cfg.dt)  # v_cmd = v + a dt
     assert cfg.v_min <= out.forward_speed <= cfg.v_max and abs(out.yaw_rate) <= cfg.omega_max
     assert out.reference is not None  # every robot with its own goal is its own leader
     assert out.status.neighbours == 1 and out.status.mpc_solve_ms > 0

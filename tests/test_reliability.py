@@ -1,0 +1,375 @@
+"""Faults: a robot whose agent dies stands and walks on after a restart; a lost neighbour is
+kept as an obstacle; clock skew between hosts does not shift neighbours in time; a
+restarted simulator is re-joined; a rogue command flood neither takes over the robot nor
+stalls the simulator. Real processes over Zenoh on loopback, real time."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from agent.config import config_for_scenario
+from agent.controller import Controller
+from agent.neighbours import predict
+from agent.process import Agent, AgentConfig, lost_neighbour_points, resume_reference
+from agent.reference import Reference
+from conftest import free_port
+from deploy.launch import Fleet, FleetSpec
+from deploy.load import load_scenario
+from swarmlink import COMMAND, STATE, Session, loopback
+from swarmlink.messages import AgentState, Command, Plan, RobotState, Scan, WorldStatus
+
+SCENARIO_ARGS = ("circle-swap", "-p", "robots=2", "-p", "radius=1.5")
+WATCHDOG_S = 0.5  # simhost.driver.DriverConfig default
+STATE_PERIOD_S = 1.0 / 50.0  # simhost state rate
+LOCKSTEP_TICK_S = 0.1  # simhost control_dt
+
+
+def two_robots():
+    return load_scenario("circle-swap", {"robots": "2", "radius": "1.5"}, None)
+
+
+def wait_until(predicate, timeout_s: float, period_s: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return predicate()
+
+
+# ------------------------------------------------------------------ pure parts
+
+
+def test_lost_neighbour_ring_grows_with_age_up_to_the_cap():
+    centre = np.array([2.0, -1.0])
+    radii = []
+    for age in (0.0, 0.2, 5.0, 50.0):
+        pts = lost_neighbour_points(centre, age, 0.25, 0.8, 0.5, 0.25)
+        d = np.linalg.norm(pts - centre, axis=1)
+        assert d[0] == 0.0  # the centre itself
+        radii.append(d[1:].max())
+        gaps = np.linalg.norm(np.diff(np.vstack([pts[1:], pts[1:2]]), axis=0), axis=1)
+        assert gaps.max() <= 0.25 + 1e-9  # a robot (clearance 0.35 m) cannot slip between
+    assert radii == pytest.approx([0.25, 0.41, 0.75, 0.75])
+
+
+def test_restarted_leader_resumes_along_its_path_not_from_the_start():
+    ref = Reference((1.5, 0.0, math.pi), ((-1.5, 0.0),), 0.5, config_for_scenario(two_robots()))
+    assert resume_reference(ref, np.array([1.5, 0.05])) == pytest.approx(0.0, abs=1e-9)
+    assert resume_reference(ref, np.array([0.2, 0.3])) == pytest.approx(1.3)
+    assert resume_reference(ref, np.array([1.4, 0.0])) == pytest.approx(1.3)  # never backwards
+
+
+# ------------------------------------------------------------------ one agent, real sessions
+
+
+ROBOT_CLOCK_S = 1000.0  # the robot's own clock (its driver's sim_time_s)
+
+
+def robot_state(x: float, y: float, yaw: float, t: float, v: float = 0.0) -> RobotState:
+    return RobotState("r1", t, "walk", 0, (x, y, 0.3), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, yaw),
+                      (v, 0.0, 0.0), 0.0)
+
+
+@pytest.fixture
+def agent_and_link(fleet):
+    """Agent r1 (analytic filter) with real sessions, and the test's session that plays its
+    robot's driver and its neighbour r2."""
+    scenario = two_robots()
+    test_port, agent_port = free_port(), free_port()
+    with Session(loopback(test_port, fleet=fleet), "test") as link:
+        config = AgentConfig(
+            scenario=scenario, robot_id="r1", link=loopback(agent_port, (test_port,), fleet=fleet),
+            controller=config_for_scenario(scenario, {"safety_filter": "analytic"}), neighbour_deadline_s=0.3,
+        )
+        with Agent(config) as agent:
+            yield agent, link
+
+
+def _publish_until(agent_sub, key: str, publish, timeout_s: float = 10.0) -> None:
+    """Publish (again and again) until the agent's subscription holds a sample on ``key``."""
+    assert wait_until(lambda: (publish(), agent_sub.latest(key) is not None)[1], timeout_s, 0.05), key
+
+
+def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and_link):
+    agent, link = agent_and_link
+    keys = link.keys
+    own = link.publisher(keys.robot("r1", "state"), RobotState, STATE)
+    scan_pub = link.publisher(keys.robot("r1", "scan"), Scan, STATE)
+    peer = link.publisher(keys.agent("r2", "state"), AgentState, STATE)
+    r2 = (0.6, 0.0)  # 0.9 m ahead of r1, which faces -x towards its goal
+    r2_state = AgentState("r2", ROBOT_CLOCK_S, (*r2, 0.0, 0.0), (0.0, 0.0))
+    # a scan whose forward beams hit r2's body (0.25 m in front of its centre)
+    beams = 180
+    ranges = tuple(0.65 if abs(k - beams // 2) <= 3 else 8.0 for k in range(beams))
+    scan = Scan("r1", ROBOT_CLOCK_S, -math.pi, 2 * math.pi / beams, 8.0, ranges)
+    _publish_until(agent.robot_state, keys.robot("r1", "state"),
+                   lambda: own.publish(robot_state(1.5, 0.0, math.pi, ROBOT_CLOCK_S)))
+    _publish_until(agent.peer_states, keys.agent("r2", "state"), lambda: peer.publish(r2_state))
+    _publish_until(agent.scan, keys.robot("r1", "scan"), lambda: scan_pub.publish(scan))
+    pose = np.array([1.5, 0.0, math.pi])
+
+    fresh, lost = agent._neighbours(ROBOT_CLOCK_S)
+    assert set(fresh) == {"r2"} and not lost
+    seen = agent._update_obstacles(pose, fresh, lost)
+    assert len(seen.points) == 0  # r2 is heard: its scan points are left to the neighbour term
+
+    time.sleep(0.4)  # r2 silent longer than neighbour_deadline_s: lost
+    scan_pub.publish(Scan("r1", ROBOT_CLOCK_S + 0.4, -math.pi, 2 * math.pi / beams, 8.0, ranges))
+    assert wait_until(lambda: agent.scan.latest().message.sim_time_s > ROBOT_CLOCK_S, 5.0)
+    fresh, lost = agent._neighbours(ROBOT_CLOCK_S + 0.4)
+    assert not fresh and set(lost) == {"r2"}
+    kept = agent._update_obstacles(pose, fresh, lost)
+    d = np.linalg.norm(kept.points - np.array(r2), axis=1)
+    assert d.min() < 1e-9  # its last known centre
+    assert np.any(np.abs(np.linalg.norm(kept.points - pose[:2], axis=1) - 0.65) < 0.05)  # its scan hits stay
+    assert np.all(kept.velocities == 0.0)
+    time.sleep(0.1)
+    later_fresh, later_lost = agent._neighbours(ROBOT_CLOCK_S + 0.5)
+    older = agent._update_obstacles(pose, later_fresh, later_lost)
+    assert np.linalg.norm(older.points - np.array(r2), axis=1).max() >= d.max() - 1e-9  # grows, never shrinks
+
+    # The filter sees the lost neighbour: h is lower than for a robot that forgot it.
+    x = np.array([1.5, 0.0, math.pi, 0.5])
+    out = agent.controller.step(x, fresh, kept, ROBOT_CLOCK_S + 0.4)
+    forgetful = Controller(agent.config.controller, "r1", agent.config.scenario).step(x, {}, None, ROBOT_CLOCK_S + 0.4)
+    assert out.status.h < forgetful.status.h
+
+    # Heard again: a neighbour once more, its ring is gone.
+    again = AgentState("r2", ROBOT_CLOCK_S + 0.5, (*r2, 0.0, 0.0), (0.0, 0.0))
+    assert wait_until(lambda: (peer.publish(again), agent.peer_states.latest(keys.agent("r2", "state")).age() < 0.1)[1],
+                      5.0, 0.05)
+    fresh, lost = agent._neighbours(ROBOT_CLOCK_S + 0.5)
+    assert set(fresh) == {"r2"} and not lost
+    agent._note_lost(lost)
+    assert agent.lost == {}
+
+
+@pytest.mark.parametrize("skew_s", [5.0, -5.0])
+def test_neighbour_clock_skew_does_not_shift_it_in_time(agent_and_link, skew_s):
+    """r2's host clock is ``skew_s`` ahead of r1's robot: its state and plan stamps (sim
+    clock and envelope wall stamp) are off by that much. r1 must still predict r2 from
+    where r2 is now, and use its fresh plan."""
+    agent, link = agent_and_link
+    keys = link.keys
+    own = link.publisher(keys.robot("r1", "state"), RobotState, STATE)
+    peer = link.publisher(keys.agent("r2", "state"), AgentState, STATE)
+    plan_pub = link.publisher(keys.agent("r2", "plan"), Plan, STATE)
+    sender_t = ROBOT_CLOCK_S + skew_s
+    state = AgentState("r2", sender_t, (-1.0, 0.0, 0.0, 0.5), (0.5, 0.0))
+    # the plan turns r2 towards +y: distinguishable from constant-velocity extrapolation
+    plan = Plan("r2", sender_t, 0.1, tuple((-1.0 + 0.05 * k, 0.05 * k, 0.8, 0.5) for k in range(11)))
+    stamp = time.time() + skew_s
+    _publish_until(agent.robot_state, keys.robot("r1", "state"),
+                   lambda: own.publish(robot_state(1.5, 0.0, math.pi, ROBOT_CLOCK_S)))
+    _publish_until(agent.peer_states, keys.agent("r2", "state"), lambda: peer.publish(state, stamp=stamp))
+    _publish_until(agent.peer_plans, keys.agent("r2", "plan"), lambda: plan_pub.publish(plan, stamp=stamp))
+
+    t = ROBOT_CLOCK_S  # r1's clock now (the samples are milliseconds old)
+    fresh, lost = agent._neighbours(t)
+    assert set(fresh) == {"r2"} and not lost  # fresh although its stamps say otherwise
+    info = fresh["r2"]
+    assert abs(info.time_s - t) < 0.2 and abs(info.plan_time_s - t) < 0.2
+    cfg = agent.config.controller
+    future = predict(info, t, cfg.dt, 10, cfg.plan_max_age_s)
+    assert future[0, :2] == pytest.approx([-1.0, 0.0], abs=0.1)  # not 2.5 m off along its velocity
+    assert future[10, 1] == pytest.approx(0.5, abs=0.1)  # the plan, not constant velocity (y = 0)
+
+
+# ------------------------------------------------------------------ whole fleet, real time
+
+
+@pytest.fixture(params=[False], ids=["realtime"])
+def realtime_fleet(request, tmp_path):
+    spec = FleetSpec(scenario=two_robots(), scenario_args=SCENARIO_ARGS, lockstep=request.param,
+                     agent_args=("--controller", "analytic"), sim_args=("--duration", "80"),
+                     log_dir=tmp_path / "logs")
+    with Fleet(spec) as fleet:
+        yield fleet
+
+
+class Watch:
+    """The test's view of a running fleet: robot states (every sample, with the local
+    receive time) and world status."""
+
+    def __init__(self, session: Session) -> None:
+        self.samples: dict[str, list[tuple[float, RobotState]]] = {"r1": [], "r2": []}
+        self.session = session
+        session.subscribe(session.keys.all_robots("state"), RobotState, self._on_state)
+        self.world = session.subscribe(session.keys.world("status"), WorldStatus)
+
+    def _on_state(self, received) -> None:
+        self.samples.setdefault(received.message.robot_id, []).append((time.monotonic(), received.message))
+
+    def last(self, rid: str) -> RobotState | None:
+        return self.samples[rid][-1][1] if self.samples[rid] else None
+
+    def walking(self, rid: str, speed: float = 0.2) -> bool:
+        s = self.last(rid)
+        return s is not None and s.mode == "walk" and abs(s.body_velocity[0]) > speed
+
+    def near_goal(self, rid: str, goal, tolerance: float) -> bool:
+        s = self.last(rid)
+        return s is not None and math.dist(s.position[:2], goal) <= tolerance
+
+    def collisions(self) -> int:
+        w = self.world.latest()
+        return w.message.collisions if w is not None else 0
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("realtime_fleet", [False, True], ids=["realtime", "lockstep"], indirect=True)
+def test_agent_sigkill_robot_stands_then_restarted_agent_finishes(realtime_fleet):
+    """Real time: states every 20 ms. Lockstep (what ``swarm eval`` runs): the simulator
+    stops waiting for the dead agent (its liveliness token is gone), one state per 0.1 s tick."""
+    fleet = realtime_fleet
+    period = LOCKSTEP_TICK_S if fleet.spec.lockstep else STATE_PERIOD_S
+    scenario = fleet.spec.scenario
+    goal = scenario.robot("r1").goal
+    with Session(fleet.link_for_tools, "test") as session:
+        watch = Watch(session)
+        fleet.start()
+        assert wait_until(lambda: watch.walking("r1"), 60.0), "r1 never walked"
+        n_before = len(watch.samples["r1"])
+        last_sim = watch.last("r1").sim_time_s
+        killed_at = time.monotonic()
+        fleet.kill("agent-r1")
+        assert wait_until(lambda: watch.last("r1").mode == "stand", 5.0), "r1 kept walking after its agent died"
+        stood_wall, stood = next((w, s) for w, s in watch.samples["r1"][n_before:] if s.mode == "stand")
+        stand_sim_s = stood.sim_time_s - last_sim
+        print(f"stand after kill: {stand_sim_s:.3f} s sim, {stood_wall - killed_at:.3f} s wall")
+        assert stand_sim_s <= WATCHDOG_S + 2 * period + 1e-6
+        time.sleep(1.0)
+        standing = [s for _, s in watch.samples["r1"] if s.sim_time_s >= stood.sim_time_s + 0.5]
+        assert standing and all(s.mode == "stand" for s in standing)
+        assert math.dist(standing[-1].position[:2], standing[0].position[:2]) < 0.1  # stays put
+        # meanwhile r2 walks on around its (lost, standing) neighbour without touching it
+        fleet.start_agent("r1")
+        assert wait_until(lambda: watch.walking("r1"), 60.0), "restarted agent never moved its robot"
+        assert wait_until(lambda: watch.near_goal("r1", goal, scenario.goal_tolerance_m + 0.1), 60.0), (
+            f"r1 did not finish: at {watch.last('r1').position[:2]}, goal {goal}")
+        r2_goal = scenario.robot("r2").goal
+        assert wait_until(lambda: watch.near_goal("r2", r2_goal, scenario.goal_tolerance_m + 0.1), 30.0)
+        assert watch.collisions() == 0
+        assert fleet.crashed() == []
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("realtime_fleet", [False, True], ids=["realtime", "lockstep"], indirect=True)
+def test_restarted_simulator_is_rejoined_by_running_agents(realtime_fleet):
+    """In lockstep the new simulator counts ticks from 0 again: the agents notice the tick
+    going back and drop the old run's neighbour states (which carry higher tick numbers)."""
+    fleet = realtime_fleet
+    with Session(fleet.link_for_tools, "test") as session:
+        watch = Watch(session)
+        fleet.start()
+        assert wait_until(lambda: watch.walking("r1") and watch.walking("r2"), 60.0)
+        fleet.kill("sim")
+        time.sleep(1.5)  # agents see stale robot data and command stops
+        n_before = {rid: len(v) for rid, v in watch.samples.items()}
+        fleet.start_sim()
+        # the new world starts over; the same agent processes drive both robots again
+        assert wait_until(lambda: len(watch.samples["r1"]) > n_before["r1"], 60.0), "new simulator never published"
+        assert wait_until(lambda: watch.walking("r1") and watch.walking("r2"), 30.0), "agents did not re-join"
+        assert fleet.procs["agent-r1"].poll() is None and fleet.procs["agent-r2"].poll() is None
+        assert fleet.crashed() == []
+
+
+# ------------------------------------------------------------------ rogue command flood
+
+
+@pytest.fixture
+def sim_process(port, fleet, tmp_path):
+    results = tmp_path / "sim.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "sim", *SCENARIO_ARGS, "--duration", "14", "--results", str(results),
+         "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast", "--fleet", fleet],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    yield proc, results
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+
+
+FLOOD_S = 4.0
+FLOOD_RATE_HZ = 5000.0
+AGENT_RATE_HZ = 20.0
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("kind", ["flood", "garbage"])
+def test_rogue_command_flood_neither_takes_over_nor_stalls_the_robot(sim_process, port, fleet, workers, kind):
+    """The robot's agent (here the test, 20 Hz, walk straight at 0.3 m/s) commands r1; a
+    rogue peer floods robots/r1/cmd at up to 5 kHz, with valid full-speed spinning walk
+    commands (``flood``: rejected as ``foreign_source``) or hostile payloads (``garbage``:
+    rejected by the codec). r1 never stands (the agent's commands keep arriving within the
+    watchdog), does not turn, and the simulator keeps publishing state; the numbers are
+    printed."""
+    proc, results_path = sim_process
+    with Session(loopback(free_port(), (port,), fleet=fleet), "agent-r1") as session:
+        keys = session.keys
+        watch = Watch(session)
+        cmd = session.publisher(keys.robot("r1", "cmd"), Command, COMMAND)
+        assert wait_until(lambda: watch.last("r1") is not None, 60.0), "simulator never published"
+        sent = 0
+        stop = threading.Event()
+
+        def drive() -> None:  # the agent: 20 Hz from before the flood until after it
+            nonlocal sent
+            while not stop.is_set():
+                cmd.publish(Command("r1", "walk", 0.3, 0.0, 0.0))
+                sent += 1
+                stop.wait(1.0 / AGENT_RATE_HZ)
+
+        agent = threading.Thread(target=drive, daemon=True)
+        agent.start()
+        try:
+            time.sleep(2.0)
+            assert watch.last("r1").mode == "walk"
+            yaw0 = watch.last("r1").rpy[2]
+            link = {"listen": [f"tcp/127.0.0.1:{free_port()}"], "connect": [f"tcp/127.0.0.1:{port}"],
+                    "multicast": False, "fleet": fleet}
+            rogue = workers.start("reliability_peer.py", kind, "rogue", FLOOD_S, json.dumps(link), "r1", FLOOD_RATE_HZ)
+            assert rogue.stdout.readline().strip() == "ready"
+            t0 = time.monotonic()
+            n0 = len(watch.samples["r1"])
+            flood = json.loads(rogue.communicate(timeout=30)[0].strip().splitlines()[-1])
+            wall = time.monotonic() - t0
+            window = watch.samples["r1"][n0:]
+        finally:
+            stop.set()
+            agent.join(5)
+        assert flood["sent"] > 1000
+        modes = {s.mode for _, s in window}
+        sim_span = window[-1][1].sim_time_s - window[0][1].sim_time_s
+        state_hz = len(window) / wall
+        yaw_change = abs((watch.last("r1").rpy[2] - yaw0 + math.pi) % (2 * math.pi) - math.pi)
+        rejected = (watch.world.latest().message.rejected or {}) if watch.world.latest() else {}
+        print(f"flood {flood['rate_hz']:.0f} Hz ({flood['sent']} sent); r1 state {state_hz:.1f} Hz, "
+              f"sim {sim_span / wall:.2f}x real time, modes {modes}, yaw change {yaw_change:.2f} rad, "
+              f"rejected {rejected}")
+        assert modes == {"walk"}, "r1 stood: the agent's commands were starved"
+        assert yaw_change < 0.5, "r1 turned: it followed the rogue's spinning commands"
+        assert state_hz > 10.0, "the simulator stalled under the flood"
+        counted = rejected.get("foreign_source", 0) if kind == "flood" else sum(rejected.values())
+        assert counted > 0.5 * flood["sent"]
+    out, _ = proc.communicate(timeout=60)
+    results = json.loads(results_path.read_text())
+    commands = results["commands"]["r1"]
+    print(f"agent commands sent {sent}, accepted by the driver {commands['accepted']}, "
+          f"commanders {commands['commanders']}")
+    assert commands["commanders"] == 1
+    assert commands["accepted"] >= 0.9 * sent
