@@ -157,6 +157,17 @@ class ControllerConfig:
     """Backup barrier: assume neighbouring robots brake too (True) or keep their velocity
     (False). Braking neighbours are less conservative head-on but make cyclic jams
     (circle swap) unbreakable: no robot may start to move before the one ahead has."""
+    cbf_neighbour_either: bool = True
+    """Backup barrier: keep the distance both if a neighbour keeps its velocity and if it
+    brakes (the smaller barrier of the two, overriding cbf_neighbour_braking). Keeping
+    velocity alone lets a robot follow one that walks away at just over the distance;
+    when that one brakes (the legged robot stops within ~0.1 m of its command) the
+    follower runs into its rear: measured in circle-swap with 16 robots, 32 contacts at
+    0.49-0.62 m centre distance, nearly all front-to-rear."""
+    neighbour_margin_m: float = 0.05
+    """Extra distance kept to other robots beyond safety_distance_m + cbf_margin_m, m:
+    the legs reach ~0.3 m ahead of and behind the trunk centre, so two robots nose to
+    tail touch at ~0.6 m centre distance (the scenario's safety distance itself)."""
     cbf_samples: int = 21
     """Time samples of the backup barrier over the lookahead."""
     filter_tolerance_m: float = 1.0e-5
@@ -240,6 +251,8 @@ class ControllerConfig:
             problems.append('nominal_heading must be "formation" or "mean"')
         if self.settle_tolerance_m <= 0:
             problems.append("settle_tolerance_m must be > 0")
+        if self.neighbour_margin_m < 0:
+            problems.append("neighbour_margin_m must be >= 0")
         if self.follower_frame not in ("path", "neighbours"):
             problems.append('follower_frame must be "path" or "neighbours"')
         if self.safety_filter not in ("analytic", "sapie", "nominal"):

@@ -78,13 +78,16 @@ class AgentConfig:
     resume_reference: bool = True
 
 
+_MIN_RING_POINTS = 6  # a hexagon at least, whatever the spacing
+
+
 def lost_neighbour_points(position: np.ndarray, age_s: float, radius_m: float, speed_m_s: float,
                           growth_max_m: float, spacing_m: float) -> np.ndarray:
     """Static obstacle points (M, 2) world m standing for a neighbour last heard ``age_s`` s
     ago at ``position`` (x, y) world m: its centre and a ring of radius
     ``radius_m + min(speed_m_s * age_s, growth_max_m)``, at most ``spacing_m`` apart."""
     ring = radius_m + min(max(speed_m_s * max(age_s, 0.0), 0.0), growth_max_m)
-    count = max(6, int(math.ceil(2.0 * math.pi * ring / spacing_m)))
+    count = max(_MIN_RING_POINTS, int(math.ceil(2.0 * math.pi * ring / spacing_m)))
     angles = 2.0 * math.pi * np.arange(count) / count
     centre = np.asarray(position, dtype=float).reshape(2)
     points = centre + ring * np.stack([np.cos(angles), np.sin(angles)], axis=1)

@@ -186,15 +186,23 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     nv = np.asarray(obs.neighbour_velocities, dtype=float).reshape(-1, 2)
     op = np.asarray(obs.obstacle_points, dtype=float).reshape(-1, 2)
     ov = np.asarray(obs.obstacle_velocities, dtype=float).reshape(-1, 2)
-    pos = np.vstack([nb[:, :2], op])
-    vel = np.vstack([nv, ov])
+    d_nb = config.safety_distance_m + config.cbf_margin_m + config.neighbour_margin_m
+    if config.cbf_neighbour_either:
+        # Every neighbour twice: once keeping its velocity, once braking (min of both).
+        nb_pos, nb_vel = np.vstack([nb[:, :2], nb[:, :2]]), np.vstack([nv, nv])
+        nb_coop = np.concatenate([np.zeros(len(nb), dtype=bool), np.ones(len(nb), dtype=bool)])
+    else:
+        nb_pos, nb_vel = nb[:, :2], nv
+        nb_coop = np.full(len(nb), config.cbf_neighbour_braking)
+    pos = np.vstack([nb_pos, op])
+    vel = np.vstack([nb_vel, ov])
     D = np.concatenate(
         [
-            np.full(len(nb), config.safety_distance_m + config.cbf_margin_m),
+            np.full(len(nb_pos), d_nb),
             np.full(len(op), config.obstacle_clearance_m + config.cbf_margin_m),
         ]
     )
-    coop = np.concatenate([np.full(len(nb), config.cbf_neighbour_braking), np.zeros(len(op), dtype=bool)])
+    coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
     vel = np.where(np.isfinite(vel), vel, 0.0)
     keep = np.all(np.isfinite(pos), axis=1)
     keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m

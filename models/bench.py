@@ -7,7 +7,6 @@ counts, and writes {p50, p95, p99, max} in ms. A benchmark, never a test asserti
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -83,13 +82,3 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
     if config.json_out:
         Path(config.json_out).write_text(json.dumps(out, indent=2) + "\n")
     return out
-
-
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ticks", type=int, default=BenchConfig.ticks)
-    ap.add_argument("--model", type=Path, default=None)
-    ap.add_argument("--json", type=Path, default=None)
-    a = ap.parse_args()
-    print(json.dumps(main(BenchConfig(ticks=a.ticks, model_path=a.model, json_out=a.json)),
-                     indent=2))

@@ -23,6 +23,32 @@ _FAR = 1.0e9
 _TINY = 1.0e-12
 
 
+class ScalarOps:
+    """The few array functions solve_cbf_qp uses, for one instance of python/numpy scalars:
+    the run-time filter solves one QP per tick, where numpy's per-call overhead dominates."""
+
+    @staticmethod
+    def clip(x: float, lo: float, hi: float) -> float:
+        return min(max(x, lo), hi)
+
+    @staticmethod
+    def where(cond: bool, a: float, b: float) -> float:
+        return a if cond else b
+
+    abs = staticmethod(abs)
+    maximum = staticmethod(max)
+    minimum = staticmethod(min)
+
+    @staticmethod
+    def stack(items: list[float], axis: int = -1) -> "np.ndarray":
+        import numpy as np
+
+        return np.array(items, dtype=float)
+
+
+SCALAR = ScalarOps()
+
+
 def input_box(xp: Any, v: Any, a_min: float, a_max: float, omega_max: float,
               v_min: float, v_max: float, dt: float) -> tuple[Any, Any]:
     """(lo, hi) (..., 2): input limits, with a also limited so v + a dt stays in

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import platform
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +77,9 @@ def export_onnx(model: SapieCBF, path: Path) -> str:
         "ob_mask": {0: "batch", 1: "points"}, "h": {0: "batch"},
         "grad_state": {0: "batch"}, "hdot_others": {0: "batch"},
     }
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter is the
+        # one that needs no onnxscript; it is deprecated, not broken
         torch.onnx.export(
             _WithGradient(model), example_inputs(model), str(path),
             input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),

@@ -32,7 +32,7 @@ import onnxruntime as ort
 
 from agent.config import ControllerConfig
 from agent.safety import FilterResult, Observation, SafetyFilter, braking_input, input_bounds
-from models.cbf_qp import solve_cbf_qp
+from models.cbf_qp import SCALAR, solve_cbf_qp
 from models.features import FeatureSpec, PackedInputs, pack_observation
 from models.metadata import (INPUT_NAMES, OUTPUT_NAMES, ModelMetadataError, check_config,
                              check_model_file, metadata_path, read_metadata)
@@ -121,7 +121,7 @@ class SapieFilter(SafetyFilter):
         c = -(lf + cfg.cbf_alpha * h)
         braking = h < 0.0
         ref = braking_input(state, cfg) if braking else u_in
-        u, _, feasible = solve_cbf_qp(np, ref, G, np.float64(c), lo, hi,
+        u, _, feasible = solve_cbf_qp(SCALAR, ref, G, float(c), lo, hi,
                                       cfg.filter_weight_omega)
         u = np.clip(u, lo, hi)
         if not np.all(np.isfinite(u)):

@@ -74,9 +74,9 @@ class TrainConfig:
     """
 
     seed: int = 0
-    steps: int = 3000
+    steps: int = 2000
     batch: int = 512
-    deriv_batch: int = 128
+    deriv_batch: int = 256
     lr: float = 3.0e-3
     lr_final: float = 1.0e-4
     threads: int = 2
@@ -353,28 +353,9 @@ def _onnx_parity(model: SapieCBF, path: Path, n: int = 64) -> dict[str, float]:
             for name, g, w in zip(("h", "grad_state", "hdot_others"), got, want)}
 
 
-def parse_args(argv: list[str] | None = None) -> TrainConfig:
-    """CLI flags of ``swarm train`` / ``python3 -m models.train`` -> TrainConfig."""
-    import argparse
+if __name__ == "__main__":  # same as `swarm train`
+    import sys
 
-    d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="swarm train", description="Train the SAPIE-CBF.")
-    ap.add_argument("--seed", type=int, default=d.seed)
-    ap.add_argument("--steps", type=int, default=d.steps)
-    ap.add_argument("--out", type=Path, default=d.out_dir, help="output folder")
-    ap.add_argument("--n-train", type=int, default=d.data.n_train)
-    ap.add_argument("--threads", type=int, default=d.threads)
-    ap.add_argument("--time-limit", type=float, default=d.time_limit_s, help="seconds")
-    ap.add_argument("--no-progress", action="store_true")
-    a = ap.parse_args(argv)
-    return dataclasses.replace(
-        d, seed=a.seed, steps=a.steps, out_dir=a.out, threads=a.threads,
-        time_limit_s=a.time_limit, progress=not a.no_progress,
-        data=dataclasses.replace(d.data, n_train=a.n_train))
+    from swarm.cli import main as cli_main
 
-
-if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    rep = main(parse_args())
-    print(json.dumps({k: rep.get(k) for k in ("test", "derivative_test",
-                                               "generalisation_test", "timing_s")}, indent=2))
+    sys.exit(cli_main(["train", *sys.argv[1:]]))

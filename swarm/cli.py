@@ -120,6 +120,13 @@ def _bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_filter(args: argparse.Namespace) -> int:
+    from models.bench import BenchConfig, main
+
+    _print_json(main(BenchConfig(ticks=args.ticks, model_path=args.model, json_out=args.json)))
+    return 0
+
+
 def _router(args: argparse.Namespace) -> int:
     from swarmlink.router import main
 
@@ -413,6 +420,36 @@ def _add_tool_verbs(sub: argparse._SubParsersAction) -> None:
     plot.set_defaults(run=_plot)
 
 
+def _train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from models.train import TrainConfig, main  # imports torch: only here
+
+    d = TrainConfig()
+    given = lambda value, default: default if value is None else value  # noqa: E731
+    config = dataclasses.replace(
+        d, seed=given(args.seed, d.seed), steps=given(args.steps, d.steps), out_dir=given(args.out, d.out_dir),
+        threads=given(args.threads, d.threads), time_limit_s=given(args.time_limit, d.time_limit_s),
+        progress=not args.no_progress,
+        data=dataclasses.replace(d.data, n_train=given(args.n_train, d.data.n_train)),
+    )
+    report = main(config)
+    _print_json({k: report.get(k) for k in ("test", "derivative_test", "generalisation_test", "timing_s")})
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    train = sub.add_parser("train", help="train the SAPIE-CBF and export it to ONNX (needs the train extra)")
+    train.add_argument("--seed", type=int, help="random seed (default 0)")
+    train.add_argument("--steps", type=int, help="optimiser steps (default 2000)")
+    train.add_argument("--out", type=Path, help="model, metadata and report folder (default models/trained)")
+    train.add_argument("--n-train", type=int, help="training scenes (default 60000)")
+    train.add_argument("--threads", type=int, help="torch CPU threads, fixed for determinism (default 2)")
+    train.add_argument("--time-limit", type=float, metavar="S", help="hard stop (default 840 s)")
+    train.add_argument("--no-progress", action="store_true")
+    train.set_defaults(run=_train)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks that write JSON")
     kinds = bench.add_subparsers(dest="bench", required=True, metavar="KIND")
@@ -439,6 +476,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     control.add_argument("--duration", type=float, default=20.0, help="simulated s per filter")
     control.add_argument("--json", type=Path, metavar="OUT")
     control.set_defaults(run=_bench_control)
+    filt = kinds.add_parser("filter", help="the SAPIE-CBF filter alone: inference + QP per tick")
+    filt.add_argument("--ticks", type=int, default=5000)
+    filt.add_argument("--model", type=Path, help="ONNX model (default: the shipped one)")
+    filt.add_argument("--json", type=Path, metavar="OUT")
+    filt.set_defaults(run=_bench_filter)
     mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")
     mesh.add_argument("--peers", type=int, default=20)
     mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")
@@ -453,7 +495,7 @@ def _add_router(sub: argparse._SubParsersAction) -> None:
     router.set_defaults(run=_router)
 
 
-VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_tool_verbs, _add_bench, _add_router]
+VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_tool_verbs, _add_train, _add_bench, _add_router]
 
 
 def build_parser() -> argparse.ArgumentParser:

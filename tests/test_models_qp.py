@@ -7,7 +7,7 @@ import torch
 
 from agent.config import ControllerConfig
 from agent.safety import input_bounds, solve_filter_qp
-from models.cbf_qp import input_box, solve_cbf_qp
+from models.cbf_qp import SCALAR, input_box, solve_cbf_qp
 
 W = 0.25
 
@@ -59,3 +59,7 @@ def test_torch_batch_equals_numpy_and_input_box_matches_agent():
     u_t, _, f_t = solve_cbf_qp(torch, *(torch.as_tensor(a) for a in (u_nom, G, c, lo, hi)), W)
     np.testing.assert_allclose(u_np, u_t.numpy(), atol=1e-12)
     assert np.array_equal(f_np, f_t.numpy())
+    for i in range(n):  # the run time's scalar path gives the same answers
+        u_s, a_s, f_s = solve_cbf_qp(SCALAR, u_nom[i], G[i], float(c[i]), lo[i], hi[i], W)
+        np.testing.assert_allclose(u_s, u_np[i], atol=1e-12)
+        assert bool(f_s) == bool(f_np[i])

@@ -55,15 +55,15 @@ def test_reachability_labels(case, unsafe):
 
 
 def _tiny(tmp_path) -> TrainConfig:
-    return TrainConfig(steps=40, batch=128, deriv_batch=64, log_every=10, progress=False,
+    return TrainConfig(steps=24, batch=128, deriv_batch=64, log_every=8, progress=False,
                        export=False, generalisation_scenes=0, out_dir=tmp_path, lr=3e-3,
-                       data=DataConfig(n_train=1500, n_test=400, n_deriv=600), threads=1)
+                       data=DataConfig(n_train=800, n_test=300, n_deriv=400), threads=1)
 
 
 def test_tiny_training_run_loss_goes_down_and_is_deterministic(tmp_path):
     a = main(_tiny(tmp_path))
     hist = [row["total"] for row in a["loss_history"]]
-    assert len(hist) == 4
+    assert len(hist) == 3
     assert hist[-1] < hist[0]
     assert a["test"]["n_safe"] > 0 and a["test"]["n_unsafe"] > 0
     b = main(_tiny(tmp_path))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import subprocess
 import sys
 import threading
@@ -260,6 +261,34 @@ def test_agent_sigkill_robot_stands_then_restarted_agent_finishes(realtime_fleet
         assert wait_until(lambda: watch.near_goal("r2", r2_goal, scenario.goal_tolerance_m + 0.1), 30.0)
         assert watch.collisions() == 0
         assert fleet.crashed() == []
+
+
+@pytest.mark.integration
+def test_frozen_agent_robot_stands_and_walks_on_when_commands_resume(realtime_fleet):
+    """A partition between agent and robot, played by SIGSTOP: the agent is alive (its
+    liveliness token stays) but silent. Its robot stands by the watchdog, the other agent
+    keeps r1 as a lost obstacle; after SIGCONT the same process commands again and r1
+    walks on to its goal."""
+    fleet = realtime_fleet
+    scenario = fleet.spec.scenario
+    with Session(fleet.link_for_tools, "test") as session:
+        watch = Watch(session)
+        fleet.start()
+        assert wait_until(lambda: watch.walking("r1"), 60.0), "r1 never walked"
+        n_before = len(watch.samples["r1"])
+        last_sim = watch.last("r1").sim_time_s
+        fleet.procs["agent-r1"].send_signal(signal.SIGSTOP)
+        try:
+            assert wait_until(lambda: watch.last("r1").mode == "stand", 5.0), "r1 kept walking without commands"
+            stood = next(s for _, s in watch.samples["r1"][n_before:] if s.mode == "stand")
+            assert stood.sim_time_s - last_sim <= WATCHDOG_S + 2 * STATE_PERIOD_S + 1e-6
+            time.sleep(1.0)
+        finally:
+            fleet.procs["agent-r1"].send_signal(signal.SIGCONT)
+        assert wait_until(lambda: watch.walking("r1", 0.1), 30.0), "r1 did not walk on when commands resumed"
+        goal = scenario.robot("r1").goal
+        assert wait_until(lambda: watch.near_goal("r1", goal, scenario.goal_tolerance_m + 0.1), 60.0)
+        assert watch.collisions() == 0 and fleet.crashed() == []
 
 
 @pytest.mark.integration
