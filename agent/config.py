@@ -168,6 +168,12 @@ class ControllerConfig:
     """Extra distance kept to other robots beyond safety_distance_m + cbf_margin_m, m:
     the legs reach ~0.3 m ahead of and behind the trunk centre, so two robots nose to
     tail touch at ~0.6 m centre distance (the scenario's safety distance itself)."""
+    obstacle_margin_m: float = 0.0
+    """Extra distance kept to obstacle points beyond obstacle_clearance_m + cbf_margin_m,
+    m. The XG Black's feet reach ~0.37 m from its centre diagonally (hips 0.21 m ahead,
+    0.165 m aside) and touch a cylinder when it spins in place at 0.40-0.45 m clearance;
+    but 0.05 here narrows the 1 m gaps of paper-scenario-1 to 0.1 m of play and jammed it
+    (3/5 reached instead of 5/5), so it is off by default."""
     cbf_samples: int = 21
     """Time samples of the backup barrier over the lookahead."""
     filter_tolerance_m: float = 1.0e-5
@@ -208,6 +214,11 @@ class ControllerConfig:
     """Enable event-triggered deadlock resolution."""
     deadlock_speed_m_s: float = 0.05
     """The robot counts as 'not moving' below this speed, m/s."""
+    deadlock_progress_m_s: float = 0.1
+    """The robot also counts as 'not moving' when it covered less than this times
+    deadlock_detect_s over the last deadlock_detect_s, m/s: a robot hemmed in by its
+    filter creeps (commands alternating 0 and ~0.2 m/s, measured 0.06 m/s average in an
+    8-robot circle swap) and never stays below deadlock_speed_m_s. 0 disables it."""
     deadlock_clf_min: float = 0.05
     """The robot 'wants to move' when V exceeds this (units of V)."""
     deadlock_detect_s: float = 1.5
@@ -251,6 +262,8 @@ class ControllerConfig:
             problems.append('nominal_heading must be "formation" or "mean"')
         if self.settle_tolerance_m <= 0:
             problems.append("settle_tolerance_m must be > 0")
+        if self.obstacle_margin_m < 0:
+            problems.append("obstacle_margin_m must be >= 0")
         if self.neighbour_margin_m < 0:
             problems.append("neighbour_margin_m must be >= 0")
         if self.follower_frame not in ("path", "neighbours"):

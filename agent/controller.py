@@ -146,7 +146,7 @@ class Controller:
             xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
         clf_now = float(clf_value(x, xhat[0], cfg))
         formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
-        dl = self.deadlock.update(t, x[3], clf_now)
+        dl = self.deadlock.update(t, x[3], clf_now, x[:2])
         if dl.active:
             xhat = self.deadlock.perturb(x, xhat)
 

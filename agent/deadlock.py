@@ -1,8 +1,10 @@
 """Event-triggered deadlock resolution (paper section III.D).
 
 Detection: the paper's E_i < 0, "the CLF says move, the robot does not": speed below
-``deadlock_speed_m_s`` while V(e) (the formation/goal error cost) exceeds
-``deadlock_clf_min``, sustained for ``deadlock_detect_s``. A robot at its goal has V ~ 0
+``deadlock_speed_m_s`` (or, given positions, less than ``deadlock_progress_m_s`` x
+``deadlock_detect_s`` covered over the last ``deadlock_detect_s``: creeping is not
+moving) while V(e) (the formation/goal error cost) exceeds ``deadlock_clf_min``,
+sustained for ``deadlock_detect_s``. A robot at its goal has V ~ 0
 and is never flagged.
 
 Resolution: the nominal state is replaced by x̃ = T (x̂ - x) + x, T rotating the position
@@ -49,15 +51,35 @@ class DeadlockResolver:
         self._armed_from = -np.inf
         self._awaiting = False
         self._clf_at_detection = 0.0
+        self._track: list[tuple[float, np.ndarray]] = []  # (t, position) over the window
 
     def active_at(self, t: float) -> bool:
         return self._active_until is not None and t < self._active_until
 
-    def update(self, t: float, speed: float, clf: float) -> DeadlockStatus:
-        """Advance the detector with this tick's speed (m/s) and unperturbed V at time t s."""
+    def _creeping(self, t: float, position: np.ndarray | None) -> bool:
+        """Less than deadlock_progress_m_s x window covered over the last window (world m)."""
+        cfg = self.config
+        if position is None or cfg.deadlock_progress_m_s <= 0:
+            return False
+        p = np.asarray(position, dtype=float).reshape(-1)[:2]
+        if not np.all(np.isfinite(p)):
+            return False
+        self._track.append((float(t), p.copy()))
+        window = cfg.deadlock_detect_s
+        while len(self._track) > 2 and t - self._track[1][0] >= window - 1e-9:
+            self._track.pop(0)
+        t0, p0 = self._track[0]
+        if t - t0 < window - 1e-9:
+            return False  # not a whole window yet
+        return float(np.linalg.norm(p - p0)) < cfg.deadlock_progress_m_s * (t - t0)
+
+    def update(self, t: float, speed: float, clf: float, position: np.ndarray | None = None) -> DeadlockStatus:
+        """Advance the detector with this tick's speed (m/s), unperturbed V and (optional)
+        position (world m) at time t s."""
         cfg = self.config
         speed = abs(float(speed)) if np.isfinite(speed) else 0.0
         clf = float(clf) if np.isfinite(clf) else 0.0
+        creeping = self._creeping(t, position)
         if self._awaiting and (
             speed > cfg.deadlock_resolve_speed_m_s
             or clf < (1.0 - cfg.deadlock_resolve_drop) * self._clf_at_detection
@@ -67,7 +89,7 @@ class DeadlockResolver:
         if self._active_until is not None and t >= self._active_until:
             self._active_until = None
             self._armed_from = t  # the next occurrence is timed from the end of the hold
-        stuck = speed < cfg.deadlock_speed_m_s and clf > cfg.deadlock_clf_min
+        stuck = (speed < cfg.deadlock_speed_m_s or creeping) and clf > cfg.deadlock_clf_min
         detected = False
         if stuck and not self.active_at(t) and t >= self._armed_from:
             if self._stuck_since is None:

@@ -17,7 +17,8 @@ Faults it tolerates:
   A neighbour heard again is used as a neighbour again.
 - Clock skew between hosts: in real time, neighbours' data is aged with this process's
   own receive clock, never with the sender's stamps (``sim_time_s`` of another host).
-  In lockstep every stamp is the simulator's tick time, one clock for all.
+  In lockstep every stamp is the simulator's tick time, one clock for all, and ages are
+  in simulated seconds (so a loaded machine does not change a run).
 - A restart mid-run: the leader's reference resumes from the robot's position on its
   path instead of the path's start (``resume_reference``).
 """
@@ -197,7 +198,9 @@ class Agent:
         """The time (on this agent's clock ``t``) a neighbour's sample describes. Lockstep:
         the sender's stamp is the simulator's tick time, shared by all. Real time: the
         sender's clock may be skewed by seconds, so age the sample with the local receive
-        clock (transport latency, milliseconds on a LAN, is neglected)."""
+        clock (transport latency, milliseconds on a LAN, is neglected). ``t`` minus this
+        is the sample's age: simulated seconds in lockstep (reproducible whatever the
+        machine's load), wall seconds in real time."""
         if self.config.lockstep:
             return sender_time_s
         return t - received.age()
@@ -213,7 +216,7 @@ class Agent:
             if rid is None or rid == self.robot_id:
                 continue
             msg = received.message
-            age = received.age()
+            age = t - self._data_time(t, msg.sim_time_s, received)
             if age > self.config.neighbour_deadline_s:
                 lost[rid] = (np.array(msg.state[:2], dtype=float), age)
                 continue

@@ -199,7 +199,7 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     D = np.concatenate(
         [
             np.full(len(nb_pos), d_nb),
-            np.full(len(op), config.obstacle_clearance_m + config.cbf_margin_m),
+            np.full(len(op), config.obstacle_clearance_m + config.cbf_margin_m + config.obstacle_margin_m),
         ]
     )
     coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
@@ -325,6 +325,7 @@ class AnalyticFilter(SafetyFilter):
 
     def __init__(self, config: ControllerConfig) -> None:
         self.config = config
+        self._turn = 0.0  # sense (+1 left, -1 right) of the last hard turn of the fallback
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
         cfg = self.config
@@ -395,8 +396,15 @@ class AnalyticFilter(SafetyFilter):
         cand = np.clip(cand, lo, hi)
         worst = np.min(barrier_next(state, cand, others, self.config) - target[None, :], axis=1)
         best = int(np.argmax(worst))
-        if worst[0] >= worst[best] - self.config.filter_tie_m:
+        tie = self.config.filter_tie_m
+        if worst[0] >= worst[best] - tie:
             return cand[0]
-        if worst[1] >= worst[best] - self.config.filter_tie_m:
+        if worst[1] >= worst[best] - tie:
             return cand[1]
+        # Keep turning the way it turned last time unless the other way is clearly better:
+        # alternating hard left/right each tick wiggles the robot in place.
+        same = 2 if self._turn >= 0 else 3
+        if self._turn != 0 and worst[same] >= worst[best] - tie:
+            best = same
+        self._turn = 1.0 if best == 2 else -1.0
         return cand[best]

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import importlib.util
 import json
 import logging
@@ -55,6 +56,8 @@ AGENT_BASE_PORT = 7450
 RELAY_BASE_PORT = 7600
 RELAY_PORT_SPAN = 100      # relay ports RELAY_BASE_PORT .. +SPAN-1 carry the loss rules
 READ_CHUNK_BYTES = 65536
+PROBE_MARGIN_S = 15.0      # wall time past the probe's own timeout before it counts as hung
+POLL_S = 0.2               # how often a running cell checks its processes
 
 
 # ---------------------------------------------------------------- the relay
@@ -114,6 +117,7 @@ class FaultRelay:
         self._servers: list[asyncio.base_events.Server] = []
         self._tasks: set[asyncio.Task] = set()
         self._open: asyncio.Event | None = None  # set while forwarding (not blackholed)
+        self._stopping: asyncio.Event | None = None  # set to end the loop
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._stats = {"connections": 0, "failed_connects": 0, "bytes_forwarded": 0, "peak_buffered_bytes": 0}
@@ -179,7 +183,7 @@ class FaultRelay:
         loop, thread = self._loop, self._thread
         if loop is not None and thread is not None and thread.is_alive():
             try:
-                loop.call_soon_threadsafe(lambda: self._stopping.set())
+                loop.call_soon_threadsafe(lambda: self._stopping is not None and self._stopping.set())
             except RuntimeError:
                 pass  # loop already closed
             thread.join(self.config.stop_timeout_s)
@@ -341,6 +345,7 @@ def direct_agent_links(namespace_command, agent_pids: set[int], agent_ports: set
     return count
 
 
+@functools.lru_cache(maxsize=1)
 def _netns_lab():
     """The project's namespace lab (``NetnsLab``, ``check_available``, ``NetnsUnavailable``).
 
@@ -426,7 +431,9 @@ class FaultMatrixConfig:
     """``cases`` x ``faults``, each cell a real-time run in its own namespace.
     ``controller``: safety filter (None: the scenario's). ``startup_timeout_s``: wall time
     for every agent to come up. ``run_margin_s``: wall time past the scenario's time limit
-    before a run is abandoned. ``log_dir``: keep every process's log per cell."""
+    before a run is abandoned. ``log_dir``: keep every process's log per cell.
+    ``duration_s``: simulated seconds per run (None: the scenario's time limit). ``seed``:
+    the relay's jitter RNG (iptables' loss draws come from the kernel and are not seeded)."""
 
     cases: tuple[ScenarioCase, ...] = DEFAULT_CASES
     faults: tuple[LinkFault, ...] = field(default_factory=default_faults)
@@ -438,6 +445,12 @@ class FaultMatrixConfig:
     run_margin_s: float = 60.0
     duration_s: float | None = None
     seed: int = 0
+
+
+def matrix_config(quick: bool = False, **fields) -> FaultMatrixConfig:
+    """The standard matrix (both scenarios x the 3 x 3 grid) or the ``quick`` subset (the
+    crossing x 2 cells); ``fields`` set the rest (json_out, markdown_out, controller, ...)."""
+    return FaultMatrixConfig(cases=QUICK_CASES if quick else DEFAULT_CASES, faults=default_faults(quick), **fields)
 
 
 class CellError(RuntimeError):
@@ -466,80 +479,131 @@ def relay_routes(robot_ids: Sequence[str]) -> dict[tuple[str, str], Route]:
     return routes
 
 
+class _Cell:
+    """The processes of one cell inside its namespace: relay, agents, probe, simulator."""
+
+    def __init__(self, lab, case: ScenarioCase, fault: LinkFault, config: FaultMatrixConfig, work: Path) -> None:
+        from deploy.load import load_scenario, scenario_args
+
+        self.lab, self.fault, self.config, self.work = lab, fault, config, work
+        self.scenario = load_scenario(case.spec, dict(case.params), case.seed)
+        self.ids = list(self.scenario.robot_ids)
+        self.args = scenario_args(case.spec, dict(case.params), case.seed)
+        self.routes = relay_routes(self.ids)
+        self.fleet = "faults" + uuid.uuid4().hex[:8]
+        self.zenoh_config = _gossip_off_config(work / "zenoh.json5")
+        self.common = ["--no-multicast", "--fleet", self.fleet, "--config", str(self.zenoh_config)]
+        self.repo = Path(__file__).resolve().parent.parent
+        self.agents: list[subprocess.Popen] = []
+        self.relay: subprocess.Popen | None = None
+
+    def ns(self, argv: list[str]) -> list[str]:
+        return self.lab.command("fleet", argv)
+
+    def _python(self, name: str, *args: str) -> subprocess.Popen:
+        return self.lab.run("fleet", [sys.executable, "-m", *args], self.work / f"{name}.log", cwd=self.repo)
+
+    def add_loss(self) -> None:
+        for rule in loss_rules(self.fault.loss) if self.fault.loss > 0 else []:
+            subprocess.run(self.ns([iptables_binary(), *rule]), check=True, capture_output=True, timeout=10)
+
+    def start_relay(self) -> None:
+        if not self.routes:
+            return
+        args = ["deploy.faults", "relay", "--delay", str(self.fault.delay_s), "--jitter", str(self.fault.jitter_s),
+                "--seed", str(self.config.seed), "--stats", str(self.work / "relay.json")]
+        for r in self.routes.values():
+            args += ["--route", f"{r.listen_port}:{r.target_port}"]
+        self.relay = self._python("relay", *args)
+
+    def start_agents(self) -> None:
+        """Agent k listens on AGENT_BASE_PORT + k, reaches the simulator directly and every
+        earlier agent only through its relay route."""
+        extra = ["--controller", self.config.controller] if self.config.controller else []
+        for k, rid in enumerate(self.ids):
+            args = ["swarm", "agent", *self.args, "--robot", rid, *extra, *self.common,
+                    "--listen", _endpoint(AGENT_BASE_PORT + k), "--connect", _endpoint(SIM_PORT)]
+            for earlier in self.ids[:k]:
+                args += ["--connect", _endpoint(self.routes[(rid, earlier)].listen_port)]
+            self.agents.append(self._python(f"agent-{rid}", *args))
+
+    def await_agents(self) -> None:
+        timeout = self.config.startup_timeout_s
+        args = ["deploy.faults", "probe", "--fleet", self.fleet, "--config", str(self.zenoh_config),
+                "--robots", ",".join(self.ids), "--timeout", str(timeout)]
+        for k in range(len(self.ids)):
+            args += ["--connect", _endpoint(AGENT_BASE_PORT + k)]
+        probe = self._python("probe", *args)
+        try:
+            probe.wait(timeout + PROBE_MARGIN_S)
+        except subprocess.TimeoutExpired:
+            raise CellError("the readiness probe hung" + _tail_logs(self.work)) from None
+        if probe.returncode != 0:
+            raise CellError("agents never came up" + _tail_logs(self.work))
+
+    def run_sim(self) -> float:
+        """Start the simulator, wait (bounded) for it to end; its wall time (s)."""
+        args = ["swarm", "sim", *self.args, "--results", str(self.work / "sim.json"), *self.common,
+                "--listen", _endpoint(SIM_PORT)]
+        if self.config.duration_s is not None:
+            args += ["--duration", str(self.config.duration_s)]
+        started = time.monotonic()
+        sim = self._python("sim", *args)
+        limit = (self.config.duration_s or self.scenario.time_limit_s) + self.config.run_margin_s
+        deadline = started + limit
+        while sim.poll() is None and time.monotonic() < deadline:
+            crashed = [p for p in [*self.agents, self.relay] if p is not None and p.poll() not in (None, 0)]
+            if crashed:
+                raise CellError(f"a process exited with {crashed[0].returncode}" + _tail_logs(self.work))
+            time.sleep(POLL_S)
+        if sim.poll() is None:
+            raise CellError(f"run did not end within {limit:.0f} s of wall time" + _tail_logs(self.work))
+        if sim.returncode != 0:
+            raise CellError(f"simulator exited with {sim.returncode}" + _tail_logs(self.work))
+        return time.monotonic() - started
+
+    def evidence(self) -> dict:
+        """Proof the faults were in the path: packets dropped, links that bypass the relay."""
+        return {
+            "dropped_packets": dropped_packets(self.ns) if self.fault.loss > 0 else 0,
+            "direct_agent_links": direct_agent_links(
+                self.ns, {p.pid for p in self.agents}, {AGENT_BASE_PORT + k for k in range(len(self.ids))}),
+        }
+
+    def relay_bytes(self) -> int | None:
+        """Bytes the relay forwarded (written by the relay on SIGTERM, so after stop_all)."""
+        path = self.work / "relay.json"
+        return json.loads(path.read_text())["bytes_forwarded"] if path.exists() else None
+
+
 def run_cell(case: ScenarioCase, fault: LinkFault, config: FaultMatrixConfig, work: Path) -> dict:
     """One real-time run of ``case`` with ``fault`` on every agent-to-agent link; the cell's row."""
-    from deploy.load import load_scenario, scenario_args
-
     lab_module = _netns_lab()
-    lab_module.check_available()
-    if fault.loss > 0:
-        iptables_binary()
-    scenario = load_scenario(case.spec, dict(case.params), case.seed)
-    ids = list(scenario.robot_ids)
-    args = scenario_args(case.spec, dict(case.params), case.seed)
-    fleet = "faults" + uuid.uuid4().hex[:8]
-    zenoh_config = _gossip_off_config(work / "zenoh.json5")
-    results_path = work / "sim.json"
-    relay_stats_path = work / "relay.json"
-    routes = relay_routes(ids)
-    py = [sys.executable, "-m"]
-    common = ["--no-multicast", "--fleet", fleet, "--config", str(zenoh_config)]
-    agent_extra = ["--controller", config.controller] if config.controller else []
-    repo = Path(__file__).resolve().parent.parent
-    row: dict = {"scenario": scenario.name, "case": case.label, "robots": len(ids), "loss": fault.loss,
-                 "delay_ms": fault.delay_s * 1000, "jitter_ms": fault.jitter_s * 1000}
     with lab_module.NetnsLab(["fleet"]) as lab:
-        ns_cmd = lambda argv: lab.command("fleet", argv)  # noqa: E731
-        for rule in loss_rules(fault.loss) if fault.loss > 0 else []:
-            subprocess.run(ns_cmd([iptables_binary(), *rule]), check=True, capture_output=True, timeout=10)
-        relay = None
-        if routes:
-            relay_args = ["deploy.faults", "relay", "--delay", str(fault.delay_s), "--jitter", str(fault.jitter_s),
-                          "--seed", str(config.seed), "--stats", str(relay_stats_path)]
-            for r in routes.values():
-                relay_args += ["--route", f"{r.listen_port}:{r.target_port}"]
-            relay = lab.run("fleet", [*py, *relay_args], work / "relay.log", cwd=repo)
-        agents: list[subprocess.Popen] = []
-        for k, rid in enumerate(ids):
-            connect = [_endpoint(SIM_PORT)] + [_endpoint(routes[(rid, e)].listen_port) for e in ids[:k]]
-            argv = [*py, "swarm", "agent", *args, "--robot", rid, *agent_extra, *common,
-                    "--listen", _endpoint(AGENT_BASE_PORT + k)]
-            for ep in connect:
-                argv += ["--connect", ep]
-            agents.append(lab.run("fleet", argv, work / f"agent-{rid}.log", cwd=repo))
-        probe = lab.run("fleet", [*py, "deploy.faults", "probe", "--fleet", fleet, "--config", str(zenoh_config),
-                                  "--robots", ",".join(ids), "--timeout", str(config.startup_timeout_s),
-                                  *[a for k in range(len(ids)) for a in ("--connect", _endpoint(AGENT_BASE_PORT + k))]],
-                        work / "probe.log", cwd=repo)
-        _wait(probe, config.startup_timeout_s + 15, "agents never came up", work)
-        if probe.returncode != 0:
-            raise CellError("agents never came up" + _tail_logs(work))
-        sim_argv = [*py, "swarm", "sim", *args, "--results", str(results_path), *common,
-                    "--listen", _endpoint(SIM_PORT)]
-        if config.duration_s is not None:
-            sim_argv += ["--duration", str(config.duration_s)]
-        started = time.monotonic()
-        sim = lab.run("fleet", sim_argv, work / "sim.log", cwd=repo)
-        limit = (config.duration_s or scenario.time_limit_s) + config.run_margin_s
-        deadline = time.monotonic() + limit
-        while sim.poll() is None and time.monotonic() < deadline:
-            crashed = [p for p in lab.procs if p is not sim and p is not probe and p.poll() not in (None, 0)]
-            if crashed:
-                raise CellError(f"a process exited with {crashed[0].returncode}" + _tail_logs(work))
-            time.sleep(0.2)
-        wall = time.monotonic() - started
-        if sim.poll() is None:
-            raise CellError(f"run did not end within {limit:.0f} s of wall time" + _tail_logs(work))
-        if sim.returncode != 0:
-            raise CellError(f"simulator exited with {sim.returncode}" + _tail_logs(work))
-        row["dropped_packets"] = dropped_packets(ns_cmd) if fault.loss > 0 else 0
-        row["direct_agent_links"] = direct_agent_links(
-            ns_cmd, {p.pid for p in agents}, {AGENT_BASE_PORT + k for k in range(len(ids))})
-        lab.stop_all()  # the relay writes its stats on SIGTERM
-        if relay is not None and relay_stats_path.exists():
-            row["relay_bytes"] = json.loads(relay_stats_path.read_text())["bytes_forwarded"]
-    sim_results = json.loads(results_path.read_text())
-    return row | _score(sim_results, len(ids), wall)
+        cell = _Cell(lab, case, fault, config, work)
+        cell.add_loss()
+        cell.start_relay()
+        cell.start_agents()
+        cell.await_agents()
+        wall = cell.run_sim()
+        evidence = cell.evidence()
+        lab.stop_all()
+        evidence["relay_bytes"] = cell.relay_bytes()
+    row = {"scenario": cell.scenario.name, "case": case.label, "robots": len(cell.ids), "loss": fault.loss,
+           "delay_ms": fault.delay_s * 1000, "jitter_ms": fault.jitter_s * 1000}
+    sim_results = json.loads((work / "sim.json").read_text())
+    return row | evidence | _score(sim_results, len(cell.ids), wall)
+
+
+def check_environment(config: FaultMatrixConfig) -> None:
+    """Fail once, up front, where cells cannot run here (no namespaces; no iptables for loss)."""
+    lab_module = _netns_lab()
+    try:
+        lab_module.check_available()
+    except lab_module.NetnsUnavailable as err:
+        raise LossUnavailable(f"the fault matrix runs each cell in a network namespace: {err}") from None
+    if any(f.loss > 0 for f in config.faults):
+        iptables_binary()
 
 
 def _score(sim: dict, robots: int, wall_s: float) -> dict:
@@ -547,6 +611,8 @@ def _score(sim: dict, robots: int, wall_s: float) -> dict:
     reached, collisions, falls = int(sim["reached"]), int(gt["collisions"]), int(gt["falls"])
     return {
         "collisions": collisions,
+        "robot_robot_collisions": int(gt["robot_robot_collisions"]),
+        "robot_obstacle_collisions": int(gt["robot_obstacle_collisions"]),
         "falls": falls,
         "success": reached == robots and collisions == 0 and falls == 0,
         "min_separation_m": gt["min_separation_m"],
@@ -559,13 +625,6 @@ def _score(sim: dict, robots: int, wall_s: float) -> dict:
     }
 
 
-def _wait(proc: subprocess.Popen, timeout_s: float, what: str, work: Path) -> None:
-    try:
-        proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        raise CellError(what + _tail_logs(work)) from None
-
-
 def _tail_logs(work: Path, chars: int = 800) -> str:
     parts = [f"\n--- {p.name}\n{p.read_text(errors='replace')[-chars:]}" for p in sorted(work.glob("*.log"))]
     return "".join(parts)
@@ -574,6 +633,7 @@ def _tail_logs(work: Path, chars: int = 800) -> str:
 def main(config: FaultMatrixConfig) -> dict:
     """Run every (case, fault) cell; returns (and writes) ``{"config", "cells"}``. A cell
     that fails is reported with its ``error`` and the matrix goes on."""
+    check_environment(config)
     cells = []
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="swarm-faults-") as tmp:
@@ -586,7 +646,7 @@ def main(config: FaultMatrixConfig) -> dict:
                 log.info("cell %s: %s", case.label, fault.label)
                 try:
                     row = run_cell(case, fault, config, work)
-                except (CellError, LossUnavailable, OSError, subprocess.SubprocessError, RuntimeError) as exc:
+                except (RuntimeError, OSError, subprocess.SubprocessError) as exc:  # CellError and kin
                     log.error("cell %s / %s failed: %s", case.label, fault.label, exc)
                     row = {"case": case.label, "loss": fault.loss, "delay_ms": fault.delay_s * 1000,
                            "jitter_ms": fault.jitter_s * 1000, "error": str(exc)[:4000]}
@@ -621,6 +681,13 @@ def _fmt(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _collisions(cell: dict) -> str:
+    total = cell["collisions"]
+    if not total or "robot_robot_collisions" not in cell:
+        return str(total)
+    return f"{total} ({cell['robot_robot_collisions']} r-r, {cell['robot_obstacle_collisions']} r-o)"
+
+
 def markdown_table(report: dict) -> str:
     """The README table: one row per cell."""
     lines = [
@@ -633,7 +700,7 @@ def markdown_table(report: dict) -> str:
             lines.append(head + f" failed: {c['error'].splitlines()[0][:80]} | | | | | | |")
             continue
         lines.append(
-            head + f" {c['collisions']} | {'yes' if c['success'] else 'no'} | {_fmt(c['min_separation_m'], '.2f')} |"
+            head + f" {_collisions(c)} | {'yes' if c['success'] else 'no'} | {_fmt(c['min_separation_m'], '.2f')} |"
             f" {c['reached']}/{c['robots']} | {_fmt(c['makespan_s'], '.1f')} | {_fmt(c['real_time_factor'], '.2f')} |"
             f" {c.get('dropped_packets', 0)} |"
         )
@@ -647,8 +714,8 @@ def _parse_route(text: str) -> Route:
 
 
 def _entry(argv: Sequence[str] | None = None) -> int:
-    """``python -m deploy.faults relay|probe ...``: the helper processes a cell starts
-    inside its namespace (the CLI verb is ``swarm bench faults``)."""
+    """``python -m deploy.faults relay|probe|matrix ...``: relay and probe are the helper
+    processes a cell starts inside its namespace; matrix is ``swarm bench faults``."""
     parser = argparse.ArgumentParser(prog="python -m deploy.faults")
     sub = parser.add_subparsers(dest="what", required=True)
     relay = sub.add_parser("relay")
@@ -658,6 +725,12 @@ def _entry(argv: Sequence[str] | None = None) -> int:
     relay.add_argument("--seed", type=int)
     relay.add_argument("--stats", type=Path)
     relay.add_argument("--max-wall", type=float, default=3600.0, metavar="S")
+    matrix = sub.add_parser("matrix", help="the fault matrix (what `swarm bench faults` runs)")
+    matrix.add_argument("--quick", action="store_true", help="the crossing at 0/0 and 10 %% / 50 ms only")
+    matrix.add_argument("--controller", choices=("sapie", "analytic", "nominal"))
+    matrix.add_argument("--json", type=Path, metavar="OUT")
+    matrix.add_argument("--markdown", type=Path, metavar="OUT.md")
+    matrix.add_argument("--logs", type=Path, metavar="DIR")
     probe = sub.add_parser("probe")
     probe.add_argument("--connect", action="append", required=True)
     probe.add_argument("--fleet", required=True)
@@ -670,6 +743,11 @@ def _entry(argv: Sequence[str] | None = None) -> int:
         relay_main(RelayConfig(tuple(args.route), delay_s=args.delay, jitter_s=args.jitter, seed=args.seed),
                    stats_out=args.stats, max_wall_s=args.max_wall)
         return 0
+    if args.what == "matrix":
+        report = main(matrix_config(args.quick, controller=args.controller, json_out=args.json,
+                                    markdown_out=args.markdown, log_dir=args.logs))
+        print(markdown_table(report), end="")
+        return 0 if all("error" not in c for c in report["cells"]) else 1
     ok = wait_for_agents(args.connect, args.fleet, args.robots.split(","), args.config, args.timeout)
     return 0 if ok else 1
 

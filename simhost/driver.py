@@ -32,6 +32,7 @@ from swarmlink.messages import ROBOT_MODES, Command, RobotState, Scan
 log = logging.getLogger(__name__)
 
 Clock = Callable[[], float]
+_CLOCK_EPS_S = 1e-9  # float round-off of a clock summed from ticks
 
 
 @dataclass(frozen=True)
@@ -119,7 +120,7 @@ class RobotDriver(ABC):
         now = self._clock()
         with self._lock:
             current = self._latest
-            if current is not None and source != current.source and now - current.received_at <= self.config.watchdog_s:
+            if current is not None and source != current.source and self._fresh(current, now):
                 self.rejected["foreign_source"] += 1
                 return
             if current is None or source != current.source:
@@ -128,6 +129,11 @@ class RobotDriver(ABC):
             self.clamped += clamped
             self.accepted += 1
             self._latest = AppliedCommand(cmd.mode, vx, vy, wz, cmd.tick, now, source)
+
+    def _fresh(self, command: AppliedCommand, now: float) -> bool:
+        """Younger than the watchdog. A command exactly ``watchdog_s`` old is stale, so in
+        lockstep (a clock in whole ticks) the robot stands at 0.5 s, not one tick later."""
+        return now - command.received_at < self.config.watchdog_s - _CLOCK_EPS_S
 
     def latest_command(self) -> AppliedCommand | None:
         with self._lock:
@@ -143,7 +149,7 @@ class RobotDriver(ABC):
         Call once per driver cycle; returns what was applied (None: standing by watchdog)."""
         now = self._clock()
         latest = self.latest_command()
-        if latest is None or now - latest.received_at > self.config.watchdog_s:
+        if latest is None or not self._fresh(latest, now):
             if not self._watchdog_tripped:
                 log.warning("%s: no command for %.2f s, standing", self.robot_id, self.config.watchdog_s)
             self._watchdog_tripped = True

@@ -101,6 +101,7 @@ def _start(workers, role: str, name: str, seconds: float, link: dict, robot: str
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_only_the_robots_own_agent_commands_it(pki, tmp_path, fleet, workers):
     """The driver's node (CN sim) loads the fleet ACL. agent-r1 commands r1 (delivered);
     agent-r2, authenticated by the fleet CA, commands r1 (dropped by the ACL) and r2

@@ -182,10 +182,12 @@ def test_markdown_table_has_one_row_per_cell_and_shows_failures():
           "success": True, "min_separation_m": 0.61, "reached": 4, "makespan_s": 38.4,
           "real_time_factor": 0.98, "dropped_packets": 7}
     failed = {"case": "crossing", "loss": 0.3, "delay_ms": 100.0, "jitter_ms": 20.0, "error": "agents never came up\nlog"}
-    lines = markdown_table({"cells": [ok, failed]}).strip().splitlines()
-    assert len(lines) == 4 and all(line.count("|") == lines[0].count("|") for line in lines)
+    hit = ok | {"collisions": 3, "robot_robot_collisions": 1, "robot_obstacle_collisions": 2, "success": False}
+    lines = markdown_table({"cells": [ok, failed, hit]}).strip().splitlines()
+    assert len(lines) == 5 and all(line.count("|") == lines[0].count("|") for line in lines)
     assert "| crossing | 10 % | 50 ± 10 ms | 0 | yes | 0.61 | 4/4 | 38.4 | 0.98 | 7 |" == lines[2]
     assert "failed: agents never came up" in lines[3]
+    assert "| 3 (1 r-r, 2 r-o) | no |" in lines[4]
 
 
 # ---------------------------------------------------------------- in a namespace

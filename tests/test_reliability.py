@@ -31,6 +31,9 @@ SCENARIO_ARGS = ("circle-swap", "-p", "robots=2", "-p", "radius=1.5")
 WATCHDOG_S = 0.5  # simhost.driver.DriverConfig default
 STATE_PERIOD_S = 1.0 / 50.0  # simhost state rate
 LOCKSTEP_TICK_S = 0.1  # simhost control_dt
+# A command's stamp is the robot time when the agent's step began; it is published when the
+# step ends (at most one control period later, or the agent overruns).
+COMMAND_LAG_S = 0.1
 
 
 def two_robots():
@@ -100,6 +103,7 @@ def _publish_until(agent_sub, key: str, publish, timeout_s: float = 10.0) -> Non
     assert wait_until(lambda: (publish(), agent_sub.latest(key) is not None)[1], timeout_s, 0.05), key
 
 
+@pytest.mark.integration
 def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and_link):
     agent, link = agent_and_link
     keys = link.keys
@@ -154,6 +158,7 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
     assert agent.lost == {}
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("skew_s", [5.0, -5.0])
 def test_neighbour_clock_skew_does_not_shift_it_in_time(agent_and_link, skew_s):
     """r2's host clock is ``skew_s`` ahead of r1's robot: its state and plan stamps (sim
@@ -205,7 +210,12 @@ class Watch:
         self.samples: dict[str, list[tuple[float, RobotState]]] = {"r1": [], "r2": []}
         self.session = session
         session.subscribe(session.keys.all_robots("state"), RobotState, self._on_state)
+        self.commands = session.subscribe(session.keys.all_robots("cmd"), Command)
         self.world = session.subscribe(session.keys.world("status"), WorldStatus)
+
+    def last_command_time(self, rid: str) -> float:
+        """The robot-clock time (s) of the newest command the agent sent its robot."""
+        return self.commands.latest(self.session.keys.robot(rid, "cmd")).message.sim_time_s
 
     def _on_state(self, received) -> None:
         self.samples.setdefault(received.message.robot_id, []).append((time.monotonic(), received.message))
@@ -227,6 +237,7 @@ class Watch:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 @pytest.mark.parametrize("realtime_fleet", [False, True], ids=["realtime", "lockstep"], indirect=True)
 def test_agent_sigkill_robot_stands_then_restarted_agent_finishes(realtime_fleet):
     """Real time: states every 20 ms. Lockstep (what ``swarm eval`` runs): the simulator
@@ -240,14 +251,15 @@ def test_agent_sigkill_robot_stands_then_restarted_agent_finishes(realtime_fleet
         fleet.start()
         assert wait_until(lambda: watch.walking("r1"), 60.0), "r1 never walked"
         n_before = len(watch.samples["r1"])
-        last_sim = watch.last("r1").sim_time_s
         killed_at = time.monotonic()
         fleet.kill("agent-r1")
         assert wait_until(lambda: watch.last("r1").mode == "stand", 5.0), "r1 kept walking after its agent died"
         stood_wall, stood = next((w, s) for w, s in watch.samples["r1"][n_before:] if s.mode == "stand")
-        stand_sim_s = stood.sim_time_s - last_sim
-        print(f"stand after kill: {stand_sim_s:.3f} s sim, {stood_wall - killed_at:.3f} s wall")
-        assert stand_sim_s <= WATCHDOG_S + 2 * period + 1e-6
+        stand_sim_s = stood.sim_time_s - watch.last_command_time("r1")
+        print(f"stand after the last command: {stand_sim_s:.3f} s sim; {stood_wall - killed_at:.3f} s wall after kill")
+        # the watchdog trips on the first step 0.5 s after the last command arrived; the
+        # next published state shows it
+        assert stand_sim_s <= WATCHDOG_S + COMMAND_LAG_S + 2 * period + 0.01
         time.sleep(1.0)
         standing = [s for _, s in watch.samples["r1"] if s.sim_time_s >= stood.sim_time_s + 0.5]
         assert standing and all(s.mode == "stand" for s in standing)
@@ -264,6 +276,7 @@ def test_agent_sigkill_robot_stands_then_restarted_agent_finishes(realtime_fleet
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_frozen_agent_robot_stands_and_walks_on_when_commands_resume(realtime_fleet):
     """A partition between agent and robot, played by SIGSTOP: the agent is alive (its
     liveliness token stays) but silent. Its robot stands by the watchdog, the other agent
@@ -276,12 +289,12 @@ def test_frozen_agent_robot_stands_and_walks_on_when_commands_resume(realtime_fl
         fleet.start()
         assert wait_until(lambda: watch.walking("r1"), 60.0), "r1 never walked"
         n_before = len(watch.samples["r1"])
-        last_sim = watch.last("r1").sim_time_s
         fleet.procs["agent-r1"].send_signal(signal.SIGSTOP)
         try:
             assert wait_until(lambda: watch.last("r1").mode == "stand", 5.0), "r1 kept walking without commands"
             stood = next(s for _, s in watch.samples["r1"][n_before:] if s.mode == "stand")
-            assert stood.sim_time_s - last_sim <= WATCHDOG_S + 2 * STATE_PERIOD_S + 1e-6
+            stand_sim_s = stood.sim_time_s - watch.last_command_time("r1")
+            assert stand_sim_s <= WATCHDOG_S + COMMAND_LAG_S + 2 * STATE_PERIOD_S + 0.01
             time.sleep(1.0)
         finally:
             fleet.procs["agent-r1"].send_signal(signal.SIGCONT)
@@ -292,6 +305,7 @@ def test_frozen_agent_robot_stands_and_walks_on_when_commands_resume(realtime_fl
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 @pytest.mark.parametrize("realtime_fleet", [False, True], ids=["realtime", "lockstep"], indirect=True)
 def test_restarted_simulator_is_rejoined_by_running_agents(realtime_fleet):
     """In lockstep the new simulator counts ticks from 0 again: the agents notice the tick
@@ -339,6 +353,7 @@ AGENT_RATE_HZ = 20.0
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["flood", "garbage"])
 def test_rogue_command_flood_neither_takes_over_nor_stalls_the_robot(sim_process, port, fleet, workers, kind):
     """The robot's agent (here the test, 20 Hz, walk straight at 0.3 m/s) commands r1; a
@@ -385,13 +400,17 @@ def test_rogue_command_flood_neither_takes_over_nor_stalls_the_robot(sim_process
         modes = {s.mode for _, s in window}
         sim_span = window[-1][1].sim_time_s - window[0][1].sim_time_s
         state_hz = len(window) / wall
-        yaw_change = abs((watch.last("r1").rpy[2] - yaw0 + math.pi) % (2 * math.pi) - math.pi)
+        yaws = np.unwrap([yaw0] + [s.rpy[2] for _, s in window])
+        yaw_change = float(np.max(np.abs(yaws - yaw0)))  # unwrapped: a full spin cannot hide
+        top_speed = max(s.body_velocity[0] for _, s in window)
         rejected = (watch.world.latest().message.rejected or {}) if watch.world.latest() else {}
         print(f"flood {flood['rate_hz']:.0f} Hz ({flood['sent']} sent); r1 state {state_hz:.1f} Hz, "
               f"sim {sim_span / wall:.2f}x real time, modes {modes}, yaw change {yaw_change:.2f} rad, "
+              f"top speed {top_speed:.2f} m/s, "
               f"rejected {rejected}")
         assert modes == {"walk"}, "r1 stood: the agent's commands were starved"
         assert yaw_change < 0.5, "r1 turned: it followed the rogue's spinning commands"
+        assert top_speed < 0.6, "r1 sped up: it followed the rogue's full-speed commands (agent: 0.3 m/s)"
         assert state_hz > 10.0, "the simulator stalled under the flood"
         counted = rejected.get("foreign_source", 0) if kind == "flood" else sum(rejected.values())
         assert counted > 0.5 * flood["sent"]
