@@ -450,6 +450,24 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     train.set_defaults(run=_train)
 
 
+def _acl(args: argparse.Namespace) -> int:
+    from deploy.fleet import load_fleet, profile_path
+    from swarmlink.security import FleetIdentities, write_acl_profile
+
+    fleet = load_fleet(args.fleet_file)
+    write_acl_profile(FleetIdentities(fleet.name, tuple(fleet.scenario.robot_ids)), args.output, profile_path(args.base))
+    print(args.output)
+    return 0
+
+
+def _add_acl(sub: argparse._SubParsersAction) -> None:
+    acl = sub.add_parser("acl", help="write a mutual-TLS Zenoh profile with the fleet's access control")
+    acl.add_argument("fleet_file", type=Path, metavar="FLEET.toml")
+    acl.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.json5")
+    acl.add_argument("--base", default="tls-mutual", help="profile to add the access control to")
+    acl.set_defaults(run=_acl)
+
+
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks that write JSON")
     kinds = bench.add_subparsers(dest="bench", required=True, metavar="KIND")
@@ -495,7 +513,7 @@ def _add_router(sub: argparse._SubParsersAction) -> None:
     router.set_defaults(run=_router)
 
 
-VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_tool_verbs, _add_train, _add_bench, _add_router]
+VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_tool_verbs, _add_train, _add_bench, _add_router, _add_acl]
 
 
 def build_parser() -> argparse.ArgumentParser:
