@@ -14,8 +14,10 @@ u = (a, omega)). For every neighbour / obstacle point it uses a braking (backup)
 
     h = min_{0 <= tau <= T} |p_me(tau) - p_other(tau)| - D
 
-with the robot braking at b m/s^2 along its heading and the others keeping their
-velocity (optionally other robots braking too): "if I brake now I still keep D". For a static point
+with the robot braking at b m/s^2 along its heading and obstacles keeping their
+velocity; other robots are taken both keeping their velocity and braking at b (the smaller
+barrier counts, ``cbf_neighbour_either``): "if I brake now I still keep D, whatever the
+robot ahead does". D for robots adds ``neighbour_margin_m`` for the legs' reach. For a static point
 straight ahead it is d - D - v^2/(2b); moving obstacles enter through their predicted
 path, so a robot stops short of a crossing obstacle's path instead of running along it.
 """

@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import functools
-import importlib.util
 import json
 import logging
 import math
@@ -345,25 +343,11 @@ def direct_agent_links(namespace_command, agent_pids: set[int], agent_ports: set
     return count
 
 
-@functools.lru_cache(maxsize=1)
 def _netns_lab():
-    """The project's namespace lab (``NetnsLab``, ``check_available``, ``NetnsUnavailable``).
+    """The project's network-namespace lab (``deploy.netns``)."""
+    import deploy.netns as lab
 
-    It lives in ``tests/netns.py`` today; ``deploy.netns`` is tried first so the runner keeps
-    working once the lab moves into the product package."""
-    try:
-        import deploy.netns as lab  # type: ignore[import-not-found]
-        return lab
-    except ImportError:
-        pass
-    path = Path(__file__).resolve().parent.parent / "tests" / "netns.py"
-    if not path.is_file():
-        raise LossUnavailable(f"namespace lab not found ({path})")
-    spec = importlib.util.spec_from_file_location("swarm_netns_lab", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    return module
+    return lab
 
 
 # ---------------------------------------------------------------- readiness probe

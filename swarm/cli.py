@@ -127,6 +127,15 @@ def _bench_filter(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_faults(args: argparse.Namespace) -> int:
+    from deploy.faults import main, markdown_table, matrix_config
+
+    report = main(matrix_config(args.quick, controller=args.controller, json_out=args.json,
+                                markdown_out=args.markdown, log_dir=args.logs))
+    print(markdown_table(report), end="")
+    return 0 if all("error" not in c for c in report["cells"]) else 1
+
+
 def _router(args: argparse.Namespace) -> int:
     from swarmlink.router import main
 
@@ -499,6 +508,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     filt.add_argument("--model", type=Path, help="ONNX model (default: the shipped one)")
     filt.add_argument("--json", type=Path, metavar="OUT")
     filt.set_defaults(run=_bench_filter)
+    faults = kinds.add_parser("faults", help="loss and delay between agents: collisions, success, min separation (root)")
+    faults.add_argument("--quick", action="store_true", help="two cells instead of the whole grid")
+    faults.add_argument("--controller", choices=("sapie", "analytic", "nominal"))
+    faults.add_argument("--json", type=Path, metavar="OUT")
+    faults.add_argument("--markdown", type=Path, metavar="OUT.md")
+    faults.add_argument("--logs", type=Path, metavar="DIR")
+    faults.set_defaults(run=_bench_faults)
     mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")
     mesh.add_argument("--peers", type=int, default=20)
     mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")

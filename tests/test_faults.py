@@ -29,7 +29,7 @@ from deploy.faults import (
     ScenarioCase, default_faults, dropped_packets, iptables_binary, loss_rules, main, markdown_table,
     relay_routes,
 )
-from netns import NetnsLab, NetnsUnavailable, check_available
+from deploy.netns import NetnsLab, NetnsUnavailable, check_available
 
 IO_TIMEOUT_S = 5.0
 

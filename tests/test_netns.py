@@ -20,7 +20,7 @@ import pytest
 
 from conftest import TESTS, free_port
 from deploy.fleet import agent_command, load_fleet, sim_command
-from netns import NetnsUnavailable, NetnsLab, check_available
+from deploy.netns import NetnsUnavailable, NetnsLab, check_available
 
 REPO = TESTS.parent
 SCENARIO = 'scenario = "circle-swap"\nparams = { robots = 2, radius = 2 }\nlockstep = true\n'
