@@ -1,9 +1,11 @@
 """Benchmarks of the link: swarmlink against raw zenoh-python in the same run.
 
 ``link``: two processes on loopback. Round-trip time of a ~100-byte state message
-(ping -> echo -> pong, one at a time) and one-way throughput (a sender blasts, the
-receiver counts), for raw zenoh and for swarmlink's typed path, interleaved in rounds so
-machine noise hits both alike. Ratios are swarmlink/raw.
+(ping -> echo -> pong, one at a time, STATE profile) and one-way throughput (a sender
+blasts samples one by one, express as state is sent, with blocking congestion control so
+none is dropped; the receiver counts), for raw zenoh (bytes of the same size) and for
+swarmlink's typed path (encode, decode, validate), interleaved in rounds so machine noise
+hits both alike. Ratios are swarmlink/raw.
 
 ``mesh``: N peer processes all-to-all, each publishing AgentState at a rate; delivery
 ratio and latency (receive wall time - sender stamp, same host clock).
@@ -36,6 +38,11 @@ from swarmlink.session import Session, zenoh_config
 log = logging.getLogger(__name__)
 
 PING_KEY, PONG_KEY, BLAST_KEY = "ping", "pong", "blast"
+
+# One-way throughput of state-sized samples, sent one by one as state is (express), with
+# blocking congestion control so no sample is dropped and the rate is what gets through.
+THROUGHPUT = qos.QoS("throughput", reliable=True, congestion=qos.Congestion.BLOCK, priority=qos.Priority.DATA,
+                     express=True, keep_last=False)
 
 
 def sample_state(i: int = 0) -> AgentState:
@@ -126,7 +133,7 @@ def run_echo(impl: str, port: int, peer_port: int, duration_s: float) -> None:
 
 
 def run_blast(impl: str, port: int, peer_port: int, count: int, start_delay_s: float) -> None:
-    ep = _endpoint(impl, loopback(port, (peer_port,)), qos.EVENT)
+    ep = _endpoint(impl, loopback(port, (peer_port,)), THROUGHPUT)
     put = ep.publisher(BLAST_KEY)
     payload = _payload_for(impl)
     time.sleep(start_delay_s)
@@ -174,7 +181,7 @@ def measure_rtt(impl: str, port: int, pings: int, warmup: int) -> list[float]:
 
 def measure_throughput(impl: str, port: int, count: int) -> float:
     """Messages per second received from a blasting sender."""
-    ep = _endpoint(impl, loopback(port), qos.EVENT)
+    ep = _endpoint(impl, loopback(port), THROUGHPUT)
     lock = threading.Lock()
     stamps: list[float] = []
 
