@@ -25,6 +25,7 @@ Faults it tolerates:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import signal
@@ -60,7 +61,13 @@ class AgentConfig:
     last heard, by at most ``lost_neighbour_growth_max_m``: after its agent dies a robot
     walks at most its driver's watchdog (0.5 s) at v_max before it stands. Points are
     ``lost_neighbour_spacing_m`` apart on the ring (less than the obstacle clearance, so
-    the robot cannot slip between them)."""
+    the robot cannot slip between them).
+
+    In lockstep simulated time stands still while agents compute, so a slow solve is not
+    late: the MPC's wall-clock ``solve_deadline_s`` is replaced by
+    ``lockstep_solve_deadline_s`` (otherwise a loaded machine changes the run's result).
+    ``neighbour_wait_s`` also bounds the wait for the tick's own state and scan;
+    ``fleet_wait_s`` the wait for every agent of the scenario before the first tick (wall s)."""
 
     scenario: Scenario
     robot_id: str
@@ -77,6 +84,8 @@ class AgentConfig:
     lost_neighbour_growth_max_m: float = 0.5
     lost_neighbour_spacing_m: float = 0.25
     resume_reference: bool = True
+    lockstep_solve_deadline_s: float = math.inf
+    fleet_wait_s: float = 60.0
 
 
 _MIN_RING_POINTS = 6  # a hexagon at least, whatever the spacing
@@ -130,7 +139,10 @@ class Agent:
         self.robot_id = rid = config.robot_id
         self.stop = stop or threading.Event()
         self.clock = clock
-        self.controller = Controller(config.controller, rid, config.scenario)
+        controller_config = config.controller
+        if config.lockstep:
+            controller_config = dataclasses.replace(controller_config, solve_deadline_s=config.lockstep_solve_deadline_s)
+        self.controller = Controller(controller_config, rid, config.scenario)
         self.tracker = ObstacleTracker(config.controller)
         self.obstacles = Obstacles()
         self._last_scan: tuple[int, int] = (0, -1)  # (publisher incarnation, seq) of the scan used
@@ -142,7 +154,9 @@ class Agent:
         self.peer_states = self.session.subscribe(
             keys.all_agents("state"), AgentState, self._on_peer_state, history=True, deadline_s=config.neighbour_deadline_s
         )
-        self.peer_plans = self.session.subscribe(keys.all_agents("plan"), Plan, history=True)
+        self._plans: dict[str, tuple[Received[Plan] | None, Received[Plan]]] = {}  # key -> (previous, latest)
+        self._plans_lock = threading.Lock()
+        self.peer_plans = self.session.subscribe(keys.all_agents("plan"), Plan, self._on_plan, history=True)
         self._ticks: list[Tick] = []
         self._tick_cond = threading.Condition()
         self._peer_cond = threading.Condition()
@@ -188,6 +202,21 @@ class Agent:
         with self._peer_cond:
             self._peer_cond.notify_all()
 
+    def _on_plan(self, received: Received[Plan]) -> None:
+        with self._plans_lock:
+            last = self._plans.get(received.key)
+            self._plans[received.key] = (last[1] if last else None, received)
+
+    def _plan_for(self, key: str, tick: int) -> Received[Plan] | None:
+        """A neighbour's newest plan from before ``tick``. In lockstep a faster neighbour may
+        already have published its plan for this tick; using it would make the run depend
+        on which agent finished first."""
+        with self._plans_lock:
+            previous, latest = self._plans.get(key, (None, None))
+        if latest is None or tick < 0 or latest.message.tick < tick:
+            return latest
+        return previous if previous is not None and previous.message.tick < tick else None
+
     def _own_state(self) -> Received[RobotState] | None:
         received = self.robot_state.latest(self.session.keys.robot(self.robot_id, "state"))
         if received is None or received.age() > self.config.state_deadline_s:
@@ -205,10 +234,12 @@ class Agent:
             return sender_time_s
         return t - received.age()
 
-    def _neighbours(self, t: float) -> tuple[dict[str, NeighbourInfo], dict[str, tuple[np.ndarray, float]]]:
+    def _neighbours(self, t: float, tick: int = -1) -> tuple[dict[str, NeighbourInfo], dict[str, tuple[np.ndarray, float]]]:
         """(fresh neighbours by id, lost neighbours by id -> (last position (2,) m, age s))."""
         keys = self.session.keys
-        plans = {keys.parse_id(k): r for k, r in self.peer_plans.all_latest().items()}
+        with self._plans_lock:
+            plan_keys = list(self._plans)
+        plans = {keys.parse_id(k): self._plan_for(k, tick) for k in plan_keys}
         out: dict[str, NeighbourInfo] = {}
         lost: dict[str, tuple[np.ndarray, float]] = {}
         for key, received in self.peer_states.all_latest().items():
@@ -280,7 +311,7 @@ class Agent:
             s = resume_reference(self.controller.reference, x[:2])
             if s > 0.0:
                 log.info("%s: reference resumed %.2f m along its path", self.robot_id, s)
-        neighbours, lost = self._neighbours(t)
+        neighbours, lost = self._neighbours(t, tick)
         self._note_lost(lost)
         obstacles = self._update_obstacles(x[:3], neighbours, lost)
         out = self.controller.step(x, neighbours, obstacles, t)
@@ -325,6 +356,7 @@ class Agent:
 
     # ------------------------------------------------ loops
     def run_lockstep(self) -> None:
+        self._await_fleet()
         while not self.stop.is_set():
             tick = self._next_tick()
             if tick is None:
@@ -337,6 +369,17 @@ class Agent:
             self._await_peers(tick.tick)
             self.control(tick.tick, tick.sim_time_s, x)
 
+    def _await_fleet(self) -> None:
+        """Before the first tick, hear every agent of the scenario (bounded): an agent that
+        has not yet seen a neighbour join would not wait for its state, and the run would
+        depend on connection timing."""
+        everyone = set(self.config.scenario.robot_ids)
+        if not self.agents.wait_for(lambda m: everyone <= {mid for role, mid in m if role == "agent"},
+                                    self.config.fleet_wait_s):
+            missing = everyone - self.agents.members("agent")
+            log.warning("starting without agents %s (not heard within %.0f s)", sorted(missing),
+                        self.config.fleet_wait_s)
+
     def _next_tick(self) -> Tick | None:
         with self._tick_cond:
             if not self._ticks:
@@ -348,12 +391,20 @@ class Agent:
             return tick
 
     def _await_own_state(self, tick: Tick) -> Received[RobotState] | None:
+        """The robot's state of ``tick``, once its scan of that tick is in too (bounded:
+        the simulator sends both before the tick; without the scan, which one a loaded
+        agent used would depend on timing)."""
         deadline = time.monotonic() + self.config.neighbour_wait_s
+        own = None
         while time.monotonic() < deadline:
             own = self._own_state()
             if own is not None and own.message.sim_time_s >= tick.sim_time_s - 1e-6:
-                return own
+                scan = self.scan.latest()
+                if scan is not None and scan.message.sim_time_s >= tick.sim_time_s - 1e-6:
+                    return own
             time.sleep(0.0005)
+        if own is not None and own.message.sim_time_s >= tick.sim_time_s - 1e-6:
+            return own  # no scan this tick: go on without it
         return None
 
     def _await_peers(self, tick: int) -> None:
