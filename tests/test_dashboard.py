@@ -151,7 +151,8 @@ def test_fleet_watch_follows_joins_and_leaves(workers, port, fleet):
     with Session(loopback(free_port(), (port,), fleet=fleet), "test-dash") as session:
         with FleetWatch(session, DashOptions()) as watch:
             complete = lambda s: s.fleet.sim_time_s is not None and {"r1", "r3"} <= {  # noqa: E731
-                r.robot_id for r in s.robots if r.link == ONLINE and r.mode is not None and r.h is not None}
+                r.robot_id for r in s.robots
+                if r.link == ONLINE and r.mode is not None and r.h is not None and r.state_rate_hz > 0}
             snap = wait_snapshot(watch, complete, 10.0)
             r1 = rows(snap)["r1"]
             assert r1.link == ONLINE and r1.mode == "walk" and r1.position is not None
