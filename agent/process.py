@@ -20,7 +20,7 @@ Faults it tolerates:
   In lockstep every stamp is the simulator's tick time, one clock for all, and ages are
   in simulated seconds (so a loaded machine does not change a run).
 - A restart mid-run: the leader's reference resumes from the robot's position on its
-  path instead of the path's start (``resume_reference``).
+  path instead of the path's start (``Reference.resume``).
 """
 
 from __future__ import annotations
@@ -102,23 +102,6 @@ def lost_neighbour_points(position: np.ndarray, age_s: float, radius_m: float, s
     centre = np.asarray(position, dtype=float).reshape(2)
     points = centre + ring * np.stack([np.cos(angles), np.sin(angles)], axis=1)
     return np.vstack([centre[None, :], points])
-
-
-def resume_reference(reference, position: np.ndarray) -> float:
-    """Move a leader's reference to the point of its path nearest ``position`` (world m),
-    never backwards; returns the arc length s (m). A restarted agent whose robot is already
-    part-way along its path then continues instead of walking back to the start."""
-    p = np.asarray(position, dtype=float).reshape(-1)[:2]
-    best_s, best_d = reference.s, math.inf
-    for i, length in enumerate(reference.seg_len):
-        a = reference.points[i]
-        seg = reference.points[i + 1] - a
-        frac = float(np.clip(np.dot(p - a, seg) / max(length**2, 1e-12), 0.0, 1.0))
-        d = float(np.linalg.norm(a + frac * seg - p))
-        if d < best_d:
-            best_s, best_d = float(reference.cum[i] + frac * length), d
-    reference.s = max(reference.s, best_s)
-    return reference.s
 
 
 def planning_state(state: RobotState) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +291,7 @@ class Agent:
     def control(self, tick: int, t: float, x: np.ndarray) -> ControlOutput:
         if not self._resumed:
             self._resumed = True
-            s = resume_reference(self.controller.reference, x[:2])
+            s = self.controller.reference.resume(x[:2])
             if s > 0.0:
                 log.info("%s: reference resumed %.2f m along its path", self.robot_id, s)
         neighbours, lost = self._neighbours(t, tick)

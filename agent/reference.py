@@ -88,6 +88,22 @@ class Reference:
             remaining_t -= h
         return s, speed
 
+    def resume(self, position: np.ndarray) -> float:
+        """Move to the point of the path nearest ``position`` (world m), never backwards;
+        returns the arc length s (m). A restarted leader whose robot is already part-way
+        along its path then continues instead of walking back to the start."""
+        p = np.asarray(position, dtype=float).reshape(-1)[:2]
+        best_s, best_d = self.s, math.inf
+        for i, length in enumerate(self.seg_len):
+            a = self.points[i]
+            seg = self.points[i + 1] - a
+            frac = float(np.clip(np.dot(p - a, seg) / max(length**2, 1e-12), 0.0, 1.0))
+            d = float(np.linalg.norm(a + frac * seg - p))
+            if d < best_d:
+                best_s, best_d = float(self.cum[i] + frac * length), d
+        self.s = max(self.s, best_s)
+        return self.s
+
     def state(self) -> np.ndarray:
         """Current x_r (4,)."""
         p, heading = self._point(self.s)

@@ -26,7 +26,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
-from swarmlink import COMMAND, STATE, Received, Session
+from swarmlink import STATE, Received, Session
 from swarmlink.messages import ROBOT_MODES, Command, RobotState, Scan
 
 log = logging.getLogger(__name__)

@@ -118,7 +118,6 @@ class GroundTruth:
 
     def _geom_owners(self, model: mujoco.MjModel, scenario: Scenario) -> np.ndarray:
         """owner[g]: robot index, N + obstacle index, or -1 (floor / nothing)."""
-        n = len(self.robot_ids)
         trunk_root = {model.body(f"{rid}/trunk").id: i for i, rid in enumerate(self.robot_ids)}
         owner = np.full(model.ngeom, -1, dtype=int)
         for g in range(model.ngeom):

@@ -296,7 +296,6 @@ def _print_summary(summary: dict) -> None:
 
 def _launch(args: argparse.Namespace) -> int:
     from deploy.launch import main
-    from deploy.load import load_scenario  # noqa: F401  (fail early on a bad scenario)
 
     fleet = _fleet_file(args.scenario)
     if fleet is not None:  # every robot of the fleet file, here, on loopback

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import atexit
-import json
 import logging
 import random
 import threading
 import time
 import weakref
 from collections import Counter
-from dataclasses import dataclass
 from typing import Any, Callable, Generic, NamedTuple, TypeVar
 
 import zenoh
@@ -441,13 +439,3 @@ def _close_open_sessions() -> None:
     # An open session with callback subscribers can hang the interpreter at exit.
     for session in list(_OPEN_SESSIONS):
         session.close()
-
-
-def open_session(config: LinkConfig, name: str = "swarm") -> Session:
-    """Open a session (same as ``Session(config, name)``)."""
-    return Session(config, name)
-
-
-def raw_json(config: LinkConfig) -> str:
-    """The effective Zenoh configuration as JSON (for ``--print-config`` and debugging)."""
-    return json.dumps(json.loads(zenoh_config(config).get_json("")), indent=2)

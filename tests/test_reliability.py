@@ -19,7 +19,7 @@ import pytest
 from agent.config import config_for_scenario
 from agent.controller import Controller
 from agent.neighbours import predict
-from agent.process import Agent, AgentConfig, lost_neighbour_points, resume_reference
+from agent.process import Agent, AgentConfig, lost_neighbour_points
 from agent.reference import Reference
 from conftest import free_port
 from deploy.launch import Fleet, FleetSpec
@@ -67,9 +67,9 @@ def test_lost_neighbour_ring_grows_with_age_up_to_the_cap():
 
 def test_restarted_leader_resumes_along_its_path_not_from_the_start():
     ref = Reference((1.5, 0.0, math.pi), ((-1.5, 0.0),), 0.5, config_for_scenario(two_robots()))
-    assert resume_reference(ref, np.array([1.5, 0.05])) == pytest.approx(0.0, abs=1e-9)
-    assert resume_reference(ref, np.array([0.2, 0.3])) == pytest.approx(1.3)
-    assert resume_reference(ref, np.array([1.4, 0.0])) == pytest.approx(1.3)  # never backwards
+    assert ref.resume(np.array([1.5, 0.05])) == pytest.approx(0.0, abs=1e-9)
+    assert ref.resume(np.array([0.2, 0.3])) == pytest.approx(1.3)
+    assert ref.resume(np.array([1.4, 0.0])) == pytest.approx(1.3)  # never backwards
 
 
 # ------------------------------------------------------------------ one agent, real sessions
