@@ -27,6 +27,7 @@ from __future__ import annotations
 import functools
 import importlib
 import logging
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -100,13 +101,15 @@ def input_bounds(
     the next speed v + a*dt stays in [v_min, v_max]. With ``yaw_rate_command`` (the last
     tick's omega, rad/s) omega is also kept within ``yaw_accel_max * dt`` of it (the
     robot's yaw slew)."""
-    v = float(state[3]) if np.isfinite(state[3]) else 0.0
-    a_lo = np.clip((config.v_min - v) / config.dt, config.a_min, config.a_max)
-    a_hi = np.clip((config.v_max - v) / config.dt, config.a_min, config.a_max)
+    # Plain floats: this runs on every tick of every filter, where numpy's scalar calls cost.
+    v = float(state[3])
+    v = v if math.isfinite(v) else 0.0
+    a_lo = min(max((config.v_min - v) / config.dt, config.a_min), config.a_max)
+    a_hi = min(max((config.v_max - v) / config.dt, config.a_min), config.a_max)
     w_lo, w_hi = -config.omega_max, config.omega_max
-    if yaw_rate_command is not None and np.isfinite(yaw_rate_command) and config.yaw_accel_max > 0:
+    if yaw_rate_command is not None and math.isfinite(yaw_rate_command) and config.yaw_accel_max > 0:
         slew = config.yaw_accel_max * config.dt
-        w_prev = float(np.clip(yaw_rate_command, w_lo, w_hi))
+        w_prev = min(max(float(yaw_rate_command), w_lo), w_hi)
         w_lo, w_hi = max(w_lo, w_prev - slew), min(w_hi, w_prev + slew)
     return (np.array([a_lo, w_lo]), np.array([a_hi, w_hi]))
 

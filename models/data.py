@@ -9,9 +9,11 @@ Label (reachability under input limits, horizon T):
   of the robot keeps the centre distance >= D over [0, T]; the manoeuvres are constant
   inputs a in {-brake, 0, a_max} x omega in {-omega_max, 0, omega_max}, speed clipped to
   [v_min, v_max] (the planning model, integrated with the midpoint rule). Neighbours are
-  assumed to brake along their velocity at the same deceleration (reciprocal
-  responsibility: they run the same filter); obstacle points keep their velocity.
-  D = safety distance + margin for neighbours, obstacle clearance + margin for points.
+  taken both braking along their velocity at the same deceleration and keeping it (the
+  manoeuvre must clear both, as the analytic filter's ``cbf_neighbour_either``: the robot
+  ahead may brake, a crossing one may not yet); obstacle points keep their velocity.
+  D = safety distance + CBF margin + neighbour margin for neighbours, obstacle clearance +
+  CBF margin + obstacle margin for points (``label_clearances``).
   The scene is *unsafe* if any element is not avoidable (this includes any element
   already inside D), *safe* otherwise. Elements are judged one at a time, which matches
   the max-pooled network (h ~ min over elements).
@@ -61,9 +63,10 @@ class SceneConfig:
 
 @dataclass(frozen=True)
 class LabelConfig:
-    """Reachability label parameters. horizon_s: T, s. dt_s: integration step, s."""
+    """Reachability label parameters. horizon_s: T, s (the analytic filter's
+    cbf_lookahead_s, so both barriers look equally far). dt_s: integration step, s."""
 
-    horizon_s: float = 1.5
+    horizon_s: float = 2.0
     dt_s: float = 0.05
 
 
@@ -254,11 +257,17 @@ def _element_paths(rel: np.ndarray, vel: np.ndarray, brake: float | None, t: np.
     return rel[:, :, None] + unit[:, :, None] * travel[..., None]
 
 
-def _avoid_margin(own: np.ndarray, paths: np.ndarray, clearance: float) -> np.ndarray:
-    """(N,E): max over manoeuvres of min over time of (distance - clearance), m."""
+def _closest_approach(own: np.ndarray, paths: np.ndarray) -> np.ndarray:
+    """(N,E,9): min over time of the distance to each element per manoeuvre, m."""
     diff = paths[:, :, None] - own[:, None]  # (N,E,9,S+1,2)
-    dist = np.sqrt(np.einsum("nemsk,nemsk->nems", diff, diff))
-    return (dist.min(-1) - clearance).max(-1)
+    return np.sqrt(np.einsum("nemsk,nemsk->nems", diff, diff).min(-1))
+
+
+def label_clearances(ctrl: ControllerConfig) -> tuple[float, float]:
+    """(D to neighbours, D to obstacle points), m: the distances the labels keep."""
+    d_nb = ctrl.safety_distance_m + ctrl.cbf_margin_m + ctrl.neighbour_margin_m
+    d_ob = ctrl.obstacle_clearance_m + ctrl.cbf_margin_m + ctrl.obstacle_margin_m
+    return d_nb, d_ob
 
 
 def label_scenes(scenes: Scenes, ctrl: ControllerConfig, lab: LabelConfig,
@@ -266,8 +275,7 @@ def label_scenes(scenes: Scenes, ctrl: ControllerConfig, lab: LabelConfig,
     """Fill scenes.margin (N,) (min over elements of the best manoeuvre's worst clearance,
     m; +sensing radius when nothing is in range) and scenes.unsafe (margin < 0)."""
     n = len(scenes)
-    d_nb = ctrl.safety_distance_m + ctrl.cbf_margin_m
-    d_ob = ctrl.obstacle_clearance_m + ctrl.cbf_margin_m
+    d_nb, d_ob = label_clearances(ctrl)
     steps = int(round(lab.horizon_s / lab.dt_s))
     t = np.arange(steps + 1) * lab.dt_s
     margin = np.empty(n)
@@ -278,17 +286,17 @@ def label_scenes(scenes: Scenes, ctrl: ControllerConfig, lab: LabelConfig,
         body = lambda q: np.einsum("nij,nkj->nki", R_T, q)  # noqa: E731
         own = own_trajectories(st[:, 3], ctrl, lab)
         best = np.full(st.shape[0], ctrl.sensing_radius_m)
-        for pos, vel, mask, clear, brake in (
-            (scenes.nb_state[sl, :, :2], scenes.nb_vel[sl], scenes.nb_mask[sl], d_nb,
-             ctrl.cbf_brake_decel),
-            (scenes.ob_pos[sl], scenes.ob_vel[sl], scenes.ob_mask[sl], d_ob, None),
-        ):
-            if pos.shape[1] == 0:
-                continue
-            rel = body(pos - st[:, None, :2])
-            paths = _element_paths(rel, body(vel), brake, t)
-            m = _avoid_margin(own, paths, clear)
-            m = np.where(mask > 0.5, m, np.inf)
+        if scenes.nb_state.shape[1]:
+            rel, vel = body(scenes.nb_state[sl, :, :2] - st[:, None, :2]), body(scenes.nb_vel[sl])
+            closest = _closest_approach(own, _element_paths(rel, vel, ctrl.cbf_brake_decel, t))
+            if ctrl.cbf_neighbour_either:
+                closest = np.minimum(closest, _closest_approach(own, _element_paths(rel, vel, None, t)))
+            m = np.where(scenes.nb_mask[sl] > 0.5, (closest - d_nb).max(-1), np.inf)
+            best = np.minimum(best, m.min(1))
+        if scenes.ob_pos.shape[1]:
+            rel, vel = body(scenes.ob_pos[sl] - st[:, None, :2]), body(scenes.ob_vel[sl])
+            closest = _closest_approach(own, _element_paths(rel, vel, None, t))
+            m = np.where(scenes.ob_mask[sl] > 0.5, (closest - d_ob).max(-1), np.inf)
             best = np.minimum(best, m.min(1))
         margin[sl] = best
     scenes.margin = margin

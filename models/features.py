@@ -226,12 +226,12 @@ def own_features(v: Any, spec: FeatureSpec) -> Any:
 
 @dataclass
 class PackedInputs:
-    """Preallocated network inputs for one robot (batch of 1), float32.
+    """Preallocated network inputs for one robot, float32, B rows (row 0: the observation).
 
-    state: (1, 4) robot state with px = py = 0 (element positions are relative to it).
-    nb_state: (1, K, 4) neighbour (rx, ry, theta, v); nb_vel: (1, K, 2); nb_mask: (1, K).
-    ob_pos: (1, M, 2) obstacle point positions relative to the robot; ob_vel: (1, M, 2);
-    ob_mask: (1, M).
+    state: (B, 4) robot state with px = py = 0 (element positions are relative to it).
+    nb_state: (B, K, 4) neighbour (rx, ry, theta, v); nb_vel: (B, K, 2); nb_mask: (B, K).
+    ob_pos: (B, M, 2) obstacle point positions relative to the robot; ob_vel: (B, M, 2);
+    ob_mask: (B, M).
     """
 
     state: np.ndarray
@@ -243,17 +243,18 @@ class PackedInputs:
     ob_mask: np.ndarray
 
     @classmethod
-    def allocate(cls, spec: FeatureSpec) -> "PackedInputs":
+    def allocate(cls, spec: FeatureSpec, batch: int = 1) -> "PackedInputs":
+        """Zeroed buffers for ``batch`` rows; pack_observation fills row 0."""
         k, m = spec.max_neighbours, spec.max_obstacle_points
         f = np.float32
         return cls(
-            state=np.zeros((1, 4), f),
-            nb_state=np.zeros((1, k, 4), f),
-            nb_vel=np.zeros((1, k, 2), f),
-            nb_mask=np.zeros((1, k), f),
-            ob_pos=np.zeros((1, m, 2), f),
-            ob_vel=np.zeros((1, m, 2), f),
-            ob_mask=np.zeros((1, m), f),
+            state=np.zeros((batch, 4), f),
+            nb_state=np.zeros((batch, k, 4), f),
+            nb_vel=np.zeros((batch, k, 2), f),
+            nb_mask=np.zeros((batch, k), f),
+            ob_pos=np.zeros((batch, m, 2), f),
+            ob_vel=np.zeros((batch, m, 2), f),
+            ob_mask=np.zeros((batch, m), f),
         )
 
     def feeds(self) -> dict[str, np.ndarray]:

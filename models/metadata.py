@@ -16,8 +16,9 @@ INPUT_NAMES = ("state", "nb_state", "nb_vel", "nb_mask", "ob_pos", "ob_vel", "ob
 OUTPUT_NAMES = ("h", "grad_state", "hdot_others")
 
 # Controller fields the model was trained for that must match at run time (the label
-# geometry). Tolerance in their units (m).
-MUST_MATCH = ("sensing_radius_m", "safety_distance_m", "obstacle_clearance_m", "cbf_margin_m")
+# geometry; cbf_neighbour_either compares as 0/1). Tolerance in their units (m).
+MUST_MATCH = ("sensing_radius_m", "safety_distance_m", "obstacle_clearance_m", "cbf_margin_m",
+              "neighbour_margin_m", "obstacle_margin_m", "cbf_neighbour_either")
 MATCH_TOL = 1e-9
 
 

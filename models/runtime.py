@@ -1,23 +1,30 @@
 """Run-time SAPIE-CBF safety filter: numpy + onnxruntime only (no torch).
 
 ``SapieFilter`` is what ``agent.safety.make_filter("sapie", config)`` returns. Per control
-tick it makes ONE onnxruntime call on preallocated, padded inputs, which gives the learned
-barrier h, dh/dx of the robot's own state and the neighbours'/obstacles' share of h_dot
-(their motion through their published / estimated velocities), then solves
+tick it makes ONE onnxruntime call on a preallocated two-row batch:
+
+* row 0, the observation now: the learned barrier h_k = h(x_k);
+* row 1, one control step ahead: the robot moved by the planning model
+  (agent.dynamics.step) under the reference input u_ref, every neighbour and obstacle point
+  moved by its published / estimated velocity for dt. It gives h(x_hat) and dh/dx there.
+
+With J = d x_{k+1} / d u of the planning model, h_{k+1}(u) ~ h(x_hat) + dh/dx J (u - u_ref),
+and the filter solves the sampled-data form of the paper's condition
+(h_dot + alpha h >= 0 held over one zero-order-hold step, as the analytic filter does):
 
     u_check = argmin (a - a_hat)^2 + w (omega - omega_hat)^2
-              s.t. L_f h + h_dot_others + L_g h u + alpha h >= 0,  u in the input box
+              s.t. h_{k+1}(u) >= (1 - alpha dt) h_k,  u in the input box
 
-in closed form (models.cbf_qp; the same function training used). World frame, SI units;
-u = (a m/s^2, omega rad/s); f, g are the unicycle-with-speed planning model, so
-L_f h = dh/dpx v cos(theta) + dh/dpy v sin(theta) and L_g h = (dh/dv, dh/dtheta).
+in closed form (models.cbf_qp; the same function training used). The continuous form
+lets a robot creep into the boundary one hold step at a time; this one does not. World
+frame, SI units; u = (a m/s^2, omega rad/s).
 
-Where the model says the robot is already unsafe (h < 0) the filter brakes: the braking
-input (strongest allowed deceleration, no turn) is the nominal, minimally corrected so that
-h recovers (the same constraint, whose right side alpha*|h| > 0 then asks h to increase),
-so a stopped robot inside the unsafe set can still turn/move away instead of freezing.
-If no bounded input satisfies the constraint, the input that makes h_dot largest is used.
-Any non-finite state, nominal or model output gives the plain braking input; no NaN leaves.
+Where the model says the robot is already unsafe (h_k < 0) the filter brakes: the braking
+input (strongest allowed deceleration, no turn) is the reference, minimally corrected so
+that h recovers (the same condition then asks h to rise by alpha dt |h_k|), so a stopped
+robot inside the unsafe set can still turn away instead of freezing. If no bounded input
+satisfies the condition, the input that makes h_{k+1} largest is used. Any non-finite
+state, nominal or model output gives the plain braking input; no NaN leaves.
 """
 
 from __future__ import annotations
@@ -55,7 +62,7 @@ def _session(path: Path) -> ort.InferenceSession:
 
 
 class SapieModel:
-    """The exported SAPIE-CBF with its metadata: observation -> (h, dh/dx, h_dot_others)."""
+    """The exported SAPIE-CBF with its metadata, evaluated now and one step ahead."""
 
     def __init__(self, config: ControllerConfig, model_path: Path | str | None = None) -> None:
         path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
@@ -72,18 +79,48 @@ class SapieModel:
             raise ModelMetadataError(
                 f"{path}: graph inputs {names} / outputs {outs} do not match the expected "
                 f"{INPUT_NAMES} / {OUTPUT_NAMES}")
-        self.inputs = PackedInputs.allocate(self.spec)
+        self.inputs = PackedInputs.allocate(self.spec, batch=2)
         self._feeds = self.inputs.feeds()
         self.last_counts = (0, 0)
 
-    def evaluate(self, obs: Observation) -> tuple[float, np.ndarray, float]:
-        """(h, dh/d(px, py, theta, v) (4,), h_dot_others 1/s) for a finite obs.state."""
+    def evaluate(self, obs: Observation, step: np.ndarray, dt: float
+                 ) -> tuple[float, float, np.ndarray]:
+        """(h now, h one step ahead, dh/d(px, py, theta, v) there (4,)) for a finite
+        obs.state. ``step``: the robot's state after dt s relative to its position now
+        (dx m, dy m, theta rad, v m/s, world frame); elements move with their velocities."""
+        inp = self.inputs
         state = np.asarray(obs.state, dtype=float)
         self.last_counts = pack_observation(
-            self.spec, self.inputs, state, obs.neighbour_states, obs.neighbour_velocities,
+            self.spec, inp, state, obs.neighbour_states, obs.neighbour_velocities,
             obs.obstacle_points, obs.obstacle_velocities)
-        h, grad, hdot = self.session.run(None, self._feeds)
-        return float(h[0]), grad[0].astype(float), float(hdot[0])
+        inp.state[1] = step
+        np.multiply(inp.nb_vel[0], dt, out=inp.nb_state[1, :, :2])
+        inp.nb_state[1, :, :2] += inp.nb_state[0, :, :2]
+        inp.nb_state[1, :, 2:] = inp.nb_state[0, :, 2:]
+        np.multiply(inp.ob_vel[0], dt, out=inp.ob_pos[1])
+        inp.ob_pos[1] += inp.ob_pos[0]
+        for rows in (inp.nb_vel, inp.nb_mask, inp.ob_vel, inp.ob_mask):
+            rows[1] = rows[0]
+        h, grad, _ = self.session.run(None, self._feeds)
+        return float(h[0]), float(h[1]), grad[1].astype(float)
+
+
+def step_and_jacobian(state: np.ndarray, u: np.ndarray, dt: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The planning-model step (agent.dynamics.step) from ``state`` under ``u``, relative
+    to the start position ((dx, dy, theta, v), world frame), and its Jacobian (4, 2)
+    with respect to u = (a, omega)."""
+    theta, v = float(state[2]), float(state[3])
+    a, w = float(u[0]), float(u[1])
+    th_mid = theta + 0.5 * dt * w
+    c, s = math.cos(th_mid), math.sin(th_mid)
+    length = dt * v + 0.5 * dt * dt * a
+    step = np.array([length * c, length * s, theta + dt * w, v + dt * a])
+    jac = np.array([[0.5 * dt * dt * c, -0.5 * dt * length * s],
+                    [0.5 * dt * dt * s, 0.5 * dt * length * c],
+                    [0.0, dt],
+                    [dt, 0.0]])
+    return step, jac
 
 
 class SapieFilter(SafetyFilter):
@@ -94,6 +131,7 @@ class SapieFilter(SafetyFilter):
     def __init__(self, config: ControllerConfig, model_path: Path | str | None = None) -> None:
         self.config = config
         self.model = SapieModel(config, model_path)
+        self._decay = 1.0 - config.cbf_alpha * config.dt
 
     def _brake(self, state: np.ndarray, u_nom: np.ndarray, h: float) -> FilterResult:
         st = state if np.all(np.isfinite(state)) else np.zeros(4)
@@ -110,25 +148,23 @@ class SapieFilter(SafetyFilter):
             return self._brake(np.zeros(4), np.zeros(2), -1.0)
         if u_in.shape != (2,) or not np.all(np.isfinite(u_in)):
             u_in = braking_input(state, cfg)
-        h, grad, hdot_others = self.model.evaluate(obs)
-        if not (math.isfinite(h) and np.all(np.isfinite(grad)) and math.isfinite(hdot_others)):
+        lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
+        u_box = np.minimum(np.maximum(u_in, lo), hi)
+        step, jac = step_and_jacobian(state, u_box, cfg.dt)
+        h, h_ahead, grad = self.model.evaluate(obs, step, cfg.dt)
+        if not (math.isfinite(h) and math.isfinite(h_ahead) and np.all(np.isfinite(grad))):
             log.warning("sapie filter: non-finite model output, braking")
             return self._brake(state, u_in, -1.0)
-        lo, hi = input_bounds(state, cfg)
-        theta, v = state[2], state[3]
-        lf = grad[0] * v * math.cos(theta) + grad[1] * v * math.sin(theta) + hdot_others
-        G = np.array([grad[3], grad[2]])  # a drives v, omega drives theta
-        c = -(lf + cfg.cbf_alpha * h)
+        G = grad @ jac  # d h_{k+1} / d u at u_box
+        c = self._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
         braking = h < 0.0
-        ref = braking_input(state, cfg) if braking else u_in
-        u, _, feasible = solve_cbf_qp(SCALAR, ref, G, float(c), lo, hi,
-                                      cfg.filter_weight_omega)
-        u = np.clip(u, lo, hi)
+        ref = np.array([lo[0], min(max(0.0, lo[1]), hi[1])]) if braking else u_box
+        u, _, feasible = solve_cbf_qp(SCALAR, ref, G, c, lo, hi, cfg.filter_weight_omega)
+        u = np.minimum(np.maximum(u, lo), hi)
         if not np.all(np.isfinite(u)):
             return self._brake(state, u_in, h)
         if not feasible:
             log.debug("sapie filter: CBF condition infeasible in the input box (h=%.3g)", h)
-        u_box = np.clip(u_in, lo, hi)
         return FilterResult(
             u=u,
             h=h,

@@ -8,6 +8,7 @@ weights do not depend on batch sizes:
       + w_deriv  * mean_{x in X_h}      max(0, gamma - [L_f h + L_g h u_check + h_dot_others
                                                         + alpha h])
       + sigma    * mean_{x in X_h}      ||u_check - u_hat||_W^2
+      + w_shape  * mean_{x in X}        smooth_l1(h(x) - clip(margin(x)))   (ours; LossWeights)
 
 gamma = 1e-3 (paper). alpha = ControllerConfig.cbf_alpha (alpha(h) = alpha h, 1/s) — the
 same class-K function the run-time filter uses. u_check is the run-time filter itself
@@ -34,10 +35,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from agent.config import ControllerConfig
 from models.cbf_qp import input_box, solve_cbf_qp
-from models.data import DataConfig, Scenes, make_datasets, label_scenes, sample_scenes
+from models.data import (DataConfig, Scenes, label_clearances, label_scenes, make_datasets,
+                         sample_scenes)
 from models.features import FeatureSpec
 from models.metadata import metadata_path, write_metadata
 from models.sapie import NetworkSpec, SapieCBF
@@ -53,13 +56,23 @@ REPORT_FILE = "training_report.json"
 class LossWeights:
     """Loss weights (dimensionless unless noted). gamma: hinge margin (units of h; paper
     1e-3). sigma: weight of ||u_check - u_hat||_W^2 (per (m/s^2)^2) — small, because the
-    hinge terms live at the scale of h while the correction is O(1) m/s^2."""
+    hinge terms live at the scale of h while the correction is O(1) m/s^2.
+
+    Shaping (our addition to the paper's loss): w_shape * smooth-L1(h - clip(margin,
+    +-shape_clip_m)) with transition shape_beta_m, on the classification batch. The label
+    margin is the reachability clearance in m, of the same sign as the label, so this only
+    fixes *which* h among the ones the hinges allow: one whose value is the clearance near
+    the boundary, whose gradient therefore points away from what is close, and whose
+    sign errors shrink to a thin band around the boundary."""
 
     gamma: float = 1.0e-3
     w_safe: float = 1.0
     w_unsafe: float = 1.0
     w_deriv: float = 1.0
     sigma: float = 1.0e-4
+    w_shape: float = 1.0
+    shape_clip_m: float = 0.5
+    shape_beta_m: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -97,12 +110,12 @@ class TrainConfig:
 
 def feature_spec(config: TrainConfig, ctrl: ControllerConfig) -> FeatureSpec:
     """The feature spec for this controller geometry (what the labels use)."""
+    d_nb, d_ob = label_clearances(ctrl)
     return FeatureSpec(
         sensing_radius_m=ctrl.sensing_radius_m, fade_band_m=config.fade_band_m,
         max_neighbours=config.runtime_max_neighbours,
         max_obstacle_points=config.runtime_max_obstacle_points,
-        neighbour_clearance_m=ctrl.safety_distance_m + ctrl.cbf_margin_m,
-        obstacle_clearance_m=ctrl.obstacle_clearance_m + ctrl.cbf_margin_m,
+        neighbour_clearance_m=d_nb, obstacle_clearance_m=d_ob,
         brake_decel_m_s2=ctrl.cbf_brake_decel)
 
 
@@ -112,6 +125,7 @@ def _tensors(s: Scenes) -> dict[str, torch.Tensor]:
            ("state", "nb_state", "nb_vel", "nb_mask", "ob_pos", "ob_vel", "ob_mask")}
     if s.unsafe is not None:
         out["unsafe"] = torch.as_tensor(s.unsafe)
+        out["margin"] = f(s.margin)
     if s.u_nom is not None:
         out["u_nom"] = f(s.u_nom)
     return out
@@ -149,12 +163,16 @@ def loss_terms(model: SapieCBF, cls: dict[str, torch.Tensor], der: dict[str, tor
     safe_h, unsafe_h = h[~unsafe], h[unsafe]
     l_safe = torch.relu(w.gamma - safe_h).mean() if safe_h.numel() else zero
     l_unsafe = torch.relu(w.gamma + unsafe_h).mean() if unsafe_h.numel() else zero
+    target = cls["margin"].clamp(-w.shape_clip_m, w.shape_clip_m)
+    l_shape = nn.functional.smooth_l1_loss(h, target, beta=w.shape_beta_m)
     _, psi, u, u_box, _ = cbf_terms(model, der, ctrl)
     l_deriv = torch.relu(w.gamma - psi).mean()
     du = u - u_box
     l_u = (du[:, 0] ** 2 + ctrl.filter_weight_omega * du[:, 1] ** 2).mean()
-    total = (w.w_safe * l_safe + w.w_unsafe * l_unsafe + w.w_deriv * l_deriv + w.sigma * l_u)
-    return {"total": total, "safe": l_safe, "unsafe": l_unsafe, "deriv": l_deriv, "u": l_u}
+    total = (w.w_safe * l_safe + w.w_unsafe * l_unsafe + w.w_deriv * l_deriv + w.sigma * l_u
+             + w.w_shape * l_shape)
+    return {"total": total, "safe": l_safe, "unsafe": l_unsafe, "deriv": l_deriv, "u": l_u,
+            "shape": l_shape}
 
 
 @torch.no_grad()
@@ -213,6 +231,7 @@ def _progress(enabled: bool):
 
 def _safety_dict(ctrl: ControllerConfig) -> dict[str, float]:
     keys = ("sensing_radius_m", "safety_distance_m", "obstacle_clearance_m", "cbf_margin_m",
+            "neighbour_margin_m", "obstacle_margin_m", "cbf_neighbour_either",
             "cbf_alpha", "cbf_brake_decel", "v_min", "v_max", "a_min", "a_max", "omega_max",
             "dt", "filter_weight_omega")
     return {k: float(getattr(ctrl, k)) for k in keys}

@@ -11,7 +11,8 @@ import pytest
 from agent.config import ControllerConfig
 from agent.safety import Observation, input_bounds, make_filter
 from models.metadata import ModelMetadataError
-from models.runtime import DEFAULT_MODEL_PATH, SapieFilter
+from agent.dynamics import step as planning_step
+from models.runtime import DEFAULT_MODEL_PATH, SapieFilter, step_and_jacobian
 
 CTRL = ControllerConfig()
 
@@ -41,6 +42,8 @@ def test_missing_or_mismatched_model_is_a_clear_error(tmp_path):
         SapieFilter(CTRL, tmp_path / "nope.onnx")
     with pytest.raises(ModelMetadataError, match="safety_distance_m"):
         SapieFilter(CTRL.replace(safety_distance_m=0.8))
+    with pytest.raises(ModelMetadataError, match="neighbour_margin_m"):
+        SapieFilter(CTRL.replace(neighbour_margin_m=CTRL.neighbour_margin_m + 0.1))
     copy = tmp_path / "sapie_cbf.onnx"
     shutil.copy(DEFAULT_MODEL_PATH, copy)
     shutil.copy(DEFAULT_MODEL_PATH.with_suffix(".json"), copy.with_suffix(".json"))
@@ -121,3 +124,32 @@ def test_head_on_keeps_h_nonnegative_and_distance(filt, lateral):
         min_d = min(min_d, float(np.linalg.norm(xs[0][:2] - xs[1][:2])))
     assert min_h >= 0.0
     assert min_d >= CTRL.safety_distance_m
+
+
+def test_step_and_jacobian_match_the_planning_model():
+    x, u, dt = np.array([1.0, -2.0, 0.7, 0.4]), np.array([0.3, -0.8]), CTRL.dt
+    step, jac = step_and_jacobian(x, u, dt)
+    want = planning_step(x, u, dt)
+    np.testing.assert_allclose(step[:2] + x[:2], want[:2], atol=1e-12)
+    np.testing.assert_allclose(step[2:], want[2:], atol=1e-12)
+    for j in range(2):
+        du = np.zeros(2)
+        du[j] = 1e-6
+        fd = (planning_step(x, u + du, dt) - planning_step(x, u - du, dt)) / 2e-6
+        np.testing.assert_allclose(jac[:, j], fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("speed", [0.0, CTRL.v_max])
+def test_does_not_creep_into_a_wall(filt, speed):
+    """A robot pushed straight at a wall by its nominal stops short of the clearance and
+    stays there, however long it is pushed (the sampled-data condition; the continuous
+    one lets it creep in one hold step at a time)."""
+    wall = np.array([[2.0, y] for y in np.linspace(-1.5, 1.5, 31)])
+    x = np.array([0.0, 0.0, 0.0, speed])
+    min_gap = np.inf
+    for _ in range(300):
+        res = filt.filter(_obs(x, pts=wall, pv=np.zeros_like(wall)), np.array([CTRL.a_max, 0.0]))
+        x = _step(x, res.u, CTRL.dt)
+        x[3] = min(max(x[3], CTRL.v_min), CTRL.v_max)
+        min_gap = min(min_gap, 2.0 - x[0])
+    assert min_gap >= CTRL.obstacle_clearance_m
