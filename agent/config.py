@@ -83,6 +83,28 @@ class ControllerConfig:
     """Weight on V(e_N) at the end of the horizon, added to the paper's control-effort
     cost: the per-step CLF decrease alone is myopic (robots arriving fast overshoot and
     circle back when the slack is active); 0 gives the paper's pure effort cost."""
+    mpc_avoid_weight: float = 1.0e4
+    """Weight of the MPC's soft avoidance penalty on the squared intrusion (m^2) into the
+    avoidance radius of obstacle points and neighbours' predicted positions (agent.mpc);
+    0 disables it (the paper's obstacle-blind MPC: only the filter avoids)."""
+    mpc_avoid_points: int = 8
+    """Obstacle-point slots of the avoidance penalty (nearest, at least
+    mpc_avoid_spacing_m apart)."""
+    mpc_avoid_neighbours: int = 6
+    """Neighbour slots of the avoidance penalty (nearest)."""
+    mpc_avoid_spacing_m: float = 0.3
+    """Obstacle points chosen for the penalty are at least this far apart, m (the scan
+    has one every voxel: the nearest few would all be one obstacle's near side)."""
+    mpc_avoid_buffer_m: float = 0.15
+    """The avoidance radius is the filter's distance (robot or obstacle, margins
+    included) plus this, m: the plan passes a little wider than the filter allows, so
+    the filter does not brake on every pass."""
+    mpc_avoid_pass_bias_m: float = 0.1
+    """Right-hand rule of the avoidance penalty: neighbours are seen this far to the left
+    of the line to them, so every robot swerves right and symmetric encounters break the
+    same way on every robot, m (0: off; also off without deadlock_resolution)."""
+    mpc_avoid_range_m: float = 2.0
+    """Only obstacle points and neighbours within this distance enter the penalty, m."""
     solver: str = "sqp-daqp"
     """MPC solver: "sqp-daqp" (CasADi sqpmethod + DAQP, default), "sqp-qrqp",
     "sqp-osqp", "ipopt" (warm-started IPOPT). See agent.mpc for measurements."""

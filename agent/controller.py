@@ -18,7 +18,7 @@ import numpy as np
 from agent import dynamics
 from agent.config import ControllerConfig
 from agent.deadlock import DeadlockResolver
-from agent.mpc import MpcClf, clf_value
+from agent.mpc import AvoidSet, MpcClf, clf_value
 from agent.neighbours import NeighbourInfo, constant_velocity, predict
 from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario, rotation
 from agent.perception import Obstacles
@@ -150,7 +150,8 @@ class Controller:
         if dl.active:
             xhat = self.deadlock.perturb(x, xhat)
 
-        plan = self.mpc.solve(x, xhat, self._w_cmd)
+        avoid = self._avoid_set(x, valid, obstacles, t) if cfg.mpc_avoid_weight > 0 else None
+        plan = self.mpc.solve(x, xhat, self._w_cmd, avoid)
         t_filter = time.perf_counter()
         result = self.filter.filter(self._observation(x, valid, obstacles), plan.u)
         filter_ms = (time.perf_counter() - t_filter) * 1e3
@@ -284,6 +285,53 @@ class Controller:
         if xhat is not None:
             xhat[:, 2] = x[2] + dynamics.wrap_angle(xhat[:, 2] - x[2])  # nearest branch
         return xhat, reference_now, finished
+
+    def _avoid_set(
+        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], obstacles: Obstacles | None, t: float
+    ) -> AvoidSet:
+        """The MPC's avoidance set (agent.mpc.AvoidSet): the nearest neighbours within
+        ``mpc_avoid_range_m`` with their predicted positions, and the nearest obstacle points
+        at least ``mpc_avoid_spacing_m`` apart. Radii: the filter's distances plus
+        ``mpc_avoid_buffer_m``."""
+        cfg, N = self.config, self.config.horizon
+        near = []
+        for info in neighbours.values():
+            d = float(np.linalg.norm(np.asarray(info.state, dtype=float)[:2] - x[:2]))
+            if d <= cfg.mpc_avoid_range_m:
+                near.append((d, predict(info, t, cfg.dt, N, cfg.plan_max_age_s)[:, :2]))
+        near.sort(key=lambda item: item[0])
+        nb = np.array([p for _, p in near[: cfg.mpc_avoid_neighbours]]).reshape(-1, N + 1, 2)
+        if cfg.mpc_avoid_pass_bias_m > 0 and cfg.deadlock_resolution and len(nb):
+            # Right-hand rule: each neighbour is seen shifted to this robot's left of the
+            # line between them, so the plan swerves right. Every robot does it, so two
+            # meeting head-on pass each other on the same side instead of jamming. It is
+            # a deadlock-resolution device: off with deadlock_resolution off.
+            rel = nb - x[None, None, :2]
+            dist = np.maximum(np.linalg.norm(rel, axis=2, keepdims=True), 1e-6)
+            left = np.stack([-rel[..., 1], rel[..., 0]], axis=2) / dist
+            nb = nb + cfg.mpc_avoid_pass_bias_m * left
+        nb_radius = cfg.safety_distance_m + cfg.cbf_margin_m + cfg.neighbour_margin_m + cfg.mpc_avoid_buffer_m
+        pts = np.zeros((0, 2))
+        vel = np.zeros((0, 2))
+        if obstacles is not None and len(obstacles.points):
+            op = np.asarray(obstacles.points, dtype=float).reshape(-1, 2)
+            ov = np.asarray(obstacles.velocities, dtype=float).reshape(-1, 2)
+            dist = np.linalg.norm(op - x[:2], axis=1)
+            chosen: list[int] = []
+            for i in np.argsort(dist):
+                if dist[i] > cfg.mpc_avoid_range_m or len(chosen) >= cfg.mpc_avoid_points:
+                    break
+                if all(np.linalg.norm(op[i] - op[j]) >= cfg.mpc_avoid_spacing_m for j in chosen):
+                    chosen.append(int(i))
+            pts, vel = op[chosen], ov[chosen]
+        pt_radius = cfg.obstacle_clearance_m + cfg.cbf_margin_m + cfg.obstacle_margin_m + cfg.mpc_avoid_buffer_m
+        return AvoidSet(
+            points=pts,
+            velocities=np.where(np.isfinite(vel), vel, 0.0),
+            point_radius=np.full(len(pts), pt_radius),
+            neighbours=nb,
+            neighbour_radius=np.full(len(nb), nb_radius),
+        )
 
     def _observation(
         self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], obstacles: Obstacles | None

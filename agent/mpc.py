@@ -1,6 +1,7 @@
 """MPC-CLF (paper eq. 3) on the unicycle-with-speed planning model, with CasADi.
 
     min   dt Σ_k (w_a a_k^2 + w_ω ω_k^2) + ρ Σ_k (s_k + s_k^2) + w_T V(e_N)
+          + w_o Σ_k Σ_j max(0, R_j - |p_k - o_j(t_k)|)^2          (avoidance, see below)
     s.t.  x_{k+1} = step(x_k, u_k)                    (agent.dynamics, single shooting)
           V(e_{k+1}) <= (1 - β dt) V(e_k) + s_k,  s_k >= 0   (discrete CLF, softened)
           v_min <= v_{k+1} <= v_max,  u_min <= u_k <= u_max
@@ -12,6 +13,14 @@ made a valid CLF for this model: the position error is taken between points L m 
 of the robot and of the nominal state (so steering acts on a lateral error), the speed
 error against v̂ plus a gain times the along-track error (so acceleration acts on a
 position error), and the heading error in the smooth wrapped form 2(1 - cos).
+
+Avoidance (``mpc_avoid_weight`` > 0): the paper's MPC knows nothing of obstacles, so a
+robot whose nominal state lies behind an obstacle or a neighbour drives straight at it
+and the safety filter stops it there (a local minimum only the deadlock rotation breaks).
+A soft penalty on the predicted intrusion into a ring of radius R_j around the nearest
+obstacle points (moving with their estimated velocity) and the neighbours' predicted
+positions (their published plans, see agent.neighbours.predict) makes the plan go round
+instead; the filter still guarantees safety. Unused slots are parked far away.
 
 Solvers (``ControllerConfig.solver``):
   "sqp-daqp"  CasADi sqpmethod (exact Hessian, regularised) with the dual active-set QP
@@ -105,6 +114,23 @@ def braking_plan(x0: np.ndarray, config: ControllerConfig) -> tuple[np.ndarray, 
     return inputs, dynamics.rollout(x0, inputs, dt)
 
 
+_FAR = 1.0e3  # where unused avoidance slots are parked, m
+
+
+@dataclass(frozen=True)
+class AvoidSet:
+    """What a plan keeps away from, world frame: obstacle points (M, 2) m with velocities
+    (M, 2) m/s and radii (M,) m; neighbours' predicted positions (K, N+1, 2) m at
+    t + k*dt with radii (K,) m. Nearest first: extra entries beyond the MPC's slots are
+    dropped."""
+
+    points: np.ndarray
+    velocities: np.ndarray
+    point_radius: np.ndarray
+    neighbours: np.ndarray
+    neighbour_radius: np.ndarray
+
+
 class MpcClf:
     """The MPC-CLF of one robot: fixed structure, built once, warm-started every solve."""
 
@@ -125,6 +151,13 @@ class MpcClf:
         x0 = ca.SX.sym("x0", 4)
         Xhat = ca.SX.sym("Xhat", 4, N + 1)
         w_prev = ca.SX.sym("w_prev")  # the yaw rate commanded last tick, rad/s
+        M, K = cfg.mpc_avoid_points, cfg.mpc_avoid_neighbours
+        Opos = ca.SX.sym("Opos", 2, M)  # obstacle points now, world m
+        Ovel = ca.SX.sym("Ovel", 2, M)  # their velocities, m/s
+        Orad = ca.SX.sym("Orad", M)  # avoidance radius R_j, m
+        Npos = ca.SX.sym("Npos", 2, K * N)  # neighbour j at step k+1: column j*N + k, world m
+        Nrad = ca.SX.sym("Nrad", K)
+        avoid = 0
         x = x0
         v_rows, clf_rows = [], []
         v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
@@ -133,16 +166,25 @@ class MpcClf:
             u = U[:, k]
             effort += dt * (cfg.weight_a * u[0] ** 2 + cfg.weight_omega * u[1] ** 2)
             x = dynamics.step(x, u, dt, ca)
+            if cfg.mpc_avoid_weight > 0:
+                tk = (k + 1) * dt
+                for j in range(M):
+                    d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)
+                    avoid += ca.fmax(0, Orad[j] - d) ** 2
+                for j in range(K):
+                    c = j * N + k
+                    d = ca.sqrt((x[0] - Npos[0, c]) ** 2 + (x[1] - Npos[1, c]) ** 2 + 1e-6)
+                    avoid += ca.fmax(0, Nrad[j] - d) ** 2
             v_rows.append(x[3])
             v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
             clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
             v_prev = v_next
         slack_cost = cfg.slack_penalty * (ca.sum1(S) + ca.sumsqr(S))
-        objective = effort + slack_cost + cfg.terminal_weight * v_prev
+        objective = effort + slack_cost + cfg.terminal_weight * v_prev + cfg.mpc_avoid_weight * avoid
         # Yaw-rate slew: omega_k - omega_{k-1} (omega_{-1} the last command), linear rows.
         slew_rows = [U[1, 0] - w_prev] + [U[1, k] - U[1, k - 1] for k in range(1, N)]
         w = ca.vertcat(ca.vec(U), S)
-        p = ca.vertcat(x0, ca.vec(Xhat), w_prev)
+        p = ca.vertcat(x0, ca.vec(Xhat), w_prev, ca.vec(Opos), ca.vec(Ovel), Orad, ca.vec(Npos), Nrad)
         g = ca.vertcat(*v_rows, *clf_rows, *slew_rows)
         self._nlp = {"x": w, "p": p, "f": objective, "g": g}
         self._effort_fn = ca.Function("effort", [w], [effort])
@@ -226,11 +268,13 @@ class MpcClf:
         S = np.concatenate([S[1:], S[-1:]])
         return np.concatenate([U.reshape(-1), S])
 
-    def solve(self, x0: np.ndarray, xhat: np.ndarray, omega_prev: float | None = None) -> MpcResult:
+    def solve(self, x0: np.ndarray, xhat: np.ndarray, omega_prev: float | None = None,
+              avoid: "AvoidSet | None" = None) -> MpcResult:
         """Plan from state x0 (4,) towards the nominal future xhat (N+1, 4).
 
         omega_prev: the yaw rate commanded last tick (rad/s); the first input then changes
         it by at most ``yaw_accel_max * dt``. None: no limit on the first step.
+        avoid: what the plan keeps away from (``AvoidSet``); None: nothing.
         """
         t0 = time.perf_counter()
         cfg, N = self.config, self.N
@@ -245,7 +289,7 @@ class MpcClf:
             omega_prev = 0.0
             lbg, ubg = lbg.copy(), ubg.copy()
             lbg[2 * N], ubg[2 * N] = -np.inf, np.inf
-        p = np.concatenate([x0, xhat.reshape(-1), [float(omega_prev)]])
+        p = np.concatenate([x0, xhat.reshape(-1), [float(omega_prev)], self._avoid_params(avoid)])
         args = {
             "x0": self._initial_guess(x0),
             "p": p,
@@ -295,6 +339,21 @@ class MpcClf:
             status=status,
             solve_ms=(time.perf_counter() - t0) * 1e3,
         )
+
+    def _avoid_params(self, avoid: "AvoidSet | None") -> np.ndarray:
+        """The avoidance parameters, unused slots parked far away (radius 0)."""
+        cfg, N = self.config, self.N
+        M, K = cfg.mpc_avoid_points, cfg.mpc_avoid_neighbours
+        opos, ovel, orad = np.full((M, 2), _FAR), np.zeros((M, 2)), np.zeros(M)
+        npos, nrad = np.full((K, N, 2), _FAR), np.zeros(K)
+        if avoid is not None:
+            m = min(M, len(avoid.points))
+            opos[:m], ovel[:m], orad[:m] = avoid.points[:m], avoid.velocities[:m], avoid.point_radius[:m]
+            k = min(K, len(avoid.neighbours))
+            npos[:k], nrad[:k] = avoid.neighbours[:k, 1 : N + 1], avoid.neighbour_radius[:k]
+        # Row-major (M, 2) / (K, N, 2) flattening is CasADi's column-major vec of (2, M) / (2, K*N).
+        p = np.concatenate([opos.reshape(-1), ovel.reshape(-1), orad, npos.reshape(-1), nrad])
+        return np.where(np.isfinite(p), p, _FAR)
 
     def _speeds_ok(self, x0: np.ndarray, states: np.ndarray) -> bool:
         """The plan keeps v in bounds (or, starting outside them, moves towards them)."""

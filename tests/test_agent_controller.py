@@ -72,12 +72,25 @@ def _run(sc, seconds, **overrides):
 
 def test_two_robots_head_on_swap_without_violating_the_safety_distance():
     sc = Scenario("swap", (RobotSpec("a", start=(-3, 0, 0), goal=(3, 0)), RobotSpec("b", start=(3, 0, math.pi), goal=(-3, 0))))
-    result, cfg = _run(sc, 30.0)
+    # Without the avoidance's right-hand rule (which passes without a jam, see below).
+    result, cfg = _run(sc, 30.0, mpc_avoid_pass_bias_m=0.0)
     assert result.min_separation_m >= cfg.safety_distance_m
     final = result.outputs[-1]
     assert all(o.status.at_goal for o in final.values())
     assert sum(o.status.deadlocks_detected for o in final.values()) >= 1  # the symmetric jam happened...
     assert sum(o.status.deadlocks_resolved for o in final.values()) >= 1  # ...and was resolved
+
+
+def test_head_on_robots_keep_right_when_passing():
+    # Right-hand rule of the MPC's avoidance: at the meeting point (x = 0) robot a (going +x)
+    # is on the -y side and b (going -x) on the +y side: each passes the other on its right.
+    sc = Scenario("swap", (RobotSpec("a", start=(-3, 0, 0), goal=(3, 0)), RobotSpec("b", start=(3, 0, math.pi), goal=(-3, 0))))
+    result, _ = _run(sc, 30.0)
+    a, b = result.states[:, 0, :2], result.states[:, 1, :2]
+    k = int(np.argmin(np.abs(a[:, 0] - b[:, 0])))  # where they are abreast
+    assert a[k, 1] < -0.1 and b[k, 1] > 0.1
+    unbiased, _ = _run(sc, 30.0, mpc_avoid_pass_bias_m=0.0)
+    assert result.outputs[-1]["a"].status.deadlocks_detected <= unbiased.outputs[-1]["a"].status.deadlocks_detected
 
 
 def test_head_on_without_deadlock_resolution_stays_stuck_but_safe():

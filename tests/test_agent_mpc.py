@@ -115,3 +115,40 @@ def test_alternative_solvers_give_feasible_plans(solver):
     assert not res.fallback, res.status
     assert np.all(res.states[:, 3] <= cfg.v_max + 1e-3) and np.all(res.states[:, 3] >= cfg.v_min - 1e-3)
     assert np.all(np.abs(res.inputs[:, 1]) <= cfg.omega_max + 1e-9)
+
+
+def _avoid(points, radius, neighbours=None, n_radius=0.85):
+    from agent.mpc import AvoidSet
+
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    nb = np.zeros((0, 13, 2)) if neighbours is None else np.asarray(neighbours, dtype=float)
+    return AvoidSet(pts, np.zeros_like(pts), np.full(len(pts), radius), nb, np.full(len(nb), n_radius))
+
+
+def test_avoidance_plans_round_an_obstacle_the_nominal_runs_through():
+    cfg = ControllerConfig()
+    x0 = np.array([0.0, -0.05, 0.0, 0.5])
+    xhat = _moving_nominal(cfg, (1.5, 0.0), speed=0.5)
+    obstacle = [[0.9, 0.0], [0.9, 0.15], [0.9, -0.15]]  # a small wall across the nominal's line
+    blind = MpcClf(cfg.replace(mpc_avoid_weight=0.0)).solve(x0, xhat, avoid=_avoid(obstacle, 0.55))
+    aware = MpcClf(cfg).solve(x0, xhat, avoid=_avoid(obstacle, 0.55))
+
+    def clearance(states):
+        return float(np.min(np.linalg.norm(states[:, None, :2] - np.array(obstacle)[None], axis=2)))
+
+    assert not aware.fallback
+    assert clearance(blind.states) < 0.3  # the paper's MPC drives straight at it...
+    assert clearance(aware.states) > clearance(blind.states) + 0.1  # ...the aware one swerves
+    assert aware.states[-1, 1] < -0.05  # to the side the robot already stands on (right)
+
+
+def test_avoidance_keeps_the_plan_off_a_neighbours_predicted_path():
+    cfg = ControllerConfig()
+    x0 = np.array([0.0, 0.0, 0.0, 0.5])
+    xhat = _moving_nominal(cfg, (1.0, 0.0), speed=0.5)
+    times = cfg.dt * np.arange(cfg.horizon + 1)
+    crossing = np.stack([np.full_like(times, 0.9), 0.6 - 0.8 * times], axis=1)[None]  # walks across, -y
+    blind = MpcClf(cfg.replace(mpc_avoid_weight=0.0)).solve(x0, xhat)
+    aware = MpcClf(cfg).solve(x0, xhat, avoid=_avoid(np.zeros((0, 2)), 0.5, crossing))
+    gap = lambda s: float(np.min(np.linalg.norm(s[1:, :2] - crossing[0, 1:], axis=1)))  # noqa: E731
+    assert gap(aware.states) > gap(blind.states) + 0.05
