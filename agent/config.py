@@ -92,6 +92,11 @@ class ControllerConfig:
     mpc_avoid_spacing_m apart)."""
     mpc_avoid_neighbours: int = 6
     """Neighbour slots of the avoidance penalty (nearest)."""
+    mpc_avoid_every: int = 1
+    """The avoidance penalty is evaluated at every this-many-th horizon step (and the
+    last), steps. 2 roughly halves the penalty's terms (the solve time), but a
+    paper-scenario-1 run with 2 (MuJoCo, loaded machine) had formation RMSE 0.21 m
+    against 0.10 with 1, not yet separated from load: 1 until that is measured."""
     mpc_avoid_spacing_m: float = 0.3
     """Obstacle points chosen for the penalty are at least this far apart, m (the scan
     has one every voxel: the nearest few would all be one obstacle's near side)."""
@@ -105,6 +110,23 @@ class ControllerConfig:
     same way on every robot, m (0: off; also off without deadlock_resolution)."""
     mpc_avoid_range_m: float = 2.0
     """Only obstacle points and neighbours within this distance enter the penalty, m."""
+    rotary: bool = True
+    """Robots with their own goals whose straight routes conflict are routed round a shared
+    roundabout, counter-clockwise (agent.rotary): a symmetric swap then flows round the
+    centre instead of jamming in it. A deadlock-avoidance device: off without
+    deadlock_resolution, like the pass bias."""
+    rotary_cruise_speed: float = 0.7
+    """Reference speed of a robot routed round a roundabout, m/s (instead of cruise_speed:
+    its route is conflict-free by construction). Near v_max (a swap is timed against
+    v_max) but below it, so a robot that fell behind can catch up: in the planning-model
+    8-robot circle swap 0.75 reached all in 14.1 s, 0.8 jammed (4/8)."""
+    rotary_spacing_m: float = 1.2
+    """Centre distance of robots on a full roundabout ring, m: it sets the ring radius
+    (spacing / (2 sin(pi/n)) for n robots) and, as the closest approach of two straight
+    routes, what counts as a conflict. Well above the avoidance radius of neighbours (0.85 m
+    with the default margins and buffer): at 1.0 the filter's braking barrier held the
+    16-robot ring to ~0.5 m/s (a follower must stop short of a braking leader), at 1.2
+    it flows at v_max."""
     solver: str = "sqp-daqp"
     """MPC solver: "sqp-daqp" (CasADi sqpmethod + DAQP, default), "sqp-qrqp",
     "sqp-osqp", "ipopt" (warm-started IPOPT). See agent.mpc for measurements."""
@@ -292,6 +314,10 @@ class ControllerConfig:
             problems.append('follower_frame must be "path" or "neighbours"')
         if self.safety_filter not in ("analytic", "sapie", "nominal"):
             problems.append('safety_filter must be "analytic", "sapie" or "nominal"')
+        if self.mpc_avoid_every < 1:
+            problems.append("mpc_avoid_every must be >= 1")
+        if self.rotary_spacing_m <= 0 or self.rotary_cruise_speed <= 0:
+            problems.append("rotary_spacing_m and rotary_cruise_speed must be > 0")
         if self.solver not in SOLVERS:
             problems.append(f"solver must be one of {SOLVERS}")
         if problems:

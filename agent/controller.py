@@ -23,6 +23,7 @@ from agent.neighbours import NeighbourInfo, constant_velocity, predict
 from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario, rotation
 from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
+from agent.rotary import rotary_waypoints
 from agent.safety import Observation, braking_input, input_bounds, make_filter
 from deploy.scenario import Scenario
 
@@ -99,7 +100,10 @@ class Controller:
         self.role: Role = role_from_scenario(scenario, robot_id, config)
         self.reference: Reference | None = None
         if self.role.is_leader:
-            self.reference = Reference(self.role.start, self.role.waypoints, self.role.cruise_speed, config)
+            rotary = rotary_waypoints(scenario, robot_id, config)
+            # A roundabout route is conflict-free by construction: walk it near v_max.
+            waypoints, cruise = (rotary, config.rotary_cruise_speed) if rotary else (self.role.waypoints, self.role.cruise_speed)
+            self.reference = Reference(self.role.start, waypoints, cruise, config)
         self.mpc = MpcClf(config)
         self.filter = make_filter(config.safety_filter, config)
         self.deadlock = DeadlockResolver(config)

@@ -8,7 +8,13 @@ Label (reachability under input limits, horizon T):
   an element (neighbour or obstacle point) is *avoidable* if at least one evasive manoeuvre
   of the robot keeps the centre distance >= D over [0, T]; the manoeuvres are constant
   inputs a in {-brake, 0, a_max} x omega in {-omega_max, 0, omega_max}, speed clipped to
-  [v_min, v_max] (the planning model, integrated with the midpoint rule). Neighbours are
+  [v_min, v_max] (the planning model, integrated with the midpoint rule). Against a
+  *moving* obstacle point only the three braking ones count (brake, turning or not):
+  with the others a robot in front of a crossing cart counts as safe while it outruns the
+  cart along its path, and the next tick's nominal steers it back across (measured: the
+  warehouse cart pushed the leader for 12 s); braking, it stops short of the path, as the
+  analytic filter does. (Braking only against everything, ``LabelConfig.backup_only``,
+  was measured too: harder to fit, 98.0 / 98.5 % accuracy, and 15 contacts in scenario 1.) Neighbours are
   taken both braking along their velocity at the same deceleration and keeping it (the
   manoeuvre must clear both, as the analytic filter's ``cbf_neighbour_either``: the robot
   ahead may brake, a crossing one may not yet); obstacle points keep their velocity.
@@ -64,10 +70,14 @@ class SceneConfig:
 @dataclass(frozen=True)
 class LabelConfig:
     """Reachability label parameters. horizon_s: T, s (the analytic filter's
-    cbf_lookahead_s, so both barriers look equally far). dt_s: integration step, s."""
+    cbf_lookahead_s, so both barriers look equally far). dt_s: integration step, s.
+    backup_only: every element is judged by the 3 braking manoeuvres only; otherwise
+    only obstacle points moving faster than moving_speed_m_s (m/s) are (see above)."""
 
     horizon_s: float = 2.0
     dt_s: float = 0.05
+    backup_only: bool = False
+    moving_speed_m_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -217,18 +227,18 @@ def sample_scenes(rng: np.random.Generator, n: int, scene: SceneConfig,
 # --- reachability label -----------------------------------------------------------------------
 
 
-def _manoeuvres(ctrl: ControllerConfig) -> np.ndarray:
-    """(9,2) constant evasive inputs (a, omega)."""
-    a = (-ctrl.cbf_brake_decel, 0.0, ctrl.a_max)
+def _manoeuvres(ctrl: ControllerConfig, backup_only: bool) -> np.ndarray:
+    """(3,2) braking or (9,2) constant evasive inputs (a, omega)."""
+    a = (-ctrl.cbf_brake_decel,) if backup_only else (-ctrl.cbf_brake_decel, 0.0, ctrl.a_max)
     w = (-ctrl.omega_max, 0.0, ctrl.omega_max)
     return np.array([(ai, wi) for ai in a for wi in w])
 
 
 def own_trajectories(v: np.ndarray, ctrl: ControllerConfig, lab: LabelConfig) -> np.ndarray:
-    """Body-frame positions (N, 9, S+1, 2) of the robot (start: origin, heading 0, speed v)
+    """Body-frame positions (N, U, S+1, 2) of the robot (start: origin, heading 0, speed v)
     under each manoeuvre, midpoint rule with step lab.dt_s over lab.horizon_s."""
     steps = int(round(lab.horizon_s / lab.dt_s))
-    u = _manoeuvres(ctrl)
+    u = _manoeuvres(ctrl, lab.backup_only)
     n = v.shape[0]
     out = np.zeros((n, u.shape[0], steps + 1, 2))
     sp = np.repeat(v[:, None], u.shape[0], 1)
@@ -258,8 +268,8 @@ def _element_paths(rel: np.ndarray, vel: np.ndarray, brake: float | None, t: np.
 
 
 def _closest_approach(own: np.ndarray, paths: np.ndarray) -> np.ndarray:
-    """(N,E,9): min over time of the distance to each element per manoeuvre, m."""
-    diff = paths[:, :, None] - own[:, None]  # (N,E,9,S+1,2)
+    """(N,E,U): min over time of the distance to each element per manoeuvre, m."""
+    diff = paths[:, :, None] - own[:, None]  # (N,E,U,S+1,2)
     return np.sqrt(np.einsum("nemsk,nemsk->nems", diff, diff).min(-1))
 
 
@@ -286,6 +296,7 @@ def label_scenes(scenes: Scenes, ctrl: ControllerConfig, lab: LabelConfig,
         body = lambda q: np.einsum("nij,nkj->nki", R_T, q)  # noqa: E731
         own = own_trajectories(st[:, 3], ctrl, lab)
         best = np.full(st.shape[0], ctrl.sensing_radius_m)
+        braking = _manoeuvres(ctrl, lab.backup_only)[:, 0] < 0.0
         if scenes.nb_state.shape[1]:
             rel, vel = body(scenes.nb_state[sl, :, :2] - st[:, None, :2]), body(scenes.nb_vel[sl])
             closest = _closest_approach(own, _element_paths(rel, vel, ctrl.cbf_brake_decel, t))
@@ -295,8 +306,12 @@ def label_scenes(scenes: Scenes, ctrl: ControllerConfig, lab: LabelConfig,
             best = np.minimum(best, m.min(1))
         if scenes.ob_pos.shape[1]:
             rel, vel = body(scenes.ob_pos[sl] - st[:, None, :2]), body(scenes.ob_vel[sl])
-            closest = _closest_approach(own, _element_paths(rel, vel, None, t))
-            m = np.where(scenes.ob_mask[sl] > 0.5, (closest - d_ob).max(-1), np.inf)
+            clear = _closest_approach(own, _element_paths(rel, vel, None, t)) - d_ob
+            m = clear.max(-1)
+            if not lab.backup_only:  # moving points: braking manoeuvres only (see above)
+                moving = np.linalg.norm(vel, axis=-1) > lab.moving_speed_m_s
+                m = np.where(moving, clear[..., braking].max(-1), m)
+            m = np.where(scenes.ob_mask[sl] > 0.5, m, np.inf)
             best = np.minimum(best, m.min(1))
         margin[sl] = best
     scenes.margin = margin

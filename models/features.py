@@ -266,6 +266,11 @@ class PackedInputs:
         }
 
 
+def _finite_or_zero(a: np.ndarray) -> np.ndarray:
+    """a with every non-finite entry read as 0 (cheaper than np.nan_to_num)."""
+    return np.where(np.isfinite(a), a, 0.0)
+
+
 def _nearest_in_range(rel: np.ndarray, limit: int, radius: float) -> np.ndarray:
     """Indices of finite rows of rel (N,2) strictly inside radius, nearest first, at most limit."""
     if rel.shape[0] == 0:
@@ -310,7 +315,7 @@ def pack_observation(
     out.nb_state[0, :k, :2] = nb_rel[keep]
     out.nb_state[0, :k, 2:] = nb[keep, 2:]
     out.nb_state[0, k:] = 0.0
-    out.nb_vel[0, :k] = np.nan_to_num(nv[keep], nan=0.0, posinf=0.0, neginf=0.0)
+    out.nb_vel[0, :k] = _finite_or_zero(nv[keep])
     out.nb_vel[0, k:] = 0.0
     out.nb_mask[0, :k] = 1.0
     out.nb_mask[0, k:] = 0.0
@@ -319,7 +324,7 @@ def pack_observation(
     m = keep.size
     out.ob_pos[0, :m] = ob_rel[keep]
     out.ob_pos[0, m:] = 0.0
-    out.ob_vel[0, :m] = np.nan_to_num(ov[keep], nan=0.0, posinf=0.0, neginf=0.0)
+    out.ob_vel[0, :m] = _finite_or_zero(ov[keep])
     out.ob_vel[0, m:] = 0.0
     out.ob_mask[0, :m] = 1.0
     out.ob_mask[0, m:] = 0.0

@@ -81,7 +81,21 @@ class SapieModel:
                 f"{INPUT_NAMES} / {OUTPUT_NAMES}")
         self.inputs = PackedInputs.allocate(self.spec, batch=2)
         self._feeds = self.inputs.feeds()
+        self._h = np.zeros(2, np.float32)
+        self._grad = np.zeros((2, 4), np.float32)
+        self._hdot = np.zeros(2, np.float32)
+        self._binding = self._bind()
         self.last_counts = (0, 0)
+
+    def _bind(self) -> ort.IOBinding:
+        """Bind the preallocated buffers once: each tick then runs without converting
+        inputs or allocating outputs (the call is dominated by fixed per-call costs)."""
+        binding = self.session.io_binding()
+        for name, buf in self._feeds.items():
+            binding.bind_input(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        for name, buf in zip(OUTPUT_NAMES, (self._h, self._grad, self._hdot)):
+            binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        return binding
 
     def evaluate(self, obs: Observation, step: np.ndarray, dt: float
                  ) -> tuple[float, float, np.ndarray]:
@@ -101,8 +115,8 @@ class SapieModel:
         inp.ob_pos[1] += inp.ob_pos[0]
         for rows in (inp.nb_vel, inp.nb_mask, inp.ob_vel, inp.ob_mask):
             rows[1] = rows[0]
-        h, grad, _ = self.session.run(None, self._feeds)
-        return float(h[0]), float(h[1]), grad[1].astype(float)
+        self.session.run_with_iobinding(self._binding)
+        return float(self._h[0]), float(self._h[1]), self._grad[1].astype(float)
 
 
 def step_and_jacobian(state: np.ndarray, u: np.ndarray, dt: float

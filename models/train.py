@@ -66,8 +66,8 @@ class LossWeights:
     sign errors shrink to a thin band around the boundary."""
 
     gamma: float = 1.0e-3
-    w_safe: float = 1.0
-    w_unsafe: float = 1.0
+    w_safe: float = 2.0
+    w_unsafe: float = 4.0
     w_deriv: float = 1.0
     sigma: float = 1.0e-4
     w_shape: float = 1.0

@@ -81,7 +81,8 @@ def _bench_mesh(args: argparse.Namespace) -> int:
     from swarmlink.bench import MeshBenchConfig, mesh_main
 
     report = mesh_main(
-        MeshBenchConfig(peers=args.peers, rate_hz=args.rate, duration_s=args.duration, json_out=args.json)
+        MeshBenchConfig(peers=args.peers, rate_hz=args.rate, duration_s=args.duration, aligned=args.aligned,
+                        json_out=args.json)
     )
     _print_json(report)
     return 0
@@ -480,9 +481,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks that write JSON")
     kinds = bench.add_subparsers(dest="bench", required=True, metavar="KIND")
     link = kinds.add_parser("link", help="swarmlink vs raw zenoh: RTT and throughput ratios")
-    link.add_argument("--pings", type=int, default=2000)
-    link.add_argument("--messages", type=int, default=50000)
-    link.add_argument("--rounds", type=int, default=3)
+    link.add_argument("--pings", type=int, default=4000, help="round trips per path")
+    link.add_argument("--messages", type=int, default=20000, help="samples per throughput block")
+    link.add_argument("--rounds", type=int, default=6, help="throughput blocks per path")
     link.add_argument("--json", type=Path, metavar="OUT")
     link.set_defaults(run=_bench_link)
     sim = kinds.add_parser("sim", help="MuJoCo world: real-time factor and velocity tracking error")
@@ -518,6 +519,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     mesh.add_argument("--peers", type=int, default=20)
     mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")
     mesh.add_argument("--duration", type=float, default=10.0, help="s")
+    mesh.add_argument("--aligned", action="store_true",
+                      help="all peers publish at the same instant (worst case) instead of each at its own phase")
     mesh.add_argument("--json", type=Path, metavar="OUT")
     mesh.set_defaults(run=_bench_mesh)
 

@@ -4,31 +4,34 @@ A sample on the wire is a msgpack array::
 
     [schema: str, version: int, seq: int, stamp: float, source: str, incarnation: int, body: array]
 
-The body lists the fields in declaration order; float vectors travel as packed
-little-endian float64 ``bin`` (plain arrays of floats are accepted too).
+The body lists the fields in declaration order; fields with defaults may be omitted from
+the end. ``stamp`` is the sender's clock (s); receivers never compare it with their own
+clock for staleness (hosts may be skewed), they use their local receive time.
 
-``stamp`` is the sender's clock (s); receivers never compare it with their own clock for
-staleness (hosts may be skewed), they use their local receive time. Every field is checked
-against the dataclass annotation: types, finiteness of floats and size limits. Anything
-off raises ``DecodeError`` with a short ``reason`` used as a counter name.
+Every field is checked against the dataclass annotation: types, finiteness of floats and
+size limits. Decoding sits on every hot path, so a sample is decoded and validated in one
+C-level pass by msgspec against a ``Struct`` generated from the message class; only when
+that pass fails does a plain-Python checker walk the sample again to name the reason.
+Anything off raises ``DecodeError`` with a short ``reason`` used as a counter name.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-from array import array
+import operator
 import types
 import typing
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Annotated, Any, Callable
 
-import msgpack
+import msgspec
 
 MAX_PAYLOAD_BYTES = 256 * 1024
 MAX_SEQUENCE = 4096
 MAX_STRING = 256
+
+_MAX_FLOAT = 1.7976931348623157e308
 
 
 class DecodeError(ValueError):
@@ -51,6 +54,59 @@ class Header(typing.NamedTuple):
     incarnation: int
 
 
+_new_header = tuple.__new__  # builds a Header without NamedTuple's Python-level __new__ (hot path)
+
+
+# ---------------------------------------------------------------- field annotations
+class _Kinds(typing.NamedTuple):
+    """What to build for each kind of field annotation: scalars by type, ``X | None``,
+    tuples (``length`` None for ``tuple[X, ...]``) and dicts."""
+
+    scalars: dict[Any, Any]
+    optional: Callable[[Any], Any]
+    tuple_of: Callable[[Any, int | None], Any]
+    dict_of: Callable[[Any, Any], Any]
+
+
+def _build(annotation: Any, kinds: _Kinds) -> Any:
+    if annotation in kinds.scalars:
+        return kinds.scalars[annotation]
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
+        (inner,) = [a for a in args if a is not type(None)]
+        return kinds.optional(_build(inner, kinds))
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return kinds.tuple_of(_build(args[0], kinds), None)
+        if args and all(a == args[0] for a in args):
+            return kinds.tuple_of(_build(args[0], kinds), len(args))
+    if origin is dict:
+        return kinds.dict_of(_build(args[0], kinds), _build(args[1], kinds))
+    raise TypeError(f"unsupported message field type {annotation!r}")
+
+
+# ---------------------------------------------------------------- fast path: msgspec types
+# Bounds reject NaN and ±inf (every comparison with NaN is false).
+_Finite = Annotated[float, msgspec.Meta(ge=-_MAX_FLOAT, le=_MAX_FLOAT)]
+_Str = Annotated[str, msgspec.Meta(max_length=MAX_STRING)]
+_SIZED = msgspec.Meta(max_length=MAX_SEQUENCE)
+_WIRE = _Kinds(
+    scalars={float: _Finite, int: int, bool: bool, str: _Str},
+    optional=lambda inner: typing.Optional[inner],
+    tuple_of=lambda item, length: (
+        Annotated[tuple[item, ...], _SIZED] if length is None else tuple[(item,) * length]
+    ),
+    dict_of=lambda key, item: Annotated[dict[key, item], _SIZED],
+)
+
+
+def wire_type(annotation: Any) -> Any:
+    """The msgspec type that accepts exactly what ``checker_for(annotation)`` accepts."""
+    return _build(annotation, _WIRE)
+
+
+# ---------------------------------------------------------------- slow path: named reasons
 Check = Callable[[Any, str], Any]
 
 
@@ -86,9 +142,6 @@ def _check_str(value: Any, name: str) -> str:
     return value
 
 
-_SCALARS: dict[Any, Check] = {float: _check_float, int: _check_int, bool: _check_bool, str: _check_str}
-
-
 def _tuple_checker(item: Check, length: int | None) -> Check:
     def check(value: Any, name: str) -> tuple:
         if not isinstance(value, (list, tuple)):
@@ -120,32 +173,27 @@ def _optional_checker(inner: Check) -> Check:
     return check
 
 
+_CHECKERS = _Kinds(
+    scalars={float: _check_float, int: _check_int, bool: _check_bool, str: _check_str},
+    optional=_optional_checker,
+    tuple_of=_tuple_checker,
+    dict_of=_dict_checker,
+)
+
+
 def checker_for(annotation: Any) -> Check:
     """Build a validator for a field annotation (scalars, tuples, dicts, X | None)."""
-    if annotation in _SCALARS:
-        return _SCALARS[annotation]
-    origin = typing.get_origin(annotation)
-    args = typing.get_args(annotation)
-    if origin in (typing.Union, types.UnionType) and type(None) in args:
-        (inner,) = [a for a in args if a is not type(None)]
-        return _optional_checker(checker_for(inner))
-    if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            return _tuple_checker(checker_for(args[0]), None)
-        if args and all(a == args[0] for a in args):
-            return _tuple_checker(checker_for(args[0]), len(args))
-    if origin is dict:
-        return _dict_checker(checker_for(args[0]), checker_for(args[1]))
-    raise TypeError(f"unsupported message field type {annotation!r}")
+    return _build(annotation, _CHECKERS)
 
 
+# ---------------------------------------------------------------- schemas
 @dataclass(frozen=True)
 class Schema:
     """A message class's wire description, compiled once.
 
-    The body travels as a msgpack array in field order (compact, fast to unpack); fields
-    with defaults may be omitted from the end. ``build`` validates a body and constructs
-    the message; it is generated code, since decoding sits on every hot path.
+    ``decoder``: msgspec decoder of the whole envelope with this class's body.
+    ``fields``: attribute getter of the body, in field order. ``checks``: the slow path's
+    per-field validators. ``construct``: the message from all its field values.
     """
 
     cls: type
@@ -153,131 +201,106 @@ class Schema:
     version: int
     names: tuple[str, ...]
     required: int
-    build: Callable[[list], Any]
-    float_vectors: tuple[int, ...]  # body indices sent as packed float64 (little-endian)
+    decoder: msgspec.msgpack.Decoder
+    fields: Callable[[Any], tuple]
+    checks: tuple[Check, ...]
+    construct: Callable[[tuple], Any]
 
 
 def compile_schema(cls: type) -> Schema:
     hints = typing.get_type_hints(cls)
     fields = dataclasses.fields(cls)
-    checks = {f"check_{i}": checker_for(hints[f.name]) for i, f in enumerate(fields)}
+    names = tuple(f.name for f in fields)
     required = sum(
         1 for f in fields if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
     )
-    lines = ["def build(body):", "    n = len(body)", f"    if n < {required} or n > {len(fields)}:",
-             f"        raise DecodeError('wrong_shape', 'body has %d fields' % n)"]
-    args = []
-    for i, f in enumerate(fields):
-        fast = _fast_check(hints[f.name])
-        value = f"body[{i}]"
-        expr = fast.format(v=value, name=repr(f.name)) if fast else f"check_{i}({value}, {f.name!r})"
-        if i < required:
-            args.append(f"{f.name}={expr}")
-        else:
-            lines.append(f"    if n > {i}: kw[{f.name!r}] = {expr}")
-    lines.insert(4, "    kw = {}")
-    lines.append(f"    return cls({', '.join(args)}, **kw)")
-    namespace = {"cls": cls, "DecodeError": DecodeError, "check_bool": _check_bool, **checks, **_FAST_HELPERS}
-    exec("\n".join(lines), namespace)  # noqa: S102 - source built from our own annotations
-    vectors = tuple(i for i, f in enumerate(fields) if _is_float_vector(hints[f.name]))
-    return Schema(cls, cls.SCHEMA, cls.VERSION, tuple(f.name for f in fields), required, namespace["build"], vectors)
+    body = msgspec.defstruct(
+        f"{cls.__name__}Body", [(f.name, wire_type(hints[f.name]), *_wire_default(f)) for f in fields],
+        array_like=True, forbid_unknown_fields=True,
+    )
+    envelope = msgspec.defstruct(
+        f"{cls.__name__}Envelope",
+        [("schema", str), ("version", int), ("seq", int), ("stamp", _Finite), ("source", _Str),
+         ("incarnation", int), ("body", body)],
+        array_like=True, forbid_unknown_fields=True,
+    )
+    getter = operator.attrgetter(*names) if len(names) > 1 else (lambda m: (getattr(m, names[0]),))
+    return Schema(
+        cls, cls.SCHEMA, cls.VERSION, names, required, msgspec.msgpack.Decoder(envelope), getter,
+        tuple(checker_for(hints[name]) for name in names), _constructor(cls, names),
+    )
 
 
-def _is_float_vector(annotation: Any) -> bool:
-    """tuple[float, ...], tuple[float, float, ...] (fixed length), or either | None."""
-    args = typing.get_args(annotation)
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
-        (annotation,) = [a for a in args if a is not type(None)]
-        args = typing.get_args(annotation)
-    return typing.get_origin(annotation) is tuple and bool(args) and all(a is float or a is Ellipsis for a in args)
+def _wire_default(f: dataclasses.Field) -> tuple:
+    if f.default is not dataclasses.MISSING:
+        return (f.default,)
+    if f.default_factory is not dataclasses.MISSING:
+        return (msgspec.field(default_factory=f.default_factory),)
+    return ()
 
 
-_LITTLE = sys.byteorder == "little"
+def _constructor(cls: type, names: tuple[str, ...]) -> Callable[[tuple], Any]:
+    """Build a message from all its field values, already validated.
+
+    A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``
+    (~2 µs for AgentState, the largest cost of a decode); filling ``__dict__`` directly
+    gives the same object, and ``__post_init__`` still runs its range checks.
+    """
+    if "__slots__" in vars(cls):  # no __dict__ to fill
+        return lambda values: cls(*values)
+    new = object.__new__
+    post_init = getattr(cls, "__post_init__", None)
+
+    def construct(values: tuple) -> Any:
+        message = new(cls)
+        message.__dict__.update(zip(names, values))
+        if post_init is not None:
+            post_init(message)
+        return message
+
+    return construct
 
 
-def pack_floats(values: Any) -> bytes:
-    """A float vector as packed little-endian float64: C-speed to encode and to check."""
-    packed = array("d", values)
-    if not _LITTLE:
-        packed.byteswap()
-    return packed.tobytes()
-
-
-def _float(v: Any, name: str) -> float:
-    # Fast path first: msgpack yields exact floats for floats.
-    if type(v) is float and v - v == 0.0:
-        return v
-    return _check_float(v, name)
-
-
-def _floats(v: Any, name: str, length: int = -1) -> tuple:
-    if type(v) is bytes:
-        count, rest = divmod(len(v), 8)
-        if rest or count > MAX_SEQUENCE or (length >= 0 and count != length):
-            raise DecodeError("wrong_shape", f"{name}: {len(v)} bytes")
-        values = array("d")
-        values.frombytes(v)
-        if not _LITTLE:
-            values.byteswap()
-        # One C-level sum: inf/nan anywhere (or an absurd overflow) makes it non-finite.
-        if not math.isfinite(sum(values)):
-            raise DecodeError("not_finite", name)
-        return tuple(values)
-    if type(v) is list and len(v) <= MAX_SEQUENCE and (length < 0 or len(v) == length):
-        try:
-            # x - x is 0.0 for finite floats, nan for inf/nan; the sum is 0.0 only if all are.
-            if all(type(x) is float for x in v) and sum(x - x for x in v) == 0.0:
-                return tuple(v)
-        except OverflowError:
-            pass
-    return _tuple_checker(_check_float, None if length < 0 else length)(v, name)
-
-
-def _str(v: Any, name: str) -> str:
-    if type(v) is str and len(v) <= MAX_STRING:
-        return v
-    return _check_str(v, name)
-
-
-_FAST_HELPERS = {"_float": _float, "_floats": _floats, "_str": _str}
-
-
-def _fast_check(annotation: Any) -> str | None:
-    """Inline expression templates for the common field types (None: use the checker)."""
-    if annotation is float:
-        return "_float({v}, {name})"
-    if annotation is str:
-        return "_str({v}, {name})"
-    if annotation is bool:
-        return "({v} if type({v}) is bool else check_bool({v}, {name}))"
-    if annotation == tuple[float, ...]:
-        return "_floats({v}, {name})"
-    args = typing.get_args(annotation)
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
-        (inner,) = [a for a in args if a is not type(None)]
-        fast = _fast_check(inner)
-        return f"(None if {{v}} is None else {fast})" if fast else None
-    if typing.get_origin(annotation) is tuple and args and all(a is float for a in args):
-        return f"_floats({{v}}, {{name}}, {len(args)})"
-    return None
+_ENCODER = msgspec.msgpack.Encoder()
 
 
 def encode(schema: Schema, message: Any, seq: int, stamp: float, source: str, incarnation: int) -> bytes:
-    body = [getattr(message, name) for name in schema.names]
-    for i in schema.float_vectors:
-        if body[i] is not None:
-            body[i] = pack_floats(body[i])
-    return msgpack.packb([schema.name, schema.version, seq, stamp, source, incarnation, body], use_bin_type=True)
+    return _ENCODER.encode((schema.name, schema.version, seq, stamp, source, incarnation, schema.fields(message)))
 
 
-def decode_header(payload: bytes) -> tuple[Header, dict]:
-    """Parse the envelope; the body is returned unvalidated."""
+def decode(schema: Schema, payload: bytes) -> tuple[Header, Any]:
+    """Decode and validate one sample of ``schema``; raises DecodeError."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise DecodeError("too_large", f"{len(payload)} bytes")
     try:
-        # Container limits default to the payload size, which is capped above.
-        raw = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:  # msgpack raises many types for garbage input
+        env = schema.decoder.decode(payload)
+    except Exception:  # msgspec.DecodeError/ValidationError, or anything odd: explain it
+        return decode_checked(schema, payload)
+    header = _new_header(Header, (env.schema, env.version, env.seq, env.stamp, env.source, env.incarnation))
+    if header.schema != schema.name or header.version != schema.version:
+        _check_schema(schema, header)
+    try:
+        return header, schema.construct(_astuple(env.body))
+    except (TypeError, ValueError) as exc:  # __post_init__ range checks
+        raise DecodeError("invalid_value", str(exc)) from None
+
+
+_astuple = msgspec.structs.astuple
+
+
+def _check_schema(schema: Schema, header: Header) -> None:
+    if header.schema != schema.name:
+        raise DecodeError("wrong_schema", f"{header.schema!r} != {schema.name!r}")
+    if header.version != schema.version:
+        raise DecodeError("wrong_version", f"{header.version} != {schema.version}")
+
+
+def decode_checked(schema: Schema, payload: bytes) -> tuple[Header, Any]:
+    """The reference validator (the slow path): a generic parse, then each check in turn,
+    raising the first reason. The fast path accepts exactly what this accepts (tested)."""
+    try:
+        raw = msgspec.msgpack.decode(payload)
+    except Exception as exc:  # garbage input
         raise DecodeError("malformed", type(exc).__name__) from None
     if not isinstance(raw, list) or len(raw) != 7:
         raise DecodeError("malformed", "envelope is not a 7-element array")
@@ -288,21 +311,12 @@ def decode_header(payload: bytes) -> tuple[Header, dict]:
         raise DecodeError("malformed", "body is not an array")
     if type(seq) is not int or type(incarnation) is not int:
         raise DecodeError("wrong_type", "seq/incarnation")
-    header = Header(name, version, seq, _float(stamp, "stamp"), _str(source, "source"), incarnation)
-    return header, body
-
-
-def decode(schema: Schema, payload: bytes) -> tuple[Header, Any]:
-    """Decode and validate one sample of ``schema``; raises DecodeError."""
-    header, body = decode_header(payload)
-    if header.schema != schema.name:
-        raise DecodeError("wrong_schema", f"{header.schema!r} != {schema.name!r}")
-    if header.version != schema.version:
-        raise DecodeError("wrong_version", f"{header.version} != {schema.version}")
+    header = Header(name, version, seq, _check_float(stamp, "stamp"), _check_str(source, "source"), incarnation)
+    _check_schema(schema, header)
+    if not schema.required <= len(body) <= len(schema.names):
+        raise DecodeError("wrong_shape", f"body has {len(body)} fields")
+    values = [check(value, name) for check, value, name in zip(schema.checks, body, schema.names)]
     try:
-        message = schema.build(body)
-    except (TypeError, ValueError) as exc:  # __post_init__ range checks
-        if isinstance(exc, DecodeError):
-            raise
+        return header, schema.cls(*values)
+    except (TypeError, ValueError) as exc:
         raise DecodeError("invalid_value", str(exc)) from None
-    return header, message

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import itertools
 import logging
 import random
 import threading
@@ -34,6 +35,7 @@ _PRIORITY = {
 _CONGESTION = {Congestion.DROP: zenoh.CongestionControl.DROP, Congestion.BLOCK: zenoh.CongestionControl.BLOCK}
 _SCHEMAS: dict[type, codec.Schema] = {}
 _OPEN_SESSIONS: "weakref.WeakSet[Session]" = weakref.WeakSet()
+_new_tuple = tuple.__new__  # builds a NamedTuple without its Python-level __new__ (hot path)
 
 
 def schema_of(message_type: type) -> codec.Schema:
@@ -66,16 +68,13 @@ class Received(NamedTuple, Generic[M]):
 
 
 class Stats:
-    """Thread-safe counters of accepted and rejected samples by reason."""
+    """Counters of accepted and rejected samples by reason. ``accepted`` is written only by
+    its subscription, under the subscription's lock (one lock per sample, not two)."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
-
-    def accept(self) -> None:
-        with self._lock:
-            self.accepted += 1
 
     def reject(self, reason: str) -> None:
         with self._lock:
@@ -99,8 +98,7 @@ class Publisher(Generic[M]):
         self._type = message_type
         self._source = session.name
         self._incarnation = random.getrandbits(31)
-        self._seq = 0
-        self._lock = threading.Lock()
+        self._seq = itertools.count(1)  # next() on it is atomic under the GIL: no lock per sample
         self.key = key
         self.qos = qos
         options = dict(
@@ -120,9 +118,7 @@ class Publisher(Generic[M]):
         """Send ``message``; returns its sequence number. ``stamp``: sender clock, s."""
         if type(message) is not self._type:
             raise TypeError(f"publisher on {self.key} sends {self._type.__name__}, not {type(message).__name__}")
-        with self._lock:
-            self._seq += 1
-            seq = self._seq
+        seq = next(self._seq)
         payload = codec.encode(
             self._schema, message, seq, time.time() if stamp is None else stamp, self._source, self._incarnation
         )
@@ -159,6 +155,7 @@ class Subscription(Generic[M]):
         self._latest: dict[str, Received[M]] = {}
         self._last_seq: dict[tuple[str, str, int], int] = {}
         self._cond = threading.Condition()
+        self._waiters = 0  # threads in wait_for: notify only when someone listens
         self.key_expr = key_expr
         self.deadline_s = deadline_s
         self.stats = Stats()
@@ -193,19 +190,18 @@ class Subscription(Generic[M]):
         stream = (key, header.source, header.incarnation)
         with self._cond:
             last = self._last_seq.get(stream)
-            if last is not None and header.seq <= last:
-                replayed = True
-            else:
-                replayed = False
+            replayed = last is not None and header.seq <= last
+            if not replayed:
                 self._last_seq[stream] = header.seq
-                received = Received(key, message, header, time.monotonic())
+                received = _new_tuple(Received, (key, message, header, time.monotonic()))
                 self._latest[key] = received
-                self._cond.notify_all()
+                self.stats.accepted += 1
+                if self._waiters:
+                    self._cond.notify_all()
         if replayed:
             self.stats.reject("replayed")
             _ratelog.warning(f"{self.key_expr}:replayed", "dropped replayed/out-of-order sample on %s", key)
             return
-        self.stats.accept()
         if self._callback is not None:
             try:
                 self._callback(received)
@@ -241,12 +237,16 @@ class Subscription(Generic[M]):
         """Block until ``predicate(latest samples by key)`` holds or the timeout passes."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while not predicate(self._latest):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(remaining)
-            return True
+            self._waiters += 1
+            try:
+                while not predicate(self._latest):
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        return False
+                    self._cond.wait(remaining)
+                return True
+            finally:
+                self._waiters -= 1
 
     def close(self) -> None:
         self._closed = True

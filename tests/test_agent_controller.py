@@ -72,8 +72,8 @@ def _run(sc, seconds, **overrides):
 
 def test_two_robots_head_on_swap_without_violating_the_safety_distance():
     sc = Scenario("swap", (RobotSpec("a", start=(-3, 0, 0), goal=(3, 0)), RobotSpec("b", start=(3, 0, math.pi), goal=(-3, 0))))
-    # Without the avoidance's right-hand rule (which passes without a jam, see below).
-    result, cfg = _run(sc, 30.0, mpc_avoid_pass_bias_m=0.0)
+    # Without the avoidance's right-hand rule and the roundabout (which pass without a jam).
+    result, cfg = _run(sc, 30.0, mpc_avoid_pass_bias_m=0.0, rotary=False)
     assert result.min_separation_m >= cfg.safety_distance_m
     final = result.outputs[-1]
     assert all(o.status.at_goal for o in final.values())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import msgpack
@@ -77,3 +78,64 @@ def test_oversized_payload_rejected_before_parsing():
     with pytest.raises(codec.DecodeError) as exc:
         codec.decode(schema_of(AgentState), b"\x00" * (codec.MAX_PAYLOAD_BYTES + 1))
     assert exc.value.reason == "too_large"
+
+
+def _body_of(message) -> list:
+    """A sample's body as the generic msgpack value a peer would send."""
+    schema = schema_of(type(message))
+    return msgpack.unpackb(codec.encode(schema, message, 1, 0.0, "src", 1))[6]
+
+
+@st.composite
+def near_valid_samples(draw):
+    """A valid sample with one field replaced, the body cut short or grown, or a nested
+    value replaced: what a buggy or hostile peer sends, close to the type boundaries."""
+    message = draw(st.sampled_from(list(SAMPLES.values())))
+    body = _body_of(message)
+    action = draw(st.sampled_from(["replace", "nested", "truncate", "extend"]))
+    index = draw(st.integers(0, len(body) - 1))
+    if action == "replace":
+        body[index] = draw(json_like)
+    elif action == "nested" and isinstance(body[index], list) and body[index]:
+        body[index][draw(st.integers(0, len(body[index]) - 1))] = draw(json_like)
+    elif action == "truncate":
+        body = body[:index]
+    elif action == "extend":
+        body.append(draw(json_like))
+    return type(message), body
+
+
+@settings(max_examples=600, deadline=None)
+@given(near_valid_samples())
+def test_fast_path_accepts_exactly_what_the_reference_checker_accepts(sample):
+    message_type, body = sample
+    schema = schema_of(message_type)
+    payload = msgpack.packb([schema.name, schema.version, 4, 1.5, "fuzz", 1, body])
+    try:
+        expected = codec.decode_checked(schema, payload)
+    except codec.DecodeError as exc:
+        with pytest.raises(codec.DecodeError) as got:
+            codec.decode(schema, payload)
+        assert got.value.reason == exc.reason
+        return
+    assert codec.decode(schema, payload) == expected
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_floats_nested_anywhere_are_dropped(bad):
+    plan = SAMPLES[("agent", "plan")]
+    body = _body_of(plan)
+    body[3][5][2] = bad  # one coordinate of one predicted state
+    payload = msgpack.packb([plan.SCHEMA, plan.VERSION, 1, 0.0, "fuzz", 1, body])
+    with pytest.raises(codec.DecodeError) as exc:
+        codec.decode(schema_of(type(plan)), payload)
+    assert exc.value.reason == "not_finite"
+
+
+def test_decoded_messages_are_plain_equal_dataclasses():
+    message = SAMPLES[("agent", "state")]
+    _, decoded = codec.decode(schema_of(AgentState), codec.encode(schema_of(AgentState), message, 1, 0.0, "s", 1))
+    assert decoded == message and hash(decoded) == hash(message)
+    assert dataclasses.asdict(decoded) == dataclasses.asdict(message)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        decoded.tick = 3  # type: ignore[misc]

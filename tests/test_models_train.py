@@ -35,6 +35,12 @@ def _one(state, nb=(), nb_vel=(), pts=(), pts_vel=()):
     ("point_inside_clearance", True),
     ("fast_head_on_neighbour_close", True),
     ("neighbour_beside_moving_apart", False),
+    ("follower_close_behind_a_robot_that_may_brake", True),
+    ("follower_far_behind_a_robot_that_may_brake", False),
+    ("neighbour_crossing_that_may_keep_going", True),
+    ("neighbour_crossing_far_ahead", False),
+    ("in_front_of_a_crossing_cart", True),
+    ("short_of_a_crossing_carts_path", False),
 ])
 def test_reachability_labels(case, unsafe):
     x = [0.0, 0.0, 0.0, CTRL.v_max]
@@ -49,6 +55,25 @@ def test_reachability_labels(case, unsafe):
                                              nb_vel=[[-CTRL.v_max, 0.0]]),
         "neighbour_beside_moving_apart": _one(x, nb=[[0.0, 1.0, math.pi / 2, 0.5]],
                                               nb_vel=[[0.0, 0.5]]),
+        # 0.9 m behind a slower robot: fine while it keeps going, a rear-end collision
+        # when it brakes (neighbours are taken either way)
+        "follower_close_behind_a_robot_that_may_brake": _one(
+            x, nb=[[0.9, 0.0, 0.0, 0.3]], nb_vel=[[0.3, 0.0]]),
+        "follower_far_behind_a_robot_that_may_brake": _one(
+            x, nb=[[1.3, 0.0, 0.0, 0.3]], nb_vel=[[0.3, 0.0]]),
+        # crossing from the right at v_max through where the robot would stop: safe if
+        # it brakes, not if it keeps going
+        "neighbour_crossing_that_may_keep_going": _one(
+            x, nb=[[0.8, -0.8, math.pi / 2, CTRL.v_max]], nb_vel=[[0.0, CTRL.v_max]]),
+        "neighbour_crossing_far_ahead": _one(
+            x, nb=[[2.0, -1.0, math.pi / 2, CTRL.v_max]], nb_vel=[[0.0, CTRL.v_max]]),
+        # a cart crossing from the right at 0.6 m/s, its near face 0.3 m left of the robot's
+        # path: only outrunning it would keep clear, and that is not a backup manoeuvre
+        "in_front_of_a_crossing_cart": _one(
+            [0, 0, 0, 0.5], pts=[[0.5, -0.6], [0.8, -0.6]], pts_vel=[[0.0, 0.6]] * 2),
+        # the same cart 1 m ahead of a robot at 0.5 m/s: braking stops it short
+        "short_of_a_crossing_carts_path": _one(
+            [0, 0, 0, 0.5], pts=[[1.2, -1.0], [1.5, -1.0]], pts_vel=[[0.0, 0.6]] * 2),
     }[case]
     label_scenes(s, CTRL, LabelConfig())
     assert bool(s.unsafe[0]) is unsafe
