@@ -66,8 +66,8 @@ class LossWeights:
     sign errors shrink to a thin band around the boundary."""
 
     gamma: float = 1.0e-3
-    w_safe: float = 2.0
-    w_unsafe: float = 4.0
+    w_safe: float = 3.0
+    w_unsafe: float = 3.0
     w_deriv: float = 1.0
     sigma: float = 1.0e-4
     w_shape: float = 1.0
@@ -87,7 +87,7 @@ class TrainConfig:
     """
 
     seed: int = 0
-    steps: int = 2000
+    steps: int = 6000
     batch: int = 512
     deriv_batch: int = 256
     lr: float = 3.0e-3

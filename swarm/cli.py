@@ -450,7 +450,7 @@ def _train(args: argparse.Namespace) -> int:
 def _add_train(sub: argparse._SubParsersAction) -> None:
     train = sub.add_parser("train", help="train the SAPIE-CBF and export it to ONNX (needs the train extra)")
     train.add_argument("--seed", type=int, help="random seed (default 0)")
-    train.add_argument("--steps", type=int, help="optimiser steps (default 2000)")
+    train.add_argument("--steps", type=int, help="optimiser steps (default 6000)")
     train.add_argument("--out", type=Path, help="model, metadata and report folder (default models/trained)")
     train.add_argument("--n-train", type=int, help="training scenes (default 60000)")
     train.add_argument("--threads", type=int, help="torch CPU threads, fixed for determinism (default 2)")
