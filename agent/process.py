@@ -130,6 +130,9 @@ class Agent:
         self.obstacles = Obstacles()
         self._last_scan: tuple[int, int] = (0, -1)  # (publisher incarnation, seq) of the scan used
         self._last_tick = -1
+        self._ticks: list[Tick] = []
+        self._tick_cond = threading.Condition()
+        self._peer_cond = threading.Condition()  # before the subscriptions whose callbacks use it
         self.session = Session(config.link, f"agent-{rid}")
         keys = self.session.keys
         self.robot_state = self.session.subscribe(keys.robot(rid, "state"), RobotState, deadline_s=config.state_deadline_s)
@@ -140,9 +143,6 @@ class Agent:
         self._plans: dict[str, tuple[Received[Plan] | None, Received[Plan]]] = {}  # key -> (previous, latest)
         self._plans_lock = threading.Lock()
         self.peer_plans = self.session.subscribe(keys.all_agents("plan"), Plan, self._on_plan, history=True)
-        self._ticks: list[Tick] = []
-        self._tick_cond = threading.Condition()
-        self._peer_cond = threading.Condition()
         if config.lockstep:
             self.session.subscribe(keys.world("tick"), Tick, self._on_tick)
         self.agents = self.session.membership("agent")
@@ -189,6 +189,8 @@ class Agent:
         with self._plans_lock:
             last = self._plans.get(received.key)
             self._plans[received.key] = (last[1] if last else None, received)
+        with self._peer_cond:
+            self._peer_cond.notify_all()
 
     def _plan_for(self, key: str, tick: int) -> Received[Plan] | None:
         """A neighbour's newest plan from before ``tick``. In lockstep a faster neighbour may
@@ -391,7 +393,10 @@ class Agent:
         return None
 
     def _await_peers(self, tick: int) -> None:
-        """Wait until every live agent has published its state for ``tick`` (bounded)."""
+        """Wait until every live agent has published its state for ``tick`` and, if it
+        planned at ``tick - 2``, its plan of ``tick - 1`` (bounded). Plans travel on another
+        publisher and QoS than states, so one may arrive after the next tick's state; using
+        whichever plan was in made a loaded run (e.g. with a recorder) differ from an idle one."""
         keys = self.session.keys
 
         def ready() -> bool:
@@ -399,7 +404,13 @@ class Agent:
             have = {
                 keys.parse_id(k) for k, r in self.peer_states.all_latest().items() if r.message.tick >= tick
             }
-            return live <= have
+            if not live <= have:
+                return False
+            with self._plans_lock:
+                planned = {keys.parse_id(k): latest.message.tick for k, (_, latest) in self._plans.items()}
+            # Only from agents that planned the tick before too: one whose robot went stale
+            # publishes no plans, and waiting for it would stall every tick.
+            return all(planned[j] >= tick - 1 or planned[j] < tick - 2 for j in live if j in planned)
 
         deadline = time.monotonic() + self.config.neighbour_wait_s
         with self._peer_cond:
