@@ -92,11 +92,6 @@ class ControllerConfig:
     mpc_avoid_spacing_m apart)."""
     mpc_avoid_neighbours: int = 6
     """Neighbour slots of the avoidance penalty (nearest)."""
-    mpc_avoid_every: int = 1
-    """The avoidance penalty is evaluated at every this-many-th horizon step (and the
-    last), steps. 2 roughly halves the penalty's terms (the solve time), but a
-    paper-scenario-1 run with 2 (MuJoCo, loaded machine) had formation RMSE 0.21 m
-    against 0.10 with 1, not yet separated from load: 1 until that is measured."""
     mpc_avoid_spacing_m: float = 0.3
     """Obstacle points chosen for the penalty are at least this far apart, m (the scan
     has one every voxel: the nearest few would all be one obstacle's near side)."""
@@ -314,8 +309,6 @@ class ControllerConfig:
             problems.append('follower_frame must be "path" or "neighbours"')
         if self.safety_filter not in ("analytic", "sapie", "nominal"):
             problems.append('safety_filter must be "analytic", "sapie" or "nominal"')
-        if self.mpc_avoid_every < 1:
-            problems.append("mpc_avoid_every must be >= 1")
         if self.rotary_spacing_m <= 0 or self.rotary_cruise_speed <= 0:
             problems.append("rotary_spacing_m and rotary_cruise_speed must be > 0")
         if self.solver not in SOLVERS:

@@ -24,7 +24,7 @@ from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario
 from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
 from agent.rotary import rotary_waypoints
-from agent.safety import Observation, braking_input, input_bounds, make_filter
+from agent.safety import Observation, braking_input, clearances, input_bounds, make_filter
 from deploy.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -314,7 +314,8 @@ class Controller:
             dist = np.maximum(np.linalg.norm(rel, axis=2, keepdims=True), 1e-6)
             left = np.stack([-rel[..., 1], rel[..., 0]], axis=2) / dist
             nb = nb + cfg.mpc_avoid_pass_bias_m * left
-        nb_radius = cfg.safety_distance_m + cfg.cbf_margin_m + cfg.neighbour_margin_m + cfg.mpc_avoid_buffer_m
+        d_nb, d_ob = clearances(cfg)
+        nb_radius = d_nb + cfg.mpc_avoid_buffer_m
         pts = np.zeros((0, 2))
         vel = np.zeros((0, 2))
         if obstacles is not None and len(obstacles.points):
@@ -328,7 +329,7 @@ class Controller:
                 if all(np.linalg.norm(op[i] - op[j]) >= cfg.mpc_avoid_spacing_m for j in chosen):
                     chosen.append(int(i))
             pts, vel = op[chosen], ov[chosen]
-        pt_radius = cfg.obstacle_clearance_m + cfg.cbf_margin_m + cfg.obstacle_margin_m + cfg.mpc_avoid_buffer_m
+        pt_radius = d_ob + cfg.mpc_avoid_buffer_m
         return AvoidSet(
             points=pts,
             velocities=np.where(np.isfinite(vel), vel, 0.0),

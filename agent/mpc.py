@@ -166,9 +166,7 @@ class MpcClf:
             u = U[:, k]
             effort += dt * (cfg.weight_a * u[0] ** 2 + cfg.weight_omega * u[1] ** 2)
             x = dynamics.step(x, u, dt, ca)
-            # Every mpc_avoid_every-th step only (and the last): halves the penalty's
-            # terms for a ring of the same size, what the solve time scales with.
-            if cfg.mpc_avoid_weight > 0 and ((k + 1) % cfg.mpc_avoid_every == 0 or k == N - 1):
+            if cfg.mpc_avoid_weight > 0:
                 tk = (k + 1) * dt
                 for j in range(M):
                     d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)

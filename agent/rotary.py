@@ -1,6 +1,6 @@
 """Roundabouts for robots with their own goals whose straight routes conflict.
 
-A symmetric swap (N robots on a circle to their antipodes, paper scenario 2) sends every
+A symmetric swap (N robots on a circle to their antipodes, `circle-swap`) sends every
 robot at the same point at the same time. Local avoidance (the MPC's right-hand rule, the
 filter) only sees ~1-2 s ahead: the robots arrive together, jam around the centre and
 wait for the deadlock rotation. Instead every agent derives the same roundabout from the

@@ -119,8 +119,12 @@ def braking_input(
 ) -> np.ndarray:
     """The safe fallback u: strongest allowed deceleration (towards v_min), turning as
     little as the yaw slew allows (no turning without ``yaw_rate_command``)."""
-    lo, hi = input_bounds(state, config, yaw_rate_command)
-    return np.array([lo[0], float(np.clip(0.0, lo[1], hi[1]))])
+    return braking_within(*input_bounds(state, config, yaw_rate_command))
+
+
+def braking_within(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The braking input inside the box (lo, hi): its lowest a, omega nearest 0."""
+    return np.array([lo[0], min(max(0.0, lo[1]), hi[1])])
 
 
 def solve_filter_qp(
@@ -166,6 +170,14 @@ def solve_filter_qp(
     return np.clip(best / scale, lo, hi)
 
 
+def clearances(config: ControllerConfig) -> tuple[float, float]:
+    """(D to other robots, D to obstacle points), m: the distances every barrier keeps
+    (analytic filter, SAPIE labels) and the MPC's avoidance rings start from."""
+    d_nb = config.safety_distance_m + config.cbf_margin_m + config.neighbour_margin_m
+    d_ob = config.obstacle_clearance_m + config.cbf_margin_m + config.obstacle_margin_m
+    return d_nb, d_ob
+
+
 def _sanitise(u_nom: np.ndarray, state: np.ndarray, config: ControllerConfig) -> np.ndarray:
     u = np.asarray(u_nom, dtype=float).reshape(-1)
     if u.shape != (2,) or not np.all(np.isfinite(u)):
@@ -191,7 +203,7 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     nv = np.asarray(obs.neighbour_velocities, dtype=float).reshape(-1, 2)
     op = np.asarray(obs.obstacle_points, dtype=float).reshape(-1, 2)
     ov = np.asarray(obs.obstacle_velocities, dtype=float).reshape(-1, 2)
-    d_nb = config.safety_distance_m + config.cbf_margin_m + config.neighbour_margin_m
+    d_nb, d_ob = clearances(config)
     if config.cbf_neighbour_either:
         # Every neighbour twice: once keeping its velocity, once braking (min of both).
         nb_pos, nb_vel = np.vstack([nb[:, :2], nb[:, :2]]), np.vstack([nv, nv])
@@ -204,7 +216,7 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     D = np.concatenate(
         [
             np.full(len(nb_pos), d_nb),
-            np.full(len(op), config.obstacle_clearance_m + config.cbf_margin_m + config.obstacle_margin_m),
+            np.full(len(op), d_ob),
         ]
     )
     coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])

@@ -698,8 +698,8 @@ def _parse_route(text: str) -> Route:
 
 
 def _entry(argv: Sequence[str] | None = None) -> int:
-    """``python -m deploy.faults relay|probe|matrix ...``: relay and probe are the helper
-    processes a cell starts inside its namespace; matrix is ``swarm bench faults``."""
+    """``python -m deploy.faults relay|probe ...``: the helper processes a cell starts
+    inside its namespace (the matrix itself is ``swarm bench faults``)."""
     parser = argparse.ArgumentParser(prog="python -m deploy.faults")
     sub = parser.add_subparsers(dest="what", required=True)
     relay = sub.add_parser("relay")
@@ -709,12 +709,6 @@ def _entry(argv: Sequence[str] | None = None) -> int:
     relay.add_argument("--seed", type=int)
     relay.add_argument("--stats", type=Path)
     relay.add_argument("--max-wall", type=float, default=3600.0, metavar="S")
-    matrix = sub.add_parser("matrix", help="the fault matrix (what `swarm bench faults` runs)")
-    matrix.add_argument("--quick", action="store_true", help="the crossing at 0/0 and 10 %% / 50 ms only")
-    matrix.add_argument("--controller", choices=("sapie", "analytic", "nominal"))
-    matrix.add_argument("--json", type=Path, metavar="OUT")
-    matrix.add_argument("--markdown", type=Path, metavar="OUT.md")
-    matrix.add_argument("--logs", type=Path, metavar="DIR")
     probe = sub.add_parser("probe")
     probe.add_argument("--connect", action="append", required=True)
     probe.add_argument("--fleet", required=True)
@@ -727,11 +721,6 @@ def _entry(argv: Sequence[str] | None = None) -> int:
         relay_main(RelayConfig(tuple(args.route), delay_s=args.delay, jitter_s=args.jitter, seed=args.seed),
                    stats_out=args.stats, max_wall_s=args.max_wall)
         return 0
-    if args.what == "matrix":
-        report = main(matrix_config(args.quick, controller=args.controller, json_out=args.json,
-                                    markdown_out=args.markdown, log_dir=args.logs))
-        print(markdown_table(report), end="")
-        return 0 if all("error" not in c for c in report["cells"]) else 1
     ok = wait_for_agents(args.connect, args.fleet, args.robots.split(","), args.config, args.timeout)
     return 0 if ok else 1
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from agent.config import ControllerConfig
 from agent.safety import Observation
+from swarmlink.bench import percentiles
 
 
 @dataclass(frozen=True)
@@ -68,12 +69,18 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
         res = filt.filter(obs[j], u_nom[j])
         times[i] = time.perf_counter() - t0
         active += res.active
-    ms = times * 1e3
+    # The onnxruntime call alone, on the buffers the last filter call packed: the share of
+    # the filter that is fixed per-call cost of the graph.
+    infer = np.empty(config.ticks)
+    for i in range(config.ticks):
+        t0 = time.perf_counter()
+        filt.model.infer()
+        infer[i] = time.perf_counter() - t0
     out = {
         "filter": "sapie",
         "ticks": config.ticks,
-        "filter_ms": {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)),
-                      "p99": float(np.percentile(ms, 99)), "max": float(ms.max())},
+        "filter_ms": percentiles(times * 1e3),
+        "inference_ms": percentiles(infer * 1e3),
         "active_fraction": active / config.ticks,
         "max_neighbours": spec.max_neighbours,
         "max_obstacle_points_offered": ctrl.max_obstacle_points,

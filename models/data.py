@@ -19,7 +19,7 @@ Label (reachability under input limits, horizon T):
   manoeuvre must clear both, as the analytic filter's ``cbf_neighbour_either``: the robot
   ahead may brake, a crossing one may not yet); obstacle points keep their velocity.
   D = safety distance + CBF margin + neighbour margin for neighbours, obstacle clearance +
-  CBF margin + obstacle margin for points (``label_clearances``).
+  CBF margin + obstacle margin for points (``agent.safety.clearances``).
   The scene is *unsafe* if any element is not avoidable (this includes any element
   already inside D), *safe* otherwise. Elements are judged one at a time, which matches
   the max-pooled network (h ~ min over elements).
@@ -37,6 +37,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from agent.config import ControllerConfig
+from agent.safety import clearances
 
 
 @dataclass(frozen=True)
@@ -273,19 +274,12 @@ def _closest_approach(own: np.ndarray, paths: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("nemsk,nemsk->nems", diff, diff).min(-1))
 
 
-def label_clearances(ctrl: ControllerConfig) -> tuple[float, float]:
-    """(D to neighbours, D to obstacle points), m: the distances the labels keep."""
-    d_nb = ctrl.safety_distance_m + ctrl.cbf_margin_m + ctrl.neighbour_margin_m
-    d_ob = ctrl.obstacle_clearance_m + ctrl.cbf_margin_m + ctrl.obstacle_margin_m
-    return d_nb, d_ob
-
-
 def label_scenes(scenes: Scenes, ctrl: ControllerConfig, lab: LabelConfig,
                  chunk: int = 512) -> Scenes:
     """Fill scenes.margin (N,) (min over elements of the best manoeuvre's worst clearance,
     m; +sensing radius when nothing is in range) and scenes.unsafe (margin < 0)."""
     n = len(scenes)
-    d_nb, d_ob = label_clearances(ctrl)
+    d_nb, d_ob = clearances(ctrl)
     steps = int(round(lab.horizon_s / lab.dt_s))
     t = np.arange(steps + 1) * lab.dt_s
     margin = np.empty(n)

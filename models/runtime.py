@@ -38,7 +38,9 @@ import numpy as np
 import onnxruntime as ort
 
 from agent.config import ControllerConfig
-from agent.safety import FilterResult, Observation, SafetyFilter, braking_input, input_bounds
+from agent import dynamics
+from agent.safety import (FilterResult, Observation, SafetyFilter, braking_input, braking_within,
+                          input_bounds)
 from models.cbf_qp import SCALAR, solve_cbf_qp
 from models.features import FeatureSpec, PackedInputs, pack_observation
 from models.metadata import (INPUT_NAMES, OUTPUT_NAMES, ModelMetadataError, check_config,
@@ -115,8 +117,12 @@ class SapieModel:
         inp.ob_pos[1] += inp.ob_pos[0]
         for rows in (inp.nb_vel, inp.nb_mask, inp.ob_vel, inp.ob_mask):
             rows[1] = rows[0]
-        self.session.run_with_iobinding(self._binding)
+        self.infer()
         return float(self._h[0]), float(self._h[1]), self._grad[1].astype(float)
+
+    def infer(self) -> None:
+        """One onnxruntime call on the bound buffers as they stand."""
+        self.session.run_with_iobinding(self._binding)
 
 
 def step_and_jacobian(state: np.ndarray, u: np.ndarray, dt: float
@@ -124,12 +130,11 @@ def step_and_jacobian(state: np.ndarray, u: np.ndarray, dt: float
     """The planning-model step (agent.dynamics.step) from ``state`` under ``u``, relative
     to the start position ((dx, dy, theta, v), world frame), and its Jacobian (4, 2)
     with respect to u = (a, omega)."""
-    theta, v = float(state[2]), float(state[3])
-    a, w = float(u[0]), float(u[1])
-    th_mid = theta + 0.5 * dt * w
+    step = dynamics.step(state, u, dt)
+    step[:2] -= state[:2]
+    th_mid = float(state[2]) + 0.5 * dt * float(u[1])
     c, s = math.cos(th_mid), math.sin(th_mid)
-    length = dt * v + 0.5 * dt * dt * a
-    step = np.array([length * c, length * s, theta + dt * w, v + dt * a])
+    length = dt * float(state[3]) + 0.5 * dt * dt * float(u[0])
     jac = np.array([[0.5 * dt * dt * c, -0.5 * dt * length * s],
                     [0.5 * dt * dt * s, 0.5 * dt * length * c],
                     [0.0, dt],
@@ -172,7 +177,7 @@ class SapieFilter(SafetyFilter):
         G = grad @ jac  # d h_{k+1} / d u at u_box
         c = self._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
         braking = h < 0.0
-        ref = np.array([lo[0], min(max(0.0, lo[1]), hi[1])]) if braking else u_box
+        ref = braking_within(lo, hi) if braking else u_box
         u, _, feasible = solve_cbf_qp(SCALAR, ref, G, c, lo, hi, cfg.filter_weight_omega)
         u = np.minimum(np.maximum(u, lo), hi)
         if not np.all(np.isfinite(u)):

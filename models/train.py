@@ -38,8 +38,9 @@ import torch
 from torch import nn
 
 from agent.config import ControllerConfig
+from agent.safety import clearances
 from models.cbf_qp import input_box, solve_cbf_qp
-from models.data import (DataConfig, Scenes, label_clearances, label_scenes, make_datasets,
+from models.data import (DataConfig, Scenes, label_scenes, make_datasets,
                          sample_scenes)
 from models.features import FeatureSpec
 from models.metadata import metadata_path, write_metadata
@@ -110,7 +111,7 @@ class TrainConfig:
 
 def feature_spec(config: TrainConfig, ctrl: ControllerConfig) -> FeatureSpec:
     """The feature spec for this controller geometry (what the labels use)."""
-    d_nb, d_ob = label_clearances(ctrl)
+    d_nb, d_ob = clearances(ctrl)
     return FeatureSpec(
         sensing_radius_m=ctrl.sensing_radius_m, fade_band_m=config.fade_band_m,
         max_neighbours=config.runtime_max_neighbours,
