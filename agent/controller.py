@@ -142,7 +142,9 @@ class Controller:
         x = x.copy()
         x[2] = float(dynamics.wrap_angle(x[2]))
         x[3] = self._planning_speed(float(x[3]))
-        valid = {k: v for k, v in neighbours.items() if k != self.robot_id and v.is_finite()}
+        # Sorted by id: the order neighbours were first heard in is timing, and sums over
+        # them in another order round differently, which a lockstep run must not see.
+        valid = {k: neighbours[k] for k in sorted(neighbours) if k != self.robot_id and neighbours[k].is_finite()}
 
         xhat, reference_now, at_goal_ref = self._nominal(x, valid, t)
         hold = xhat is None

@@ -227,7 +227,7 @@ class Agent:
         plans = {keys.parse_id(k): self._plan_for(k, tick) for k in plan_keys}
         out: dict[str, NeighbourInfo] = {}
         lost: dict[str, tuple[np.ndarray, float]] = {}
-        for key, received in self.peer_states.all_latest().items():
+        for key, received in sorted(self.peer_states.all_latest().items()):  # arrival order is timing
             rid = keys.parse_id(key)
             if rid is None or rid == self.robot_id:
                 continue

@@ -154,3 +154,29 @@ def test_measured_speed_outside_the_model_range_is_planned_from_the_bound():
         _assert_finite(out)
         assert not out.status.mpc_fallback, out.status.mpc_status
         assert cfg.v_min <= out.forward_speed <= cfg.v_max
+
+
+def test_neighbour_order_does_not_change_the_command_bit_for_bit():
+    # In lockstep the order neighbours were first heard in is timing; a command that
+    # depended on it (floating-point sums in another order) made seeded runs differ.
+    robots = (RobotSpec("a", start=(0.0, 0.0, 0.0), goal=(4.0, 0.0)),
+              RobotSpec("b", start=(1.2, 0.5, math.pi), goal=(-3.0, 0.5)),
+              RobotSpec("c", start=(1.0, -0.7, 2.5), goal=(-3.0, 2.0)),
+              RobotSpec("d", start=(1.6, 0.1, -2.8), goal=(-3.0, -2.0)))
+    sc = Scenario("crowd", robots)
+    neighbours = {
+        r.id: NeighbourInfo(state=np.array([*r.start, 0.3]), time_s=0.0,
+                                  velocity=0.3 * np.array([math.cos(r.start[2]), math.sin(r.start[2])]))
+        for r in robots[1:]
+    }
+    reordered = {k: neighbours[k] for k in ("d", "b", "c")}
+    obstacles = Obstacles(points=np.array([[0.9, 0.9], [1.1, -1.4]]), velocities=np.zeros((2, 2)))
+    for filter_name in ("sapie", "analytic"):
+        cfg = config_for_scenario(sc, {"safety_filter": filter_name})
+        outputs = []
+        for order in (neighbours, reordered):
+            ctl = Controller(cfg, "a", sc)
+            x = np.array([0.0, 0.0, 0.0, 0.4])
+            outs = [ctl.step(x, order, obstacles, 0.1 * k) for k in range(4)]
+            outputs.append([(o.forward_speed, o.yaw_rate, o.plan.tobytes()) for o in outs])
+        assert outputs[0] == outputs[1], filter_name
