@@ -266,6 +266,10 @@ class ControllerConfig:
     """The rotated nominal state is held this long, s."""
     deadlock_rotation_rad: float = 2.0 * math.pi / 3.0
     """Rotation angle of T (positive: counter-clockwise on every robot), rad."""
+    deadlock_alternate: bool = True
+    """Every second occurrence rotates by -deadlock_rotation_rad: a jam the first hand did
+    not resolve (measured: paper-scenario-2 with sapie, whose robots had passed
+    counter-clockwise into a square where each faced the next) gets the other."""
     deadlock_resolve_speed_m_s: float = 0.15
     """Moving again faster than this counts as resolved, m/s."""
     deadlock_resolve_drop: float = 0.2

@@ -44,6 +44,8 @@ class DeadlockResolver:
         self.config = config
         phi = config.deadlock_rotation_rad
         self.rotation = np.array([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]])
+        self.rotation_other_hand = self.rotation.T  # rotation by -phi
+        self._hand = self.rotation
         self.detections = 0
         self.resolutions = 0
         self._stuck_since: float | None = None
@@ -102,6 +104,11 @@ class DeadlockResolver:
                 self._stuck_since = None
                 if cfg.deadlock_resolution:
                     self._active_until = t + cfg.deadlock_hold_s
+                    # A jam that outlasted one perturbation gets the other hand next
+                    # (alternating with the count, so robots of a symmetric jam, whose
+                    # detections coincide, still turn the same way).
+                    alternate = cfg.deadlock_alternate and self.detections % 2 == 0
+                    self._hand = self.rotation_other_hand if alternate else self.rotation
                 else:
                     self._armed_from = t + cfg.deadlock_hold_s
         elif not stuck:
@@ -119,5 +126,5 @@ class DeadlockResolver:
         """x̃ = T (x̂ - x) + x for nominal states xhat (T, 4); only the position part rotates."""
         out = np.array(xhat, dtype=float, copy=True)
         err = out[:, 0:2] - np.asarray(x, dtype=float)[0:2]
-        out[:, 0:2] = err @ self.rotation.T + np.asarray(x, dtype=float)[0:2]
+        out[:, 0:2] = err @ self._hand.T + np.asarray(x, dtype=float)[0:2]
         return out

@@ -67,6 +67,7 @@ class MatrixConfig:
     out_dir: Path = Path("out/matrix")
     plots: bool = False
     cells: tuple[Cell, ...] = field(default=())
+    overrides: dict[str, str] = field(default_factory=dict)  # controller KEY=VALUE for every cell
 
     def expand(self) -> list[Cell]:
         if self.cells:
@@ -91,7 +92,7 @@ def main(config: MatrixConfig) -> list[dict]:
         try:
             report = eval_main(EvalConfig(
                 scenario=cell.scenario, params=cell.params, seed=cell.seed, controller=cell.controller,
-                deadlock_resolution=cell.deadlock_resolution, record=record,
+                deadlock_resolution=cell.deadlock_resolution, record=record, overrides=config.overrides,
             ))
         except (EvalError, ValueError) as exc:
             log.error("cell %s / %s failed: %s", cell.label, cell.controller, exc)

@@ -19,12 +19,15 @@ in closed form (models.cbf_qp; the same function training used). The continuous 
 lets a robot creep into the boundary one hold step at a time; this one does not. World
 frame, SI units; u = (a m/s^2, omega rad/s).
 
-Where the model says the robot is already unsafe (h_k < 0) the filter brakes: the braking
-input (strongest allowed deceleration, no turn) is the reference, minimally corrected so
-that h recovers (the same condition then asks h to rise by alpha dt |h_k|), so a stopped
-robot inside the unsafe set can still turn away instead of freezing. If no bounded input
-satisfies the condition, the input that makes h_{k+1} largest is used. Any non-finite
-state, nominal or model output gives the plain braking input; no NaN leaves.
+Where the model says the robot is already unsafe (h_k < 0) the learned slope is no guide:
+every training label there is "unsafe" whatever the robot does next (the margin is violated
+now), so h is flat in the input. There the exact distance barrier of the analytic filter,
+with the same clearances, takes over: it keeps the nominal input where that does not make
+the geometry worse (so a robot stopped just inside the margin walks out instead of
+freezing, which jammed paper scenario 2 for good) and brakes where nothing satisfies it.
+If no bounded input satisfies the learned condition, the input that makes h_{k+1} largest
+is used. Any non-finite state, nominal or model output gives the plain braking input; no
+NaN leaves.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import onnxruntime as ort
 
 from agent.config import ControllerConfig
 from agent import dynamics
-from agent.safety import (FilterResult, Observation, SafetyFilter, braking_input, braking_within,
+from agent.safety import (AnalyticFilter, FilterResult, Observation, SafetyFilter, braking_input,
                           input_bounds)
 from models.cbf_qp import SCALAR, solve_cbf_qp
 from models.features import FeatureSpec, PackedInputs, pack_observation
@@ -151,6 +154,7 @@ class SapieFilter(SafetyFilter):
         self.config = config
         self.model = SapieModel(config, model_path)
         self._decay = 1.0 - config.cbf_alpha * config.dt
+        self._recovery = AnalyticFilter(config)
 
     def _brake(self, state: np.ndarray, u_nom: np.ndarray, h: float) -> FilterResult:
         st = state if np.all(np.isfinite(state)) else np.zeros(4)
@@ -174,11 +178,11 @@ class SapieFilter(SafetyFilter):
         if not (math.isfinite(h) and math.isfinite(h_ahead) and np.all(np.isfinite(grad))):
             log.warning("sapie filter: non-finite model output, braking")
             return self._brake(state, u_in, -1.0)
+        if h < 0.0:
+            return self._recover(obs, u_in, h)
         G = grad @ jac  # d h_{k+1} / d u at u_box
         c = self._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
-        braking = h < 0.0
-        ref = braking_within(lo, hi) if braking else u_box
-        u, _, feasible = solve_cbf_qp(SCALAR, ref, G, c, lo, hi, cfg.filter_weight_omega)
+        u, _, feasible = solve_cbf_qp(SCALAR, u_box, G, c, lo, hi, cfg.filter_weight_omega)
         u = np.minimum(np.maximum(u, lo), hi)
         if not np.all(np.isfinite(u)):
             return self._brake(state, u_in, h)
@@ -187,10 +191,18 @@ class SapieFilter(SafetyFilter):
         return FilterResult(
             u=u,
             h=h,
-            active=bool(braking or float(np.abs(u - u_box).sum()) > 1e-9),
+            active=bool(float(np.abs(u - u_box).sum()) > 1e-9),
             correction=float(np.linalg.norm(u - u_in)),
-            braking=bool(braking),
+            braking=False,
         )
+
+    def _recover(self, obs: Observation, u_in: np.ndarray, h: float) -> FilterResult:
+        """Inside the learned unsafe set. There every label is "unsafe" whatever the robot
+        does next (the margin is already violated now), so the model's slope says nothing
+        about the way out; the exact distance barrier of the analytic filter, with the same
+        clearances, decides: it forbids getting worse and brakes when nothing satisfies it."""
+        out = self._recovery.filter(obs, u_in)
+        return FilterResult(u=out.u, h=h, active=True, correction=out.correction, braking=out.braking)
 
     def describe(self) -> dict[str, Any]:
         """Model path, seed and training summary (for logs and eval JSON)."""

@@ -224,11 +224,15 @@ def _eval_matrix(args: argparse.Namespace) -> int:
 
     if args.param:
         raise ValueError("in matrix mode give parameters per scenario as SPEC:key=value,key=value")
+    for flag, given in (("--json", args.json), ("--logs", args.logs), ("--record", args.record),
+                        ("--no-deadlock-resolution", args.no_deadlock_resolution)):
+        if given:
+            raise ValueError(f"{flag} is for one run; in matrix mode use --out (and SPEC!nodl for no deadlock resolution)")
     seeds: tuple = tuple(range(args.repeat)) if args.repeat else (args.seed,)
     controllers = tuple(args.controllers.split(",")) if args.controllers else (args.controller or "sapie",)
     rows = main(MatrixConfig(
         scenarios=tuple(args.scenario), controllers=controllers, seeds=seeds,
-        out_dir=args.out or Path("out/matrix"), plots=args.plots,
+        out_dir=args.out or Path("out/matrix"), plots=args.plots, overrides=parse_params(args.set),
     ))
     print_table(rows)
     return 0 if all("error" not in r for r in rows) else 1

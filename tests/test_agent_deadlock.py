@@ -77,3 +77,18 @@ def test_rotation_is_fixed_sense_about_the_robot():
     a = resolver.perturb(np.array([0.0, 0, 0, 0]), np.array([[1.0, 0, 0, 0]]))[0, :2]
     b = resolver.perturb(np.array([1.0, 0, 0, 0]), np.array([[0.0, 0, 0, 0]]))[0, :2]
     assert a[1] > 0 and b[1] < 0
+
+
+def test_a_jam_that_outlasts_one_perturbation_gets_the_other_hand():
+    resolver = DeadlockResolver(dataclasses.replace(CFG, deadlock_rotation_rad=math.pi / 2))
+    x, xhat = np.zeros(4), np.array([[1.0, 0.0, 0.0, 0.0]])
+    n = int(round((2 * CFG.deadlock_detect_s + CFG.deadlock_hold_s) / CFG.dt)) + 5
+    sides = []
+    for k in range(n):  # stuck throughout: a first detection, its hold, then a second one
+        if resolver.update(k * CFG.dt, 0.0, 1.0).detected:
+            sides.append(float(np.sign(resolver.perturb(x, xhat)[0, 1])))
+    assert sides == [1.0, -1.0]  # left (counter-clockwise) first, then right
+    fixed = DeadlockResolver(dataclasses.replace(CFG, deadlock_rotation_rad=math.pi / 2, deadlock_alternate=False))
+    for k in range(n):
+        fixed.update(k * CFG.dt, 0.0, 1.0)
+    assert fixed.detections == 2 and fixed.perturb(x, xhat)[0, 1] > 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agent.config import ControllerConfig
-from agent.safety import Observation, input_bounds, make_filter
+from agent.safety import Observation, clearances, input_bounds, make_filter
 from models.metadata import ModelMetadataError
 from agent.dynamics import step as planning_step
 from models.runtime import DEFAULT_MODEL_PATH, SapieFilter, step_and_jacobian
@@ -153,3 +153,23 @@ def test_does_not_creep_into_a_wall(filt, speed):
         x[3] = min(max(x[3], CTRL.v_min), CTRL.v_max)
         min_gap = min(min_gap, 2.0 - x[0])
     assert min_gap >= CTRL.obstacle_clearance_m
+
+
+@pytest.mark.parametrize("heading, leaves", [(2.5, True), (2.0, True), (0.0, False)])
+def test_inside_the_margin_a_robot_walks_out_but_never_in(filt, heading, leaves):
+    """Stopped inside the barrier's margin of a wall (h < 0) but outside the clearance: a
+    nominal that walks away is followed, so the robot leaves (braking there froze jams for
+    good); one that walks in is refused."""
+    _, d_ob = clearances(CTRL)
+    wall = np.array([[2.0, y] for y in np.linspace(-1.5, 1.5, 31)])
+    x = np.array([2.0 - 0.5 * (CTRL.obstacle_clearance_m + d_ob), 0.0, heading, 0.0])
+    first = filt.filter(_obs(x, pts=wall, pv=np.zeros_like(wall)), np.array([CTRL.a_max, 0.0]))
+    assert first.h < 0
+    gaps = []
+    for _ in range(30):
+        res = filt.filter(_obs(x, pts=wall, pv=np.zeros_like(wall)), np.array([CTRL.a_max, 0.0]))
+        x = _step(x, res.u, CTRL.dt)
+        x[3] = min(max(x[3], CTRL.v_min), CTRL.v_max)
+        gaps.append(2.0 - x[0])
+    assert min(gaps) >= CTRL.obstacle_clearance_m
+    assert (gaps[-1] > d_ob + 0.5) == leaves
