@@ -19,7 +19,7 @@ from agent import dynamics
 from agent.config import ControllerConfig
 from agent.deadlock import DeadlockResolver
 from agent.mpc import AvoidSet, MpcClf, clf_value
-from agent.neighbours import NeighbourInfo, constant_velocity, predict
+from agent.neighbours import NeighbourInfo, constant_velocity, predict, world_velocities
 from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario, rotation
 from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
@@ -344,19 +344,20 @@ class Controller:
         self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], obstacles: Obstacles | None
     ) -> Observation:
         """The filter's view: neighbours within the sensing radius, and scan obstacles."""
-        states, vels = [], []
-        for info in neighbours.values():
-            s = np.asarray(info.state, dtype=float)
-            if np.linalg.norm(s[:2] - x[:2]) <= self.config.sensing_radius_m:
-                states.append(s)
-                vels.append(info.world_velocity())
-        obs = obstacles if obstacles is not None else Obstacles()
+        infos = list(neighbours.values())
+        states = np.array([info.state for info in infos], dtype=float).reshape(-1, 4)
+        near = _within(states[:, :2] - x[:2], self.config.sensing_radius_m)
+        if obstacles is None:
+            points, velocities = _NO_POINTS, _NO_POINTS
+        else:
+            points = np.asarray(obstacles.points, dtype=float).reshape(-1, 2)
+            velocities = np.asarray(obstacles.velocities, dtype=float).reshape(-1, 2)
         return Observation(
             state=x,
-            neighbour_states=np.array(states).reshape(-1, 4),
-            neighbour_velocities=np.array(vels).reshape(-1, 2),
-            obstacle_points=np.asarray(obs.points, dtype=float).reshape(-1, 2),
-            obstacle_velocities=np.asarray(obs.velocities, dtype=float).reshape(-1, 2),
+            neighbour_states=states[near],
+            neighbour_velocities=world_velocities([infos[i] for i in near.tolist()]),
+            obstacle_points=points,
+            obstacle_velocities=velocities,
             yaw_rate_command=self._w_cmd,
         )
 
@@ -402,6 +403,22 @@ class Controller:
             reference=None,
             status=status,
         )
+
+
+# No scan obstacles (read-only: every Observation without obstacles shares it).
+_NO_POINTS = np.zeros((0, 2))
+_NO_POINTS.flags.writeable = False
+
+
+def _within(rel: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the rows of rel (N, 2) m with |rel| <= radius, decided as
+    np.linalg.norm(row) decides (a BLAS dot, which may round the last bit differently
+    from the vectorised sum: rows within a hair of the radius are checked that way)."""
+    dist = np.sqrt((rel * rel).sum(axis=1))
+    inside = dist <= radius
+    for i in np.flatnonzero(np.abs(dist - radius) <= 1e-9 * radius).tolist():
+        inside[i] = np.linalg.norm(rel[i]) <= radius
+    return np.flatnonzero(inside)
 
 
 def _finite(value: float, default: float = 0.0) -> float:

@@ -8,6 +8,7 @@ last published state.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -42,6 +43,24 @@ class NeighbourInfo:
 
     def is_finite(self) -> bool:
         return bool(np.all(np.isfinite(np.asarray(self.state, dtype=float))))
+
+
+def world_velocities(infos: Sequence[NeighbourInfo]) -> np.ndarray:
+    """(N, 2) ``info.world_velocity()`` of each info, m/s (the same numbers): those derived
+    from the state in one batch, since per-neighbour numpy calls dominate at this size."""
+    out = np.zeros((len(infos), 2))
+    derived = []
+    for i, info in enumerate(infos):
+        if info.velocity is None:
+            derived.append(i)
+        else:
+            out[i] = np.asarray(info.velocity, dtype=float).reshape(2)
+    if len(derived) < len(infos):
+        derived = sorted(set(derived) | set(np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist()))
+    if derived:
+        vel = velocity(np.array([infos[i].state for i in derived], dtype=float).reshape(-1, 4))
+        out[derived] = vel if np.isfinite(vel).all() else np.nan_to_num(vel)
+    return out
 
 
 def constant_velocity(state: np.ndarray, vel: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -49,6 +49,16 @@ class ScalarOps:
 SCALAR = ScalarOps()
 
 
+class ScalarPair(tuple):
+    """A 2-vector of plain floats that indexes like an array's last axis (``p[..., i]``),
+    so solve_cbf_qp with SCALAR does float arithmetic, not numpy-scalar arithmetic."""
+
+    __slots__ = ()
+
+    def __getitem__(self, key: Any) -> Any:
+        return tuple.__getitem__(self, key[-1] if isinstance(key, tuple) else key)
+
+
 def input_box(xp: Any, v: Any, a_min: float, a_max: float, omega_max: float,
               v_min: float, v_max: float, dt: float) -> tuple[Any, Any]:
     """(lo, hi) (..., 2): input limits, with a also limited so v + a dt stays in

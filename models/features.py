@@ -244,7 +244,7 @@ class PackedInputs:
 
     @classmethod
     def allocate(cls, spec: FeatureSpec, batch: int = 1) -> "PackedInputs":
-        """Zeroed buffers for ``batch`` rows; pack_observation fills row 0."""
+        """Zeroed buffers for ``batch`` rows (pack_observation fills them all)."""
         k, m = spec.max_neighbours, spec.max_obstacle_points
         f = np.float32
         return cls(
@@ -272,14 +272,25 @@ def _finite_or_zero(a: np.ndarray) -> np.ndarray:
 
 
 def _nearest_in_range(rel: np.ndarray, limit: int, radius: float) -> np.ndarray:
-    """Indices of finite rows of rel (N,2) strictly inside radius, nearest first, at most limit."""
-    if rel.shape[0] == 0:
-        return np.zeros(0, dtype=np.intp)
-    d2 = np.einsum("ij,ij->i", rel, rel)
-    ok = np.flatnonzero(np.isfinite(d2) & (d2 < radius * radius))
+    """Indices of finite rows of rel (N,2) strictly inside radius, at most limit (the
+    nearest; in argpartition's order, not sorted)."""
+    d2 = (rel * rel).sum(axis=1)
+    ok = (d2 < radius * radius).nonzero()[0]  # NaN and inf compare False: dropped
     if ok.size > limit:
         ok = ok[np.argpartition(d2[ok], limit - 1)[:limit]]
     return ok
+
+
+def _fill(buf: np.ndarray, rows: np.ndarray) -> None:
+    """buf[b, :n] = rows for every batch row b, buf[b, n:] = 0 (the padded slots)."""
+    n = rows.shape[0]
+    buf[:, :n] = rows
+    buf[:, n:] = 0.0
+
+
+def _fill_mask(buf: np.ndarray, n: int) -> None:
+    buf[:, :n] = 1.0
+    buf[:, n:] = 0.0
 
 
 def pack_observation(
@@ -291,41 +302,34 @@ def pack_observation(
     obstacle_points: np.ndarray,
     obstacle_velocities: np.ndarray,
 ) -> tuple[int, int]:
-    """Fill ``out`` from world-frame arrays; returns (neighbours used, points used).
+    """Fill every batch row of ``out`` from world-frame arrays; returns (neighbours used,
+    points used). (The run-time filter then moves row 1 one step ahead.)
 
     Elements outside the sensing radius are dropped (their features would be neutral
     anyway); if more remain than there are slots, the nearest are kept. Non-finite
     element rows are dropped, non-finite velocities read as 0. Positions are made
     relative to the robot in float64 before the float32 cast.
     """
-    p = state[:2]
     nb = np.asarray(neighbour_states, dtype=float).reshape(-1, 4)
     nv = np.asarray(neighbour_velocities, dtype=float).reshape(-1, 2)
     op = np.asarray(obstacle_points, dtype=float).reshape(-1, 2)
     ov = np.asarray(obstacle_velocities, dtype=float).reshape(-1, 2)
-    out.state[0, 0] = 0.0
-    out.state[0, 1] = 0.0
-    out.state[0, 2] = state[2]
-    out.state[0, 3] = state[3]
+    out.state[:] = (0.0, 0.0, state[2], state[3])
     r = spec.sensing_radius_m
-    nb_rel = nb[:, :2] - p
-    keep = _nearest_in_range(nb_rel, spec.max_neighbours, r)
-    keep = keep[np.all(np.isfinite(nb[keep, 2:]), axis=1)]
-    k = keep.size
-    out.nb_state[0, :k, :2] = nb_rel[keep]
-    out.nb_state[0, :k, 2:] = nb[keep, 2:]
-    out.nb_state[0, k:] = 0.0
-    out.nb_vel[0, :k] = _finite_or_zero(nv[keep])
-    out.nb_vel[0, k:] = 0.0
-    out.nb_mask[0, :k] = 1.0
-    out.nb_mask[0, k:] = 0.0
-    ob_rel = op - p
-    keep = _nearest_in_range(ob_rel, spec.max_obstacle_points, r)
-    m = keep.size
-    out.ob_pos[0, :m] = ob_rel[keep]
-    out.ob_pos[0, m:] = 0.0
-    out.ob_vel[0, :m] = _finite_or_zero(ov[keep])
-    out.ob_vel[0, m:] = 0.0
-    out.ob_mask[0, :m] = 1.0
-    out.ob_mask[0, m:] = 0.0
-    return k, m
+    # One subtraction for the whole neighbour row: theta - 0.0 and v - 0.0 are exact.
+    origin = np.array([state[0], state[1], 0.0, 0.0])
+    nb_rel = nb - origin
+    keep = _nearest_in_range(nb_rel[:, :2], spec.max_neighbours, r)
+    rows = nb_rel[keep]
+    ok = np.isfinite(rows).all(axis=1)  # heading and speed too
+    if not ok.all():
+        keep, rows = keep[ok], rows[ok]
+    _fill(out.nb_state, rows)
+    _fill(out.nb_vel, _finite_or_zero(nv[keep]))
+    _fill_mask(out.nb_mask, keep.size)
+    ob_rel = op - origin[:2]
+    keep_ob = _nearest_in_range(ob_rel, spec.max_obstacle_points, r)
+    _fill(out.ob_pos, ob_rel[keep_ob])
+    _fill(out.ob_vel, _finite_or_zero(ov[keep_ob]))
+    _fill_mask(out.ob_mask, keep_ob.size)
+    return keep.size, keep_ob.size

@@ -29,10 +29,11 @@ state, nominal or model output gives the plain braking input; no NaN leaves.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import onnxruntime as ort
@@ -41,7 +42,7 @@ from agent.config import ControllerConfig
 from agent import dynamics
 from agent.safety import (FilterResult, Observation, SafetyFilter, braking_input, braking_within,
                           input_bounds)
-from models.cbf_qp import SCALAR, solve_cbf_qp
+from models.cbf_qp import SCALAR, ScalarPair, solve_cbf_qp
 from models.features import FeatureSpec, PackedInputs, pack_observation
 from models.metadata import (INPUT_NAMES, OUTPUT_NAMES, ModelMetadataError, check_config,
                              check_model_file, metadata_path, read_metadata)
@@ -51,8 +52,15 @@ log = logging.getLogger(__name__)
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "trained" / "sapie_cbf.onnx"
 
 
-def _session(path: Path) -> ort.InferenceSession:
-    """Single-threaded, sequential, fully optimised CPU session (latency over throughput)."""
+@functools.lru_cache(maxsize=8)
+def _session(path: Path, sha256: str) -> ort.InferenceSession:
+    """Single-threaded, sequential, fully optimised CPU session (latency over throughput).
+
+    One per model file (``sha256``: its checked hash, for a file rewritten in place) per
+    process: every filter in a process (the planning sim and the control benchmark run
+    several robots) binds its own buffers to it, so one copy of the weights, their
+    prepacked forms and the graph's scratch memory stays in cache, not one per robot.
+    A session may be run by several callers; each SapieModel has its own IOBinding."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -74,7 +82,7 @@ class SapieModel:
         for warning in check_config(self.metadata, config):
             log.warning("SAPIE-CBF model %s: %s", path.name, warning)
         self.spec = FeatureSpec.from_dict(self.metadata["features"])
-        self.session = _session(path)
+        self.session = _session(path, self.metadata["model_sha256"])
         names = tuple(i.name for i in self.session.get_inputs())
         outs = tuple(o.name for o in self.session.get_outputs())
         if names != INPUT_NAMES or outs != OUTPUT_NAMES:
@@ -109,14 +117,12 @@ class SapieModel:
         self.last_counts = pack_observation(
             self.spec, inp, state, obs.neighbour_states, obs.neighbour_velocities,
             obs.obstacle_points, obs.obstacle_velocities)
+        # pack filled both rows with the observation now; move row 1 one step ahead (float32).
         inp.state[1] = step
         np.multiply(inp.nb_vel[0], dt, out=inp.nb_state[1, :, :2])
         inp.nb_state[1, :, :2] += inp.nb_state[0, :, :2]
-        inp.nb_state[1, :, 2:] = inp.nb_state[0, :, 2:]
         np.multiply(inp.ob_vel[0], dt, out=inp.ob_pos[1])
         inp.ob_pos[1] += inp.ob_pos[0]
-        for rows in (inp.nb_vel, inp.nb_mask, inp.ob_vel, inp.ob_mask):
-            rows[1] = rows[0]
         self.infer()
         return float(self._h[0]), float(self._h[1]), self._grad[1].astype(float)
 
@@ -125,7 +131,12 @@ class SapieModel:
         self.session.run_with_iobinding(self._binding)
 
 
-def step_and_jacobian(state: np.ndarray, u: np.ndarray, dt: float
+def _all_finite(a: np.ndarray) -> bool:
+    """np.all(np.isfinite(a)) for a small array, without numpy's per-call cost."""
+    return all(map(math.isfinite, a.tolist()))
+
+
+def step_and_jacobian(state: np.ndarray, u: Sequence[float], dt: float
                       ) -> tuple[np.ndarray, np.ndarray]:
     """The planning-model step (agent.dynamics.step) from ``state`` under ``u``, relative
     to the start position ((dx, dy, theta, v), world frame), and its Jacobian (4, 2)
@@ -159,35 +170,45 @@ class SapieFilter(SafetyFilter):
         return FilterResult(u=u, h=h, active=True, correction=corr, braking=True)
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
+        # 2-vectors as plain floats where the maths is scalar (numpy's per-call cost
+        # dominates at this size); products that numpy does with BLAS (G, c, the
+        # correction norm) stay numpy, so every number is the same as before.
         cfg = self.config
         state = np.asarray(obs.state, dtype=float).reshape(-1)
         u_in = np.asarray(u_nom, dtype=float).reshape(-1)
-        if state.shape != (4,) or not np.all(np.isfinite(state)):
+        if state.shape != (4,) or not _all_finite(state):
             log.warning("sapie filter: non-finite state, braking")
             return self._brake(np.zeros(4), np.zeros(2), -1.0)
-        if u_in.shape != (2,) or not np.all(np.isfinite(u_in)):
+        if u_in.shape != (2,) or not _all_finite(u_in):
             u_in = braking_input(state, cfg)
         lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
-        u_box = np.minimum(np.maximum(u_in, lo), hi)
-        step, jac = step_and_jacobian(state, u_box, cfg.dt)
+        lo_f, hi_f = ScalarPair(lo.tolist()), ScalarPair(hi.tolist())
+        (a_lo, w_lo), (a_hi, w_hi) = lo_f, hi_f
+        a_in, w_in = u_in.tolist()
+        a_box, w_box = min(max(a_in, a_lo), a_hi), min(max(w_in, w_lo), w_hi)
+        u_box = np.array((a_box, w_box))
+        step, jac = step_and_jacobian(state, (a_box, w_box), cfg.dt)
         h, h_ahead, grad = self.model.evaluate(obs, step, cfg.dt)
-        if not (math.isfinite(h) and math.isfinite(h_ahead) and np.all(np.isfinite(grad))):
+        if not (math.isfinite(h) and math.isfinite(h_ahead) and _all_finite(grad)):
             log.warning("sapie filter: non-finite model output, braking")
             return self._brake(state, u_in, -1.0)
         G = grad @ jac  # d h_{k+1} / d u at u_box
         c = self._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
         braking = h < 0.0
-        ref = braking_within(lo, hi) if braking else u_box
-        u, _, feasible = solve_cbf_qp(SCALAR, ref, G, c, lo, hi, cfg.filter_weight_omega)
-        u = np.minimum(np.maximum(u, lo), hi)
-        if not np.all(np.isfinite(u)):
+        ref = ScalarPair(braking_within(lo_f, hi_f).tolist()) if braking else ScalarPair((a_box, w_box))
+        u, _, feasible = solve_cbf_qp(SCALAR, ref, ScalarPair(G.tolist()), c, lo_f, hi_f,
+                                      cfg.filter_weight_omega)
+        a, w = u.tolist()
+        a, w = min(max(a, a_lo), a_hi), min(max(w, w_lo), w_hi)
+        if not (math.isfinite(a) and math.isfinite(w)):
             return self._brake(state, u_in, h)
         if not feasible:
             log.debug("sapie filter: CBF condition infeasible in the input box (h=%.3g)", h)
+        u = np.array((a, w))
         return FilterResult(
             u=u,
             h=h,
-            active=bool(braking or float(np.abs(u - u_box).sum()) > 1e-9),
+            active=bool(braking or abs(a - a_box) + abs(w - w_box) > 1e-9),
             correction=float(np.linalg.norm(u - u_in)),
             braking=bool(braking),
         )

@@ -180,3 +180,45 @@ def test_neighbour_order_does_not_change_the_command_bit_for_bit():
             outs = [ctl.step(x, order, obstacles, 0.1 * k) for k in range(4)]
             outputs.append([(o.forward_speed, o.yaw_rate, o.plan.tobytes()) for o in outs])
         assert outputs[0] == outputs[1], filter_name
+
+
+def _reference_observation(ctl, x, neighbours, obstacles):
+    """Controller._observation as it was before it was vectorised (one neighbour at a time)."""
+    states, vels = [], []
+    for info in neighbours.values():
+        s = np.asarray(info.state, dtype=float)
+        if np.linalg.norm(s[:2] - x[:2]) <= ctl.config.sensing_radius_m:
+            states.append(s)
+            vels.append(info.world_velocity())
+    obs = obstacles if obstacles is not None else Obstacles()
+    return (np.array(states).reshape(-1, 4), np.array(vels).reshape(-1, 2),
+            np.asarray(obs.points, dtype=float).reshape(-1, 2),
+            np.asarray(obs.velocities, dtype=float).reshape(-1, 2))
+
+
+def test_observation_matches_the_reference_bit_for_bit():
+    sc = _goal_scenario()
+    ctl = Controller(config_for_scenario(sc, {"safety_filter": "nominal"}), "a", sc)
+    r = ctl.config.sensing_radius_m
+    rng = np.random.default_rng(5)
+    for i in range(300):
+        x = np.array([*rng.normal(0, 3, 2), rng.uniform(-3, 3), rng.uniform(0, 0.8)])
+        neighbours = {}
+        for j in range(int(rng.integers(0, 9))):
+            ang = rng.uniform(-np.pi, np.pi)
+            # some exactly at the radius as float arithmetic sees it, where the last bit decides
+            d = r if rng.random() < 0.3 else rng.uniform(0, 2 * r)
+            state = np.array([x[0] + d * math.cos(ang), x[1] + d * math.sin(ang),
+                              rng.uniform(-3, 3), rng.uniform(-0.2, 0.8)])
+            choice = rng.integers(3)
+            vel = None if choice == 0 else rng.normal(0, 0.5, 2)
+            if choice == 2:
+                vel[rng.integers(2)] = np.nan
+            neighbours[f"n{j}"] = NeighbourInfo(state=state, time_s=0.0, velocity=vel)
+        n_pts = int(rng.integers(0, 6))
+        obstacles = None if i % 4 == 0 else Obstacles(rng.normal(0, 3, (n_pts, 2)), np.zeros((n_pts, 2)))
+        obs = ctl._observation(x, neighbours, obstacles)
+        want = _reference_observation(ctl, x, neighbours, obstacles)
+        got = (obs.neighbour_states, obs.neighbour_velocities, obs.obstacle_points, obs.obstacle_velocities)
+        for g, w in zip(got, want):
+            assert g.shape == w.shape and np.array_equal(g, w), i

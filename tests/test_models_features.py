@@ -103,3 +103,56 @@ def test_spec_round_trip():
     assert FeatureSpec.from_dict(SPEC.to_dict()) == SPEC
     with pytest.raises(ValueError):
         FeatureSpec(fade_band_m=0.0)
+
+
+def _reference_pack(spec, out, state, nb, nv, op, ov):
+    """pack_observation as it was before it was vectorised (row 0 only): the reference
+    the faster one must match bit for bit."""
+    p = state[:2]
+
+    def nearest(rel, limit):
+        d2 = np.einsum("ij,ij->i", rel, rel)
+        ok = np.flatnonzero(np.isfinite(d2) & (d2 < spec.sensing_radius_m ** 2))
+        return ok[np.argpartition(d2[ok], limit - 1)[:limit]] if ok.size > limit else ok
+
+    out.state[0] = (0.0, 0.0, state[2], state[3])
+    nb_rel = nb[:, :2] - p
+    keep = nearest(nb_rel, spec.max_neighbours)
+    keep = keep[np.all(np.isfinite(nb[keep, 2:]), axis=1)]
+    k = keep.size
+    out.nb_state[0] = 0.0
+    out.nb_state[0, :k, :2], out.nb_state[0, :k, 2:] = nb_rel[keep], nb[keep, 2:]
+    out.nb_vel[0] = 0.0
+    out.nb_vel[0, :k] = np.where(np.isfinite(nv[keep]), nv[keep], 0.0)
+    out.nb_mask[0] = 0.0
+    out.nb_mask[0, :k] = 1.0
+    keep = nearest(op - p, spec.max_obstacle_points)
+    m = keep.size
+    out.ob_pos[0] = 0.0
+    out.ob_pos[0, :m] = (op - p)[keep]
+    out.ob_vel[0] = 0.0
+    out.ob_vel[0, :m] = np.where(np.isfinite(ov[keep]), ov[keep], 0.0)
+    out.ob_mask[0] = 0.0
+    out.ob_mask[0, :m] = 1.0
+    return k, m
+
+
+def test_pack_matches_the_reference_bit_for_bit_in_every_row():
+    spec = FeatureSpec(max_neighbours=5, max_obstacle_points=9)
+    rng = np.random.default_rng(3)
+    got, want = PackedInputs.allocate(spec, batch=2), PackedInputs.allocate(spec, batch=1)
+    for i in range(300):
+        state = np.array([*rng.normal(0, 5, 2), rng.uniform(-4, 4), rng.uniform(0, 0.8)])
+        n_nb, n_ob = int(rng.integers(0, 12)), int(rng.integers(0, 25))
+        nb = np.hstack([state[:2] + rng.uniform(-4, 4, (n_nb, 2)), rng.uniform(-4, 4, (n_nb, 2))])
+        nv = rng.normal(0, 0.5, (n_nb, 2))
+        op = state[:2] + rng.uniform(-4, 4, (n_ob, 2))
+        ov = rng.normal(0, 0.2, (n_ob, 2))
+        for a in (nb, nv, op, ov):  # now and then a NaN or an inf anywhere
+            if a.size and rng.random() < 0.3:
+                a.flat[rng.integers(a.size)] = rng.choice([np.nan, np.inf, -np.inf])
+        counts = pack_observation(spec, got, state, nb, nv, op, ov)
+        assert counts == _reference_pack(spec, want, state, nb, nv, op, ov)
+        for name, buf in got.feeds().items():
+            for row in buf:  # both rows hold the observation now
+                assert np.array_equal(row, getattr(want, name)[0]), (i, name)

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from agent.config import ControllerConfig
-from agent.safety import Observation, input_bounds, make_filter
+from agent.safety import Observation, braking_within, input_bounds, make_filter
 from models.metadata import ModelMetadataError
 from agent.dynamics import step as planning_step
+from models.cbf_qp import SCALAR, solve_cbf_qp
 from models.runtime import DEFAULT_MODEL_PATH, SapieFilter, step_and_jacobian
 
 CTRL = ControllerConfig()
@@ -153,3 +154,49 @@ def test_does_not_creep_into_a_wall(filt, speed):
         x[3] = min(max(x[3], CTRL.v_min), CTRL.v_max)
         min_gap = min(min_gap, 2.0 - x[0])
     assert min_gap >= CTRL.obstacle_clearance_m
+
+
+def _random_obs(rng):
+    state = np.array([*rng.normal(0, 2, 2), rng.uniform(-4, 4), rng.uniform(0, 0.8)])
+    nb = state[:2] + rng.uniform(-2.5, 2.5, (rng.integers(0, 6), 2))
+    nb = np.hstack([nb, rng.uniform(-3, 3, (len(nb), 1)), rng.uniform(0, 0.8, (len(nb), 1))])
+    pts = state[:2] + rng.uniform(-3, 3, (rng.integers(0, 50), 2))
+    return _obs(state, nb, rng.normal(0, 0.5, (len(nb), 2)), pts, rng.normal(0, 0.1, pts.shape))
+
+
+def _reference_filter(filt, obs, u_nom):
+    """SapieFilter.filter's maths in its former all-numpy form (finite inputs)."""
+    cfg = filt.config
+    state = np.asarray(obs.state, dtype=float)
+    lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
+    u_box = np.minimum(np.maximum(u_nom, lo), hi)
+    step, jac = step_and_jacobian(state, u_box, cfg.dt)
+    h, h_ahead, grad = filt.model.evaluate(obs, step, cfg.dt)
+    G = grad @ jac
+    c = filt._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
+    ref = braking_within(lo, hi) if h < 0.0 else u_box
+    u, _, _ = solve_cbf_qp(SCALAR, ref, G, c, lo, hi, cfg.filter_weight_omega)
+    u = np.minimum(np.maximum(u, lo), hi)
+    return (u.tolist(), h, bool(h < 0.0 or float(np.abs(u - u_box).sum()) > 1e-9),
+            float(np.linalg.norm(u - u_nom)))
+
+
+def test_filter_matches_the_numpy_reference_bit_for_bit(filt):
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        obs, u_nom = _random_obs(rng), rng.uniform(-2, 2, 2)
+        res = filt.filter(obs, u_nom)
+        assert (res.u.tolist(), res.h, res.active, res.correction) == _reference_filter(filt, obs, u_nom)
+
+
+def test_filters_sharing_a_session_do_not_disturb_each_other():
+    a, b = SapieFilter(CTRL), SapieFilter(CTRL)
+    assert a.model.session is b.model.session  # one session per model file per process
+    rng = np.random.default_rng(8)
+    cases = [(_random_obs(rng), rng.uniform(-2, 2, 2)) for _ in range(40)]
+    c = SapieFilter(CTRL)
+    alone = [c.filter(o, u) for o, u in cases]
+    # a and b interleaved, each with its own bound buffers
+    mixed = [(a if i % 2 else b).filter(o, u) for i, (o, u) in enumerate(cases)]
+    for x, y in zip(alone, mixed):
+        assert x.u.tolist() == y.u.tolist() and x.h == y.h
