@@ -9,6 +9,7 @@ speed m/s, yaw rate rad/s), integrated from the filtered plan's first input.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Mapping
@@ -355,7 +356,7 @@ class Controller:
         return Observation(
             state=x,
             neighbour_states=states[near],
-            neighbour_velocities=world_velocities([infos[i] for i in near.tolist()]),
+            neighbour_velocities=world_velocities([infos[i] for i in near]),
             obstacle_points=points,
             obstacle_velocities=velocities,
             yaw_rate_command=self._w_cmd,
@@ -410,15 +411,19 @@ _NO_POINTS = np.zeros((0, 2))
 _NO_POINTS.flags.writeable = False
 
 
-def _within(rel: np.ndarray, radius: float) -> np.ndarray:
+def _within(rel: np.ndarray, radius: float) -> list[int]:
     """Indices of the rows of rel (N, 2) m with |rel| <= radius, decided as
-    np.linalg.norm(row) decides (a BLAS dot, which may round the last bit differently
-    from the vectorised sum: rows within a hair of the radius are checked that way)."""
-    dist = np.sqrt((rel * rel).sum(axis=1))
-    inside = dist <= radius
-    for i in np.flatnonzero(np.abs(dist - radius) <= 1e-9 * radius).tolist():
-        inside[i] = np.linalg.norm(rel[i]) <= radius
-    return np.flatnonzero(inside)
+    np.linalg.norm(row) decides: plain floats (a few neighbours: numpy's per-call cost
+    dominates), and rows within a hair of the radius by np.linalg.norm itself (a BLAS dot,
+    which may round the last bit differently)."""
+    near = []
+    for i, (dx, dy) in enumerate(rel.tolist()):
+        dist = math.sqrt(dx * dx + dy * dy)
+        if abs(dist - radius) <= 1e-9 * radius:
+            dist = float(np.linalg.norm(rel[i]))
+        if dist <= radius:
+            near.append(i)
+    return near
 
 
 def _finite(value: float, default: float = 0.0) -> float:

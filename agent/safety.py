@@ -204,25 +204,25 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     op = np.asarray(obs.obstacle_points, dtype=float).reshape(-1, 2)
     ov = np.asarray(obs.obstacle_velocities, dtype=float).reshape(-1, 2)
     d_nb, d_ob = clearances(config)
+    n = len(nb)
+    # Every neighbour twice with cbf_neighbour_either: once keeping its velocity, once
+    # braking (min of both). One concatenation each: numpy's per-call cost dominates.
+    copies = 2 if config.cbf_neighbour_either else 1
+    pos = np.concatenate([nb[:, :2]] * copies + [op])
+    vel = np.concatenate([nv] * copies + [ov])
+    D = np.full(len(pos), d_ob)
+    D[: copies * n] = d_nb
+    coop = np.zeros(len(pos), dtype=bool)
     if config.cbf_neighbour_either:
-        # Every neighbour twice: once keeping its velocity, once braking (min of both).
-        nb_pos, nb_vel = np.vstack([nb[:, :2], nb[:, :2]]), np.vstack([nv, nv])
-        nb_coop = np.concatenate([np.zeros(len(nb), dtype=bool), np.ones(len(nb), dtype=bool)])
+        coop[n : 2 * n] = True
     else:
-        nb_pos, nb_vel = nb[:, :2], nv
-        nb_coop = np.full(len(nb), config.cbf_neighbour_braking)
-    pos = np.vstack([nb_pos, op])
-    vel = np.vstack([nb_vel, ov])
-    D = np.concatenate(
-        [
-            np.full(len(nb_pos), d_nb),
-            np.full(len(op), d_ob),
-        ]
-    )
-    coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
+        coop[:n] = config.cbf_neighbour_braking
     vel = np.where(np.isfinite(vel), vel, 0.0)
-    keep = np.all(np.isfinite(pos), axis=1)
-    keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
+    finite = np.isfinite(pos)
+    keep = finite.all(axis=1)
+    keep &= np.linalg.norm(np.where(finite, pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
+    if keep.all():
+        return Others(pos, vel, D, coop)
     return Others(pos[keep], vel[keep], D[keep], coop[keep])
 
 

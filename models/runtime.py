@@ -131,12 +131,12 @@ class SapieModel:
         self.session.run_with_iobinding(self._binding)
 
 
-def _all_finite(a: np.ndarray) -> bool:
-    """np.all(np.isfinite(a)) for a small array, without numpy's per-call cost."""
-    return all(map(math.isfinite, a.tolist()))
+def _all_finite(values: Sequence[float]) -> bool:
+    """np.all(np.isfinite(values)) for a few plain floats, without numpy's per-call cost."""
+    return all(map(math.isfinite, values))
 
 
-def step_and_jacobian(state: np.ndarray, u: Sequence[float], dt: float
+def step_and_jacobian(state: Sequence[float], u: Sequence[float], dt: float
                       ) -> tuple[np.ndarray, np.ndarray]:
     """The planning-model step (agent.dynamics.step) from ``state`` under ``u``, relative
     to the start position ((dx, dy, theta, v), world frame), and its Jacobian (4, 2)
@@ -176,20 +176,21 @@ class SapieFilter(SafetyFilter):
         cfg = self.config
         state = np.asarray(obs.state, dtype=float).reshape(-1)
         u_in = np.asarray(u_nom, dtype=float).reshape(-1)
-        if state.shape != (4,) or not _all_finite(state):
+        s = state.tolist()
+        if len(s) != 4 or not _all_finite(s):
             log.warning("sapie filter: non-finite state, braking")
             return self._brake(np.zeros(4), np.zeros(2), -1.0)
-        if u_in.shape != (2,) or not _all_finite(u_in):
+        if u_in.shape != (2,) or not _all_finite(u_in.tolist()):
             u_in = braking_input(state, cfg)
-        lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
+        lo, hi = input_bounds(s, cfg, obs.yaw_rate_command)
         lo_f, hi_f = ScalarPair(lo.tolist()), ScalarPair(hi.tolist())
         (a_lo, w_lo), (a_hi, w_hi) = lo_f, hi_f
         a_in, w_in = u_in.tolist()
         a_box, w_box = min(max(a_in, a_lo), a_hi), min(max(w_in, w_lo), w_hi)
         u_box = np.array((a_box, w_box))
-        step, jac = step_and_jacobian(state, (a_box, w_box), cfg.dt)
+        step, jac = step_and_jacobian(s, (a_box, w_box), cfg.dt)
         h, h_ahead, grad = self.model.evaluate(obs, step, cfg.dt)
-        if not (math.isfinite(h) and math.isfinite(h_ahead) and _all_finite(grad)):
+        if not (math.isfinite(h) and math.isfinite(h_ahead) and _all_finite(grad.tolist())):
             log.warning("sapie filter: non-finite model output, braking")
             return self._brake(state, u_in, -1.0)
         G = grad @ jac  # d h_{k+1} / d u at u_box

@@ -12,6 +12,8 @@ from agent.safety import (
     Observation,
     SafetyFilter,
     barrier_now,
+    clearances,
+    gather_others,
     input_bounds,
     make_filter,
     solve_filter_qp,
@@ -164,3 +166,44 @@ def test_filter_contract_is_frozen():
     res = make_filter("analytic", CFG).filter(_obs([0, 0, 0, 0.0]), np.zeros(2))
     with pytest.raises(dataclasses.FrozenInstanceError):
         res.h = 1.0  # type: ignore[misc]
+
+
+def _reference_others(obs, config):
+    """gather_others as it was before it was vectorised further (the bit-for-bit reference)."""
+    state = np.asarray(obs.state, dtype=float)
+    nb, nv = obs.neighbour_states.reshape(-1, 4), obs.neighbour_velocities.reshape(-1, 2)
+    op, ov = obs.obstacle_points.reshape(-1, 2), obs.obstacle_velocities.reshape(-1, 2)
+    d_nb, d_ob = clearances(config)
+    if config.cbf_neighbour_either:
+        nb_pos, nb_vel = np.vstack([nb[:, :2], nb[:, :2]]), np.vstack([nv, nv])
+        nb_coop = np.concatenate([np.zeros(len(nb), dtype=bool), np.ones(len(nb), dtype=bool)])
+    else:
+        nb_pos, nb_vel = nb[:, :2], nv
+        nb_coop = np.full(len(nb), config.cbf_neighbour_braking)
+    pos, vel = np.vstack([nb_pos, op]), np.vstack([nb_vel, ov])
+    D = np.concatenate([np.full(len(nb_pos), d_nb), np.full(len(op), d_ob)])
+    coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
+    vel = np.where(np.isfinite(vel), vel, 0.0)
+    keep = np.all(np.isfinite(pos), axis=1)
+    keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
+    return pos[keep], vel[keep], D[keep], coop[keep]
+
+
+@pytest.mark.parametrize("either,braking", [(True, False), (False, False), (False, True)])
+def test_gather_others_matches_the_reference_bit_for_bit(either, braking):
+    cfg = dataclasses.replace(CFG, cbf_neighbour_either=either, cbf_neighbour_braking=braking)
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        state = np.array([*rng.normal(0, 2, 2), rng.uniform(-3, 3), rng.uniform(0, 0.8)])
+        n_nb, n_ob = int(rng.integers(0, 6)), int(rng.integers(0, 20))
+        nb = np.hstack([state[:2] + rng.uniform(-4, 4, (n_nb, 2)), rng.uniform(-3, 3, (n_nb, 2))])
+        op = state[:2] + rng.uniform(-4, 4, (n_ob, 2))
+        nv, ov = rng.normal(0, 0.5, (n_nb, 2)), rng.normal(0, 0.2, (n_ob, 2))
+        for a in (nb, nv, op, ov):
+            if a.size and rng.random() < 0.3:
+                a.flat[rng.integers(a.size)] = rng.choice([np.nan, np.inf])
+        obs = Observation(state=state, neighbour_states=nb, neighbour_velocities=nv,
+                          obstacle_points=op, obstacle_velocities=ov)
+        got = gather_others(obs, cfg)
+        for g, w in zip((got.pos, got.vel, got.D, got.cooperative), _reference_others(obs, cfg)):
+            assert g.dtype == w.dtype and np.array_equal(g, w)
