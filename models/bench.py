@@ -1,8 +1,9 @@
 """Latency benchmark of the SAPIE-CBF filter (``python3 -m models.bench [--json OUT]``).
 
-Times ``SapieFilter.filter`` (packing + one onnxruntime call + the closed-form QP) on
-random observations drawn like the training scenes but with up to the run-time slot
-counts, and writes {p50, p95, p99, max} in ms. A benchmark, never a test assertion.
+Times ``SapieFilter.filter`` (packing + one onnxruntime call + the closed-form QP, and in
+the learned unsafe set the analytic barrier's recovery) on random observations drawn like
+the training scenes but with up to the run-time slot counts, and writes {p50, p95, p99,
+max} in ms, overall and split by h >= 0 / h < 0. A benchmark, never a test assertion.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
     for i in range(config.warmup):
         filt.filter(obs[i % len(obs)], u_nom[i % len(obs)])
     times = np.empty(config.ticks)
+    unsafe = np.zeros(config.ticks, dtype=bool)
     active = 0
     for i in range(config.ticks):
         j = i % len(obs)
@@ -69,6 +71,7 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
         res = filt.filter(obs[j], u_nom[j])
         times[i] = time.perf_counter() - t0
         active += res.active
+        unsafe[i] = res.h < 0.0
     # The onnxruntime call alone, on the buffers the last filter call packed: the share of
     # the filter that is fixed per-call cost of the graph.
     infer = np.empty(config.ticks)
@@ -81,6 +84,11 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
         "ticks": config.ticks,
         "filter_ms": percentiles(times * 1e3),
         "inference_ms": percentiles(infer * 1e3),
+        # h >= 0: the learned condition's QP; h < 0: the analytic barrier's recovery on top
+        # (the scenes are drawn like the training set, about half of them unsafe).
+        "filter_safe_ms": percentiles(times[~unsafe] * 1e3) if (~unsafe).any() else None,
+        "filter_unsafe_ms": percentiles(times[unsafe] * 1e3) if unsafe.any() else None,
+        "unsafe_fraction": float(unsafe.mean()),
         "active_fraction": active / config.ticks,
         "max_neighbours": spec.max_neighbours,
         "max_obstacle_points_offered": ctrl.max_obstacle_points,

@@ -225,3 +225,15 @@ def test_filters_sharing_a_session_do_not_disturb_each_other():
     mixed = [(a if i % 2 else b).filter(o, u) for i, (o, u) in enumerate(cases)]
     for x, y in zip(alone, mixed):
         assert x.u.tolist() == y.u.tolist() and x.h == y.h
+
+
+def test_filter_bench_splits_safe_and_unsafe_calls(tmp_path):
+    from models.bench import BenchConfig, main as bench_main
+
+    out = tmp_path / "filter.json"
+    report = bench_main(BenchConfig(ticks=120, warmup=5, json_out=out))
+    assert 0.0 < report["unsafe_fraction"] < 1.0  # drawn like the training scenes: both kinds
+    for key in ("filter_ms", "filter_safe_ms", "filter_unsafe_ms", "inference_ms"):
+        stats = report[key]
+        assert 0 < stats["p50"] <= stats["p99"] <= stats["max"]
+    assert out.exists()
