@@ -265,11 +265,12 @@ class ControllerConfig:
     deadlock_hold_s: float = 4.0
     """The rotated nominal state is held this long, s."""
     deadlock_rotation_rad: float = 2.0 * math.pi / 3.0
-    """Rotation angle of T (positive: counter-clockwise on every robot), rad."""
+    """Rotation angle of T (positive: counter-clockwise, the same on every robot), rad."""
     deadlock_alternate: bool = True
-    """Every second occurrence rotates by -deadlock_rotation_rad: a jam the first hand did
-    not resolve (measured: paper-scenario-2 with sapie, whose robots had passed
-    counter-clockwise into a square where each faced the next) gets the other."""
+    """A jam that outlasts its perturbation (detected again right after the hold) is
+    rotated by -deadlock_rotation_rad, then the first hand again: paper-scenario-2 with
+    sapie, whose robots had passed counter-clockwise into a square where each faced the
+    next, is opened by the second hand, not the first. A new jam starts with the first."""
     deadlock_resolve_speed_m_s: float = 0.15
     """Moving again faster than this counts as resolved, m/s."""
     deadlock_resolve_drop: float = 0.2

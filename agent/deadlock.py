@@ -11,7 +11,9 @@ Resolution: the nominal state is replaced by x̃ = T (x̂ - x) + x, T rotating t
 error by ``deadlock_rotation_rad`` in the same sense on every robot (so a symmetric jam
 breaks: every robot sidesteps to the same hand), held for ``deadlock_hold_s``. One
 perturbation per occurrence; a new occurrence needs the stuck condition to last
-``deadlock_detect_s`` again after the hold. A detection counts as resolved once the robot
+``deadlock_detect_s`` again after the hold. A jam that outlasts its perturbation (stuck
+throughout the hold and the next detection window) gets the other hand, -rotation, and
+then the first again (``deadlock_alternate``); every new jam starts with the first. A detection counts as resolved once the robot
 moves again (speed above ``deadlock_resolve_speed_m_s``) or V has dropped by
 ``deadlock_resolve_drop`` of its value at detection. With resolution disabled the
 detector still runs and counts (for comparison runs), but nothing is perturbed.
@@ -38,7 +40,7 @@ class DeadlockStatus:
 
 
 class DeadlockResolver:
-    """Detector + fixed-sense rotation of the nominal state. Call ``update`` every tick."""
+    """Detector + same-sense rotation of the nominal state. Call ``update`` every tick."""
 
     def __init__(self, config: ControllerConfig) -> None:
         self.config = config
@@ -104,11 +106,7 @@ class DeadlockResolver:
                 self._stuck_since = None
                 if cfg.deadlock_resolution:
                     self._active_until = t + cfg.deadlock_hold_s
-                    # A jam that outlasted one perturbation gets the other hand next
-                    # (alternating with the count, so robots of a symmetric jam, whose
-                    # detections coincide, still turn the same way).
-                    alternate = cfg.deadlock_alternate and self.detections % 2 == 0
-                    self._hand = self.rotation_other_hand if alternate else self.rotation
+                    self._hand = self._next_hand(t)
                 else:
                     self._armed_from = t + cfg.deadlock_hold_s
         elif not stuck:
@@ -121,6 +119,17 @@ class DeadlockResolver:
             resolutions=self.resolutions,
             stuck_s=stuck_s,
         )
+
+    def _next_hand(self, t: float) -> np.ndarray:
+        """The first hand, or the other one for a jam that outlasted the last perturbation
+        (detected again as soon as its hold ended: stuck throughout). A new jam starts
+        with the first hand, so robots of a symmetric jam turn the same way whatever their
+        history."""
+        cfg = self.config
+        again = t - self._armed_from <= cfg.deadlock_detect_s + 0.5 * cfg.dt
+        if cfg.deadlock_alternate and again and self._hand is self.rotation:
+            return self.rotation_other_hand
+        return self.rotation
 
     def perturb(self, x: np.ndarray, xhat: np.ndarray) -> np.ndarray:
         """x̃ = T (x̂ - x) + x for nominal states xhat (T, 4); only the position part rotates."""

@@ -60,7 +60,7 @@ class FilterResult:
     h: float  # barrier value (>= 0 safe)
     active: bool  # the constraint changed u
     correction: float  # ||u - u_nom||
-    braking: bool  # already unsafe: braking command
+    braking: bool  # no input satisfies the condition: the braking fallback
 
 
 class SafetyFilter(ABC):

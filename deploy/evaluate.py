@@ -55,6 +55,7 @@ class StatusCollector:
         self.samples = 0
         self.slack_active = 0
         self.filter_active = 0
+        self.unsafe = 0
 
     def __call__(self, received: Received[AgentStatus]) -> None:
         s = received.message
@@ -64,6 +65,7 @@ class StatusCollector:
             self.samples += 1
             self.slack_active += s.slack_active
             self.filter_active += s.filter_active
+            self.unsafe += s.h < 0.0
             self.timings["control_step_ms"].append(s.control_step_ms)
             self.timings["mpc_solve_ms"].append(s.mpc_solve_ms)
             self.timings["filter_ms"].append(s.filter_ms)
@@ -87,6 +89,7 @@ def main(config: EvalConfig) -> dict:
         agent_args += ["--set", item]
     if not config.deadlock_resolution:
         agent_args.append("--no-deadlock-resolution")
+        controller_config = controller_config.replace(deadlock_resolution=False)
     with tempfile.TemporaryDirectory(prefix="swarm-eval-") as tmp:
         results_path = Path(tmp) / "sim.json"
         spec = FleetSpec(
@@ -156,7 +159,7 @@ def build_report(scenario, controller_config, sim: dict, collector: StatusCollec
         "robots": len(scenario.robots),
         "seed": scenario.seed,
         "controller": controller_config.safety_filter,
-        "deadlock_resolution": config.deadlock_resolution,
+        "deadlock_resolution": controller_config.deadlock_resolution,  # --set may turn it off too
         "params": dict(config.params),
         "sim_time_s": sim["sim_time_s"],
         "wall_time_s": wall,
@@ -179,6 +182,9 @@ def build_report(scenario, controller_config, sim: dict, collector: StatusCollec
         "filter_ms": percentiles(collector.timings["filter_ms"]),
         "slack_active_fraction": collector.slack_active / max(collector.samples, 1),
         "filter_active_fraction": collector.filter_active / max(collector.samples, 1),
+        # Ticks inside the barrier's margin (h < 0); with sapie, those the analytic
+        # barrier's recovery commands.
+        "unsafe_fraction": collector.unsafe / max(collector.samples, 1),
         "late_ticks": sim["late_ticks"],
         "at_goal": sim["at_goal"],
         "final_poses": sim["final_poses"],

@@ -85,7 +85,7 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
         "filter_ms": percentiles(times * 1e3),
         "inference_ms": percentiles(infer * 1e3),
         # h >= 0: the learned condition's QP; h < 0: the analytic barrier's recovery on top
-        # (the scenes are drawn like the training set, about half of them unsafe).
+        # (the scenes are drawn like the training set, most of them unsafe).
         "filter_safe_ms": percentiles(times[~unsafe] * 1e3) if (~unsafe).any() else None,
         "filter_unsafe_ms": percentiles(times[unsafe] * 1e3) if unsafe.any() else None,
         "unsafe_fraction": float(unsafe.mean()),

@@ -21,10 +21,11 @@ frame, SI units; u = (a m/s^2, omega rad/s).
 
 Where the model says the robot is already unsafe (h_k < 0) the learned slope is no guide:
 every training label there is "unsafe" whatever the robot does next (the margin is violated
-now), so h is flat in the input. There the exact distance barrier of the analytic filter,
-with the same clearances, takes over: it keeps the nominal input where that does not make
-the geometry worse (so a robot stopped just inside the margin walks out instead of
-freezing, which jammed paper scenario 2 for good) and brakes where nothing satisfies it.
+now), so h is flat in the input. There the analytic filter takes over, with the same
+clearances: its braking-distance barrier is computed from the geometry, not learned, and
+inside its own margin it only forbids getting worse (so a robot stopped just inside the
+margin walks out along the nominal instead of freezing, which jammed paper scenario 2 for
+good); where no input satisfies it, it brakes.
 If no bounded input satisfies the learned condition, the input that makes h_{k+1} largest
 is used. Any non-finite state, nominal or model output gives the plain braking input; no
 NaN leaves.
@@ -221,10 +222,10 @@ class SapieFilter(SafetyFilter):
     def _recover(self, obs: Observation, u_in: np.ndarray, h: float) -> FilterResult:
         """Inside the learned unsafe set. There every label is "unsafe" whatever the robot
         does next (the margin is already violated now), so the model's slope says nothing
-        about the way out; the exact distance barrier of the analytic filter, with the same
-        clearances, decides: it forbids getting worse and brakes when nothing satisfies it."""
+        about the way out; the analytic filter's geometric barrier, with the same
+        clearances, decides (see the module docstring)."""
         out = self._recovery.filter(obs, u_in)
-        return FilterResult(u=out.u, h=h, active=True, correction=out.correction, braking=out.braking)
+        return FilterResult(u=out.u, h=h, active=out.active, correction=out.correction, braking=out.braking)
 
     def describe(self) -> dict[str, Any]:
         """Model path, seed and training summary (for logs and eval JSON)."""

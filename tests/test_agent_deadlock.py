@@ -88,6 +88,16 @@ def test_a_jam_that_outlasts_one_perturbation_gets_the_other_hand():
         if resolver.update(k * CFG.dt, 0.0, 1.0).detected:
             sides.append(float(np.sign(resolver.perturb(x, xhat)[0, 1])))
     assert sides == [1.0, -1.0]  # left (counter-clockwise) first, then right
+    # The robot gets going, then meets a new jam: the first hand again, whatever its history.
+    t0 = n * CFG.dt
+    moving = int(round(CFG.deadlock_hold_s / CFG.dt)) + 10
+    for k in range(moving):
+        resolver.update(t0 + k * CFG.dt, 0.5, 1.0)
+    t0 += moving * CFG.dt
+    for k in range(int(round(CFG.deadlock_detect_s / CFG.dt)) + 3):
+        if resolver.update(t0 + k * CFG.dt, 0.0, 1.0).detected:
+            sides.append(float(np.sign(resolver.perturb(x, xhat)[0, 1])))
+    assert sides == [1.0, -1.0, 1.0]
     fixed = DeadlockResolver(dataclasses.replace(CFG, deadlock_rotation_rad=math.pi / 2, deadlock_alternate=False))
     for k in range(n):
         fixed.update(k * CFG.dt, 0.0, 1.0)
