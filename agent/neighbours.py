@@ -34,7 +34,7 @@ class NeighbourInfo:
     reference: np.ndarray | None = None
 
     def world_velocity(self) -> np.ndarray:
-        """(vx, vy) m/s, finite."""
+        """(vx, vy) m/s, finite. ``world_velocities`` is the batched form: keep the two in step."""
         if self.velocity is not None:
             vel = np.asarray(self.velocity, dtype=float).reshape(2)
             if np.all(np.isfinite(vel)):

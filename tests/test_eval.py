@@ -46,6 +46,7 @@ def test_eval_json_has_every_contract_key_with_sane_values(swap_report):
         stats = r[key]
         assert 0 <= stats["p50"] <= stats["p95"] <= stats["p99"] <= stats["max"]
     assert r["ideal_makespan_s"] > 0
+    assert 0.0 <= r["unsafe_fraction"] <= 1.0 and r["deadlock_resolution"] is True
 
 
 def test_two_robots_head_on_swap_without_collision(swap_report):
