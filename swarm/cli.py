@@ -355,6 +355,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     demo = sub.add_parser("demo", help="the main job: paper scenario 1, one agent per robot, dashboard")
     demo.add_argument("--scenario", default="paper-scenario-1", help=argparse.SUPPRESS)
     _add_launch_flags(demo)
+    demo.set_defaults(controller="sapie")  # the main job shows the paper's method
     demo.set_defaults(run=_demo)
 
     launch = sub.add_parser("launch", help="run any scenario: simulator + one agent process per robot")
