@@ -147,7 +147,8 @@ class Controller:
         # them in another order round differently, which a lockstep run must not see.
         valid = {k: neighbours[k] for k in sorted(neighbours) if k != self.robot_id and neighbours[k].is_finite()}
 
-        xhat, reference_now, at_goal_ref = self._nominal(x, valid, t)
+        futures = _Futures(valid, t, cfg)
+        xhat, reference_now, at_goal_ref = self._nominal(x, valid, futures, t)
         hold = xhat is None
         if hold:
             xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
@@ -157,7 +158,7 @@ class Controller:
         if dl.active:
             xhat = self.deadlock.perturb(x, xhat)
 
-        avoid = self._avoid_set(x, valid, obstacles, t) if cfg.mpc_avoid_weight > 0 else None
+        avoid = self._avoid_set(x, valid, futures, obstacles) if cfg.mpc_avoid_weight > 0 else None
         plan = self.mpc.solve(x, xhat, self._w_cmd, avoid)
         t_filter = time.perf_counter()
         result = self.filter.filter(self._observation(x, valid, obstacles), plan.u)
@@ -251,7 +252,7 @@ class Controller:
         return psi
 
     def _nominal(
-        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], t: float
+        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], futures: "_Futures", t: float
     ) -> tuple[np.ndarray | None, np.ndarray | None, bool]:
         """(x̂ over the horizon (N+1, 4) or None, x_r now if leader, reference finished)."""
         cfg, role, N = self.config, self.role, self.config.horizon
@@ -272,7 +273,7 @@ class Controller:
         states, offsets = [], []
         for j in role.neighbours:
             if j in neighbours:
-                states.append(predict(neighbours[j], t, cfg.dt, N, cfg.plan_max_age_s))
+                states.append(futures[j])
                 offsets.append(role.offset_between(j))
         frame = None
         if not role.hears_leader and states:
@@ -294,7 +295,7 @@ class Controller:
         return xhat, reference_now, finished
 
     def _avoid_set(
-        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], obstacles: Obstacles | None, t: float
+        self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], futures: "_Futures", obstacles: Obstacles | None
     ) -> AvoidSet:
         """The MPC's avoidance set (agent.mpc.AvoidSet): the nearest neighbours within
         ``mpc_avoid_range_m`` with their predicted positions, and the nearest obstacle points
@@ -302,10 +303,10 @@ class Controller:
         ``mpc_avoid_buffer_m``."""
         cfg, N = self.config, self.config.horizon
         near = []
-        for info in neighbours.values():
+        for j, info in neighbours.items():
             d = float(np.linalg.norm(np.asarray(info.state, dtype=float)[:2] - x[:2]))
             if d <= cfg.mpc_avoid_range_m:
-                near.append((d, predict(info, t, cfg.dt, N, cfg.plan_max_age_s)[:, :2]))
+                near.append((d, futures[j][:, :2]))
         near.sort(key=lambda item: item[0])
         nb = np.array([p for _, p in near[: cfg.mpc_avoid_neighbours]]).reshape(-1, N + 1, 2)
         if cfg.mpc_avoid_pass_bias_m > 0 and cfg.deadlock_resolution and len(nb):
@@ -404,6 +405,24 @@ class Controller:
             reference=None,
             status=status,
         )
+
+
+class _Futures:
+    """Neighbours' predicted states (N+1, 4) over the horizon from time t (agent.neighbours
+    .predict), each computed at most once a tick: the nominal state and the MPC's
+    avoidance set both use them."""
+
+    def __init__(self, neighbours: Mapping[str, NeighbourInfo], t: float, config: ControllerConfig) -> None:
+        self._neighbours, self._t, self._config = neighbours, t, config
+        self._cache: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, robot_id: str) -> np.ndarray:
+        future = self._cache.get(robot_id)
+        if future is None:
+            cfg = self._config
+            future = predict(self._neighbours[robot_id], self._t, cfg.dt, cfg.horizon, cfg.plan_max_age_s)
+            self._cache[robot_id] = future
+        return future
 
 
 # No scan obstacles (read-only: every Observation without obstacles shares it).

@@ -13,10 +13,11 @@ breaks: every robot sidesteps to the same hand), held for ``deadlock_hold_s``. O
 perturbation per occurrence; a new occurrence needs the stuck condition to last
 ``deadlock_detect_s`` again after the hold. A jam that outlasts its perturbation (stuck
 throughout the hold and the next detection window) gets the other hand, -rotation, and
-then the first again (``deadlock_alternate``); every new jam starts with the first. A detection counts as resolved once the robot
-moves again (speed above ``deadlock_resolve_speed_m_s``) or V has dropped by
-``deadlock_resolve_drop`` of its value at detection. With resolution disabled the
-detector still runs and counts (for comparison runs), but nothing is perturbed.
+then the first again (``deadlock_alternate``); every new jam starts with the first. A
+detection counts as resolved once the robot moves again (speed above
+``deadlock_resolve_speed_m_s``) or V has dropped by ``deadlock_resolve_drop`` of its value
+at detection. With resolution disabled the detector still runs and counts (for comparison
+runs), but nothing is perturbed.
 """
 
 from __future__ import annotations

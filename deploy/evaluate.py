@@ -72,15 +72,25 @@ class StatusCollector:
             self.last[s.robot_id] = s
 
 
+def set_items(overrides: dict[str, str]) -> list[str]:
+    """``{"v_max": "0.6"}`` -> ``["v_max=0.6"]``: the ``--set`` items an agent is given."""
+    return [f"{k}={v}" for k, v in overrides.items()]
+
+
+def typed_overrides(overrides: dict[str, str]) -> dict:
+    """The controller overrides with their values typed, as ``swarm agent --set`` reads them."""
+    from deploy.fleet import parse_set_items
+
+    return parse_set_items(set_items(overrides))
+
+
 def main(config: EvalConfig) -> dict:
     """Run the evaluation; returns (and writes) the result object."""
     if config.controller is not None and config.controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {config.controller!r} (valid: {', '.join(CONTROLLERS)})")
     scenario = load_scenario(config.scenario, config.params, config.seed)
-    from deploy.fleet import parse_set_items
-
-    sets = [f"{k}={v}" for k, v in config.overrides.items()]
-    overrides = parse_set_items(sets)
+    sets = set_items(config.overrides)
+    overrides = typed_overrides(config.overrides)
     if config.controller:
         overrides["safety_filter"] = config.controller
     controller_config = config_for_scenario(scenario, overrides)  # fails early on a bad key

@@ -16,8 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agent.config import ControllerConfig
-from deploy.evaluate import EvalConfig, EvalError, main as eval_main
-from deploy.fleet import parse_set_items
+from deploy.evaluate import EvalConfig, EvalError, main as eval_main, typed_overrides
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +85,7 @@ class MatrixConfig:
 def main(config: MatrixConfig) -> list[dict]:
     """Run every cell (a failed cell is reported, not fatal); write and return the rows.
     A bad controller override fails at once (it would fail every cell)."""
-    ControllerConfig.from_overrides(parse_set_items([f"{k}={v}" for k, v in config.overrides.items()]))
+    ControllerConfig.from_overrides(typed_overrides(config.overrides))
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

@@ -289,6 +289,7 @@ def _fill(buf: np.ndarray, rows: np.ndarray) -> None:
 
 
 def _fill_mask(buf: np.ndarray, n: int) -> None:
+    """buf[b, :n] = 1 (present) and buf[b, n:] = 0 (padding) for every batch row b."""
     buf[:, :n] = 1.0
     buf[:, n:] = 0.0
 

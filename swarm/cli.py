@@ -227,7 +227,8 @@ def _eval_matrix(args: argparse.Namespace) -> int:
     for flag, given in (("--json", args.json), ("--logs", args.logs), ("--record", args.record),
                         ("--no-deadlock-resolution", args.no_deadlock_resolution)):
         if given:
-            raise ValueError(f"{flag} is for one run; in matrix mode use --out (and SPEC!nodl for no deadlock resolution)")
+            raise ValueError(f"{flag} is for one run; in matrix mode use --out "
+                             "(and SPEC!nodl for no deadlock resolution)")
     seeds: tuple = tuple(range(args.repeat)) if args.repeat else (args.seed,)
     controllers = tuple(args.controllers.split(",")) if args.controllers else (args.controller or "sapie",)
     rows = main(MatrixConfig(
@@ -355,8 +356,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     demo = sub.add_parser("demo", help="the main job: paper scenario 1, one agent per robot, dashboard")
     demo.add_argument("--scenario", default="paper-scenario-1", help=argparse.SUPPRESS)
     _add_launch_flags(demo)
-    demo.set_defaults(controller="sapie")  # the main job shows the paper's method
-    demo.set_defaults(run=_demo)
+    demo.set_defaults(run=_demo, controller="sapie")  # the main job shows the paper's method
 
     launch = sub.add_parser("launch", help="run any scenario: simulator + one agent process per robot")
     add_scenario_args(launch)
