@@ -46,17 +46,23 @@ class NeighbourInfo:
 
 
 def world_velocities(infos: Sequence[NeighbourInfo]) -> np.ndarray:
-    """(N, 2) ``info.world_velocity()`` of each info, m/s (the same numbers): those derived
-    from the state in one batch, since per-neighbour numpy calls dominate at this size."""
-    out = np.zeros((len(infos), 2))
-    derived = []
-    for i, info in enumerate(infos):
-        if info.velocity is None:
-            derived.append(i)
-        else:
-            out[i] = np.asarray(info.velocity, dtype=float).reshape(2)
-    if len(derived) < len(infos):
-        derived = sorted(set(derived) | set(np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist()))
+    """(N, 2) ``info.world_velocity()`` of each info, m/s (the same numbers), in a few
+    batched numpy calls (per-neighbour calls dominate at this size): the published ones in
+    one array, those missing or non-finite derived from the state in one batch."""
+    given = [info.velocity for info in infos]
+    if all(v is not None for v in given):
+        out = np.array(given, dtype=float).reshape(len(infos), 2)
+        derived = np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist()
+    else:
+        out = np.zeros((len(infos), 2))
+        derived = []
+        for i, v in enumerate(given):
+            if v is None:
+                derived.append(i)
+            else:
+                out[i] = np.asarray(v, dtype=float).reshape(2)
+        if len(derived) < len(infos):
+            derived = sorted(set(derived) | set(np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist()))
     if derived:
         vel = velocity(np.array([infos[i].state for i in derived], dtype=float).reshape(-1, 4))
         out[derived] = vel if np.isfinite(vel).all() else np.nan_to_num(vel)

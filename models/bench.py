@@ -1,9 +1,10 @@
 """Latency benchmark of the SAPIE-CBF filter (``python3 -m models.bench [--json OUT]``).
 
-Times ``SapieFilter.filter`` (packing + one onnxruntime call + the closed-form QP, and in
-the learned unsafe set the analytic barrier's recovery) on random observations drawn like
-the training scenes but with up to the run-time slot counts, and writes {p50, p95, p99,
-max} in ms, overall and split by h >= 0 / h < 0. A benchmark, never a test assertion.
+Times ``SapieFilter.filter`` (packing, one four-row onnxruntime call of the run-time graph,
+the closed-form QP, and in the learned unsafe set the analytic barrier's recovery) on
+random observations drawn like the training scenes but with up to the run-time slot
+counts, and writes {p50, p95, p99, max} in ms, overall and split by h >= 0 / h < 0. A
+benchmark, never a test assertion.
 """
 
 from __future__ import annotations

@@ -9,8 +9,10 @@ returns, in one onnxruntime call,
                          dh/d(element position) . element velocity (their motion's share
                          of h_dot; neighbours enter through their published velocities)
 
-so h_dot = grad_state . (f(x) + g(x) u) + hdot_others. Batch and element dimensions are
-dynamic (the run time uses fixed, preallocated sizes from the metadata).
+so h_dot = grad_state . (f(x) + g(x) u) + hdot_others. This is the reference export: the
+exact gradient, checked against torch. Next to it goes the run-time graph
+(models.runtime_graph, ``<model>_runtime.onnx``): the same h in far fewer kernels, no
+gradient, which the agent's filter runs. Batch and element dimensions are dynamic in both.
 
 The metadata JSON (``<model>.json``) holds everything needed to use the model correctly:
 input/output layout, feature spec (sensing radius, fade band, normalisation, slot counts),
@@ -30,7 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.metadata import INPUT_NAMES, METADATA_FORMAT, METADATA_VERSION, OUTPUT_NAMES
+from models.metadata import (INPUT_NAMES, METADATA_FORMAT, METADATA_VERSION, OUTPUT_NAMES,
+                             RUNTIME_OUTPUT_NAMES)
 from models.sapie import SapieCBF
 
 log = logging.getLogger(__name__)
@@ -63,30 +66,47 @@ def example_inputs(model: SapieCBF, batch: int = 1) -> tuple[torch.Tensor, ...]:
             ob_pos, torch.zeros(batch, m, 2), ob_mask)
 
 
-def export_onnx(model: SapieCBF, path: Path) -> str:
-    """Write the model (h and its gradients) to ``path``; returns the file's sha256."""
+_DYNAMIC_AXES = {
+    "state": {0: "batch"}, "nb_state": {0: "batch", 1: "neighbours"},
+    "nb_vel": {0: "batch", 1: "neighbours"}, "nb_mask": {0: "batch", 1: "neighbours"},
+    "ob_pos": {0: "batch", 1: "points"}, "ob_vel": {0: "batch", 1: "points"},
+    "ob_mask": {0: "batch", 1: "points"}, "h": {0: "batch"},
+    "grad_state": {0: "batch"}, "hdot_others": {0: "batch"},
+}
+
+
+def _export(module: torch.nn.Module, model: SapieCBF, path: Path,
+            outputs: tuple[str, ...]) -> str:
     import onnx  # training-side dependency
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    model = model.eval()
-    dyn = {
-        "state": {0: "batch"}, "nb_state": {0: "batch", 1: "neighbours"},
-        "nb_vel": {0: "batch", 1: "neighbours"}, "nb_mask": {0: "batch", 1: "neighbours"},
-        "ob_pos": {0: "batch", 1: "points"}, "ob_vel": {0: "batch", 1: "points"},
-        "ob_mask": {0: "batch", 1: "points"}, "h": {0: "batch"},
-        "grad_state": {0: "batch"}, "hdot_others": {0: "batch"},
-    }
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter is the
         # one that needs no onnxscript; it is deprecated, not broken
         torch.onnx.export(
-            _WithGradient(model), example_inputs(model), str(path),
-            input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
-            dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
+            module.eval(), example_inputs(model), str(path),
+            input_names=list(INPUT_NAMES), output_names=list(outputs),
+            dynamic_axes={k: v for k, v in _DYNAMIC_AXES.items()
+                          if k in INPUT_NAMES or k in outputs},
+            opset_version=OPSET, dynamo=False,
         )
     onnx.checker.check_model(onnx.load(str(path)))
     return file_sha256(path)
+
+
+def export_onnx(model: SapieCBF, path: Path) -> str:
+    """Write the reference model (h and its exact gradients) to ``path``; returns the
+    file's sha256."""
+    return _export(_WithGradient(model.eval()), model, path, OUTPUT_NAMES)
+
+
+def export_runtime_onnx(model: SapieCBF, path: Path) -> str:
+    """Write the run-time graph (h only, models.runtime_graph) to ``path``; returns the
+    file's sha256."""
+    from models.runtime_graph import RuntimeGraph
+
+    return _export(RuntimeGraph(model.eval()), model, path, RUNTIME_OUTPUT_NAMES)
 
 
 def file_sha256(path: Path) -> str:
@@ -104,11 +124,12 @@ def versions() -> dict[str, str]:
     }
 
 
-def build_metadata(model: SapieCBF, model_file: str, sha256: str, safety: dict[str, float],
-                   label: dict[str, Any], seed: int, extra: dict[str, Any] | None = None
-                   ) -> dict[str, Any]:
+def build_metadata(model: SapieCBF, model_file: str, sha256: str, runtime_file: str,
+                   runtime_sha256: str, safety: dict[str, float], label: dict[str, Any],
+                   seed: int, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The metadata document (see module docstring); ``safety`` holds the geometry/limits
-    the labels were generated with (m, m/s, m/s^2, rad/s, 1/s)."""
+    the labels were generated with (m, m/s, m/s^2, rad/s, 1/s). ``runtime_file``: the
+    run-time graph, in the same folder as ``model_file``."""
     from models.features import NEIGHBOUR_FEATURES, OBSTACLE_FEATURES
 
     spec = model.spec
@@ -117,6 +138,13 @@ def build_metadata(model: SapieCBF, model_file: str, sha256: str, safety: dict[s
         "format_version": METADATA_VERSION,
         "model_file": model_file,
         "model_sha256": sha256,
+        "runtime": {
+            "file": runtime_file, "sha256": runtime_sha256,
+            "outputs": list(RUNTIME_OUTPUT_NAMES),
+            "layout": "same inputs; h only (B,), equal to the reference h to float32 "
+                      "rounding; the filter takes dh/du by a forward difference in the "
+                      "same batch (models.runtime)",
+        },
         "inputs": [
             {"name": "state", "shape": ["batch", 4], "dtype": "float32",
              "layout": "robot (px m, py m, theta rad, v m/s), world frame; run time sets "

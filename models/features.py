@@ -24,7 +24,7 @@ is continuous (C2) as an element enters or leaves range.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -241,21 +241,31 @@ class PackedInputs:
     ob_pos: np.ndarray
     ob_vel: np.ndarray
     ob_mask: np.ndarray
+    block: np.ndarray | None = field(default=None, repr=False)  # what allocate carved them from
 
     @classmethod
     def allocate(cls, spec: FeatureSpec, batch: int = 1) -> "PackedInputs":
-        """Zeroed buffers for ``batch`` rows (pack_observation fills them all)."""
+        """Zeroed buffers for ``batch`` rows, views of one float32 block (so ``clear`` is
+        one call). Each is C-contiguous, as an onnxruntime binding needs."""
         k, m = spec.max_neighbours, spec.max_obstacle_points
-        f = np.float32
-        return cls(
-            state=np.zeros((batch, 4), f),
-            nb_state=np.zeros((batch, k, 4), f),
-            nb_vel=np.zeros((batch, k, 2), f),
-            nb_mask=np.zeros((batch, k), f),
-            ob_pos=np.zeros((batch, m, 2), f),
-            ob_vel=np.zeros((batch, m, 2), f),
-            ob_mask=np.zeros((batch, m), f),
-        )
+        shapes = {"state": (batch, 4), "nb_state": (batch, k, 4), "nb_vel": (batch, k, 2),
+                  "nb_mask": (batch, k), "ob_pos": (batch, m, 2), "ob_vel": (batch, m, 2),
+                  "ob_mask": (batch, m)}
+        block = np.zeros(sum(int(np.prod(s)) for s in shapes.values()), np.float32)
+        views, at = {}, 0
+        for name, shape in shapes.items():
+            size = int(np.prod(shape))
+            views[name] = block[at:at + size].reshape(shape)
+            at += size
+        return cls(**views, block=block)
+
+    def clear(self) -> None:
+        """Every buffer to 0 (no element present)."""
+        if self.block is not None:
+            self.block.fill(0.0)
+            return
+        for buf in self.feeds().values():
+            buf.fill(0.0)
 
     def feeds(self) -> dict[str, np.ndarray]:
         """Inputs by ONNX input name (see models.export.INPUT_NAMES)."""
@@ -294,28 +304,39 @@ def _fill_mask(buf: np.ndarray, n: int) -> None:
     buf[:, n:] = 0.0
 
 
-def pack_observation(
+@dataclass(frozen=True)
+class Elements:
+    """The elements an observation feeds the network, relative to the robot (float64).
+
+    neighbours: (n, 4) (rx m, ry m, theta rad, v m/s); neighbour_velocities: (n, 2) m/s;
+    points: (m, 2) m; point_velocities: (m, 2) m/s. World frame, at most the slot counts,
+    all finite."""
+
+    neighbours: np.ndarray
+    neighbour_velocities: np.ndarray
+    points: np.ndarray
+    point_velocities: np.ndarray
+
+
+def select_elements(
     spec: FeatureSpec,
-    out: PackedInputs,
     state: np.ndarray,
     neighbour_states: np.ndarray,
     neighbour_velocities: np.ndarray,
     obstacle_points: np.ndarray,
     obstacle_velocities: np.ndarray,
-) -> tuple[int, int]:
-    """Fill every batch row of ``out`` from world-frame arrays; returns (neighbours used,
-    points used). (The run-time filter then moves row 1 one step ahead.)
+) -> Elements:
+    """The elements of world-frame arrays that reach the network.
 
     Elements outside the sensing radius are dropped (their features would be neutral
     anyway); if more remain than there are slots, the nearest are kept. Non-finite
     element rows are dropped, non-finite velocities read as 0. Positions are made
-    relative to the robot in float64 before the float32 cast.
+    relative to the robot in float64 (before any float32 cast, so it stays exact).
     """
     nb = np.asarray(neighbour_states, dtype=float).reshape(-1, 4)
     nv = np.asarray(neighbour_velocities, dtype=float).reshape(-1, 2)
     op = np.asarray(obstacle_points, dtype=float).reshape(-1, 2)
     ov = np.asarray(obstacle_velocities, dtype=float).reshape(-1, 2)
-    out.state[:] = (0.0, 0.0, state[2], state[3])
     r = spec.sensing_radius_m
     # One subtraction for the whole neighbour row: theta - 0.0 and v - 0.0 are exact.
     origin = np.array([state[0], state[1], 0.0, 0.0])
@@ -325,12 +346,30 @@ def pack_observation(
     ok = np.isfinite(rows).all(axis=1)  # heading and speed too
     if not ok.all():
         keep, rows = keep[ok], rows[ok]
-    _fill(out.nb_state, rows)
-    _fill(out.nb_vel, _finite_or_zero(nv[keep]))
-    _fill_mask(out.nb_mask, keep.size)
     ob_rel = op - origin[:2]
     keep_ob = _nearest_in_range(ob_rel, spec.max_obstacle_points, r)
-    _fill(out.ob_pos, ob_rel[keep_ob])
-    _fill(out.ob_vel, _finite_or_zero(ov[keep_ob]))
-    _fill_mask(out.ob_mask, keep_ob.size)
-    return keep.size, keep_ob.size
+    return Elements(rows, _finite_or_zero(nv[keep]), ob_rel[keep_ob],
+                    _finite_or_zero(ov[keep_ob]))
+
+
+def pack_observation(
+    spec: FeatureSpec,
+    out: PackedInputs,
+    state: np.ndarray,
+    neighbour_states: np.ndarray,
+    neighbour_velocities: np.ndarray,
+    obstacle_points: np.ndarray,
+    obstacle_velocities: np.ndarray,
+) -> tuple[int, int]:
+    """Fill every batch row of ``out`` with the observation (select_elements, then the
+    padded-and-masked layout, px = py = 0); returns (neighbours used, points used)."""
+    el = select_elements(spec, state, neighbour_states, neighbour_velocities,
+                         obstacle_points, obstacle_velocities)
+    out.state[:] = (0.0, 0.0, state[2], state[3])
+    _fill(out.nb_state, el.neighbours)
+    _fill(out.nb_vel, el.neighbour_velocities)
+    _fill_mask(out.nb_mask, len(el.neighbours))
+    _fill(out.ob_pos, el.points)
+    _fill(out.ob_vel, el.point_velocities)
+    _fill_mask(out.ob_mask, len(el.points))
+    return len(el.neighbours), len(el.points)

@@ -11,9 +11,10 @@ from pathlib import Path
 from typing import Any
 
 METADATA_FORMAT = "swarm-sapie-cbf"
-METADATA_VERSION = 1
+METADATA_VERSION = 2  # 2: the run-time graph (``runtime``) next to the reference model
 INPUT_NAMES = ("state", "nb_state", "nb_vel", "nb_mask", "ob_pos", "ob_vel", "ob_mask")
-OUTPUT_NAMES = ("h", "grad_state", "hdot_others")
+OUTPUT_NAMES = ("h", "grad_state", "hdot_others")  # the reference export
+RUNTIME_OUTPUT_NAMES = ("h",)  # the run-time graph
 
 # Controller fields the model was trained for that must match at run time (the label
 # geometry; cbf_neighbour_either compares as 0/1). Tolerance in their units (m).
@@ -55,23 +56,33 @@ def read_metadata(path: Path) -> dict[str, Any]:
     names = [i.get("name") for i in meta.get("inputs", [])]
     if tuple(names) != INPUT_NAMES:
         raise ModelMetadataError(f"{path}: inputs {names} != expected {list(INPUT_NAMES)}")
-    for key in ("features", "safety", "model_sha256"):
+    for key in ("features", "safety", "model_sha256", "runtime"):
         if key not in meta:
             raise ModelMetadataError(f"{path}: missing {key!r}")
+    runtime = meta["runtime"]
+    if not isinstance(runtime, dict) or not {"file", "sha256"} <= set(runtime):
+        raise ModelMetadataError(f"{path}: 'runtime' needs 'file' and 'sha256'")
     return meta
 
 
-def check_model_file(model_path: Path, meta: dict[str, Any]) -> None:
-    """The ONNX file exists and is the one the metadata describes (sha256)."""
+def runtime_path(model_path: Path, meta: dict[str, Any]) -> Path:
+    """The run-time graph of ``model_path`` (same folder, named in the metadata)."""
+    return Path(model_path).parent / meta["runtime"]["file"]
+
+
+def check_model_file(model_path: Path, meta: dict[str, Any], sha256: str | None = None) -> None:
+    """The ONNX file exists and is the one the metadata describes (sha256; default the
+    reference model's)."""
     model_path = Path(model_path)
     if not model_path.is_file():
         raise ModelMetadataError(
             f"SAPIE-CBF model {model_path} not found; run `swarm train` to produce it")
     digest = hashlib.sha256(model_path.read_bytes()).hexdigest()
-    if digest != meta["model_sha256"]:
+    want = sha256 or meta["model_sha256"]
+    if digest != want:
         raise ModelMetadataError(
             f"{model_path} does not match its metadata (sha256 {digest[:12]} vs "
-            f"{meta['model_sha256'][:12]}); the pair is from different training runs")
+            f"{want[:12]}); the files are from different training runs")
 
 
 def check_config(meta: dict[str, Any], config: Any) -> list[str]:

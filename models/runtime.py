@@ -1,16 +1,20 @@
 """Run-time SAPIE-CBF safety filter: numpy + onnxruntime only (no torch).
 
 ``SapieFilter`` is what ``agent.safety.make_filter("sapie", config)`` returns. Per control
-tick it makes ONE onnxruntime call on a preallocated two-row batch:
+tick it makes ONE onnxruntime call, of the run-time graph (models.runtime_graph: h only,
+in few kernels), on a four-row batch:
 
 * row 0, the observation now: the learned barrier h_k = h(x_k);
 * row 1, one control step ahead: the robot moved by the planning model
   (agent.dynamics.step) under the reference input u_ref, every neighbour and obstacle point
-  moved by its published / estimated velocity for dt. It gives h(x_hat) and dh/dx there.
+  moved by its published / estimated velocity for dt: h(x_hat);
+* rows 2 and 3, the same under u_ref + (DA, 0) and u_ref + (0, DW): the forward
+  differences that give G = d h_{k+1} / du, the two directional derivatives the filter
+  needs (the issue's "batched finite difference").
 
-With J = d x_{k+1} / d u of the planning model, h_{k+1}(u) ~ h(x_hat) + dh/dx J (u - u_ref),
-and the filter solves the sampled-data form of the paper's condition
-(h_dot + alpha h >= 0 held over one zero-order-hold step, as the analytic filter does):
+With h_{k+1}(u) ~ h(x_hat) + G (u - u_ref), the filter solves the sampled-data form of the
+paper's condition (h_dot + alpha h >= 0 held over one zero-order-hold step, as the
+analytic filter does):
 
     u_check = argmin (a - a_hat)^2 + w (omega - omega_hat)^2
               s.t. h_{k+1}(u) >= (1 - alpha dt) h_k,  u in the input box
@@ -18,6 +22,9 @@ and the filter solves the sampled-data form of the paper's condition
 in closed form (models.cbf_qp; the same function training used). The continuous form
 lets a robot creep into the boundary one hold step at a time; this one does not. World
 frame, SI units; u = (a m/s^2, omega rad/s).
+
+Only the elements present are sent: the slots are the next power of two of their count
+(padding does not change h), so a sparse scene costs a sparse scene's compute.
 
 Where the model says the robot is already unsafe (h_k < 0) the learned slope is no guide:
 every training label there is "unsafe" whatever the robot does next (the margin is violated
@@ -33,6 +40,7 @@ NaN leaves.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -43,17 +51,25 @@ import numpy as np
 import onnxruntime as ort
 
 from agent.config import ControllerConfig
-from agent import dynamics
 from agent.safety import (AnalyticFilter, FilterResult, Observation, SafetyFilter, braking_input,
                           input_bounds)
 from models.cbf_qp import SCALAR, ScalarPair, solve_cbf_qp
-from models.features import FeatureSpec, PackedInputs, pack_observation
-from models.metadata import (INPUT_NAMES, OUTPUT_NAMES, ModelMetadataError, check_config,
-                             check_model_file, metadata_path, read_metadata)
+from models.features import Elements, FeatureSpec, PackedInputs, select_elements
+from models.metadata import (INPUT_NAMES, RUNTIME_OUTPUT_NAMES, ModelMetadataError,
+                             check_config, check_model_file, metadata_path, read_metadata,
+                             runtime_path)
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "trained" / "sapie_cbf.onnx"
+
+# Forward-difference steps of the input: a m/s^2, omega rad/s. Small, because h bends
+# sharply in the speed near v = 0 (the braking gap's max(0, closing)): at 0.5 m/s^2 the
+# difference missed the exact slope by 3x there. At 0.02 the median error against the
+# reference graph's exact gradient is 0.5 %, at the float32 rounding floor (0.01 gives
+# the same median).
+DA, DW = 0.02, 0.02
+ROWS = 4
 
 
 @functools.lru_cache(maxsize=8)
@@ -64,7 +80,7 @@ def _session(path: Path, sha256: str) -> ort.InferenceSession:
     process: every filter in a process (the planning sim and the control benchmark run
     several robots) binds its own buffers to it, so one copy of the weights, their
     prepacked forms and the graph's scratch memory stays in cache, not one per robot.
-    A session may be run by several callers; each SapieModel has its own IOBinding."""
+    A session may be run by several callers; each SapieModel has its own IOBindings."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
@@ -75,6 +91,60 @@ def _session(path: Path, sha256: str) -> ort.InferenceSession:
                                 providers=["CPUExecutionProvider"])
 
 
+def slots_for(n: int, cap: int) -> int:
+    """Padded slots for n present elements: the next power of two, within [1, cap]."""
+    return min(cap, 1 << max(0, n - 1).bit_length())
+
+
+class _Batch:
+    """The four-row inputs for one slot count, bound once to the session: a tick then
+    runs without converting inputs or allocating outputs."""
+
+    def __init__(self, session: ort.InferenceSession, spec: FeatureSpec, k: int, m: int):
+        self.inputs = PackedInputs.allocate(
+            dataclasses.replace(spec, max_neighbours=k, max_obstacle_points=m), batch=ROWS)
+        self.h = np.zeros(ROWS, np.float32)
+        self.binding = session.io_binding()
+        for name, buf in self.inputs.feeds().items():
+            self.binding.bind_input(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        self.binding.bind_output("h", "cpu", 0, np.float32, [ROWS], self.h.ctypes.data)
+
+    def fill(self, el: Elements, states: Sequence[Sequence[float]], dt: float) -> bool:
+        """Row 0 the elements now, rows 1.. moved by their velocities for dt; the robot
+        rows from ``states`` ((dx, dy, theta, v) relative to its position now). True if
+        every input is finite in float32."""
+        inp, n, m = self.inputs, len(el.neighbours), len(el.points)
+        inp.clear()
+        inp.state[:] = states
+        nb = el.neighbours
+        inp.nb_state[:, :n] = nb
+        inp.nb_state[1:, :n, :2] = nb[:, :2] + el.neighbour_velocities * dt
+        inp.nb_vel[:, :n] = el.neighbour_velocities
+        inp.nb_mask[:, :n] = 1.0
+        inp.ob_pos[0, :m] = el.points
+        inp.ob_pos[1:, :m] = el.points + el.point_velocities * dt
+        inp.ob_vel[:, :m] = el.point_velocities
+        inp.ob_mask[:, :m] = 1.0
+        return bool(np.isfinite(inp.block).all())
+
+
+def states_ahead(state: Sequence[float], u: Sequence[float], dt: float
+                 ) -> list[tuple[float, float, float, float]]:
+    """The robot rows of the batch, (dx m, dy m, theta rad, v m/s) relative to its
+    position now: now, then one planning-model step (agent.dynamics.step) under u,
+    u + (DA, 0) and u + (0, DW). Plain floats (four small steps a tick)."""
+    _, _, th, v = state
+    a, w = u
+    rows = [(0.0, 0.0, th, v)]
+    for da, dw in ((0.0, 0.0), (DA, 0.0), (0.0, DW)):
+        a_i, w_i = a + da, w + dw
+        v_next = v + dt * a_i
+        th_mid = th + 0.5 * dt * w_i
+        length = dt * (0.5 * (v + v_next))  # as agent.dynamics.step rounds it
+        rows.append((length * math.cos(th_mid), length * math.sin(th_mid), th + dt * w_i, v_next))
+    return rows
+
+
 class SapieModel:
     """The exported SAPIE-CBF with its metadata, evaluated now and one step ahead."""
 
@@ -82,79 +152,90 @@ class SapieModel:
         path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
         self.path = path
         self.metadata = read_metadata(metadata_path(path))
+        self.runtime_path = runtime_path(path, self.metadata)
+        # Both files, though only the run-time graph runs: a folder that mixes training
+        # runs is an error, not a model.
         check_model_file(path, self.metadata)
+        check_model_file(self.runtime_path, self.metadata, self.metadata["runtime"]["sha256"])
         for warning in check_config(self.metadata, config):
             log.warning("SAPIE-CBF model %s: %s", path.name, warning)
         self.spec = FeatureSpec.from_dict(self.metadata["features"])
-        self.session = _session(path, self.metadata["model_sha256"])
+        self.session = _session(self.runtime_path, self.metadata["runtime"]["sha256"])
         names = tuple(i.name for i in self.session.get_inputs())
         outs = tuple(o.name for o in self.session.get_outputs())
-        if names != INPUT_NAMES or outs != OUTPUT_NAMES:
+        if names != INPUT_NAMES or outs != RUNTIME_OUTPUT_NAMES:
             raise ModelMetadataError(
-                f"{path}: graph inputs {names} / outputs {outs} do not match the expected "
-                f"{INPUT_NAMES} / {OUTPUT_NAMES}")
-        self.inputs = PackedInputs.allocate(self.spec, batch=2)
-        self._feeds = self.inputs.feeds()
-        self._h = np.zeros(2, np.float32)
-        self._grad = np.zeros((2, 4), np.float32)
-        self._hdot = np.zeros(2, np.float32)
-        self._binding = self._bind()
+                f"{self.runtime_path}: graph inputs {names} / outputs {outs} do not match the "
+                f"expected {INPUT_NAMES} / {RUNTIME_OUTPUT_NAMES}")
+        self._batches: dict[tuple[int, int], _Batch] = {}
+        self.batch = self._batch(self.spec.max_neighbours, self.spec.max_obstacle_points)
         self.last_counts = (0, 0)
 
-    def _bind(self) -> ort.IOBinding:
-        """Bind the preallocated buffers once: each tick then runs without converting
-        inputs or allocating outputs (the call is dominated by fixed per-call costs)."""
-        binding = self.session.io_binding()
-        for name, buf in self._feeds.items():
-            binding.bind_input(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
-        for name, buf in zip(OUTPUT_NAMES, (self._h, self._grad, self._hdot)):
-            binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
-        return binding
+    def _batch(self, k: int, m: int) -> _Batch:
+        key = (k, m)
+        if key not in self._batches:
+            self._batches[key] = _Batch(self.session, self.spec, k, m)
+        return self._batches[key]
 
-    def evaluate(self, obs: Observation, step: np.ndarray, dt: float
-                 ) -> tuple[float, float, np.ndarray]:
-        """(h now, h one step ahead, dh/d(px, py, theta, v) there (4,)) for a finite
-        obs.state. ``step``: the robot's state after dt s relative to its position now
-        (dx m, dy m, theta rad, v m/s, world frame); elements move with their velocities."""
-        inp = self.inputs
-        state = np.asarray(obs.state, dtype=float)
-        self.last_counts = pack_observation(
-            self.spec, inp, state, obs.neighbour_states, obs.neighbour_velocities,
-            obs.obstacle_points, obs.obstacle_velocities)
-        # pack filled both rows with the observation now; move row 1 one step ahead (float32).
-        inp.state[1] = step
-        np.multiply(inp.nb_vel[0], dt, out=inp.nb_state[1, :, :2])
-        inp.nb_state[1, :, :2] += inp.nb_state[0, :, :2]
-        np.multiply(inp.ob_vel[0], dt, out=inp.ob_pos[1])
-        inp.ob_pos[1] += inp.ob_pos[0]
+    def evaluate(self, obs: Observation, state: Sequence[float], u: Sequence[float], dt: float
+                 ) -> tuple[float, float, float, float]:
+        """(h now, h one step ahead under u, dh_ahead/da, dh_ahead/domega) for a finite
+        ``state`` (px m, py m, theta rad, v m/s, world frame) and u = (a m/s^2, omega rad/s);
+        elements move with their velocities."""
+        states = states_ahead(state, u, dt)
+        el = self._direct(obs, state)
+        if el is None or not self._fill(el, states, dt):
+            # Something non-finite (or malformed): choose with care.
+            el = select_elements(self.spec, state, obs.neighbour_states,
+                                 obs.neighbour_velocities, obs.obstacle_points,
+                                 obs.obstacle_velocities)
+            self._fill(el, states, dt)
+        self.last_counts = (len(el.neighbours), len(el.points))
         self.infer()
-        return float(self._h[0]), float(self._h[1]), self._grad[1].astype(float)
+        h_now, h_ahead, h_da, h_dw = self.batch.h.tolist()
+        return h_now, h_ahead, (h_da - h_ahead) / DA, (h_dw - h_ahead) / DW
+
+    def _direct(self, obs: Observation, state: Sequence[float]) -> Elements | None:
+        """The elements relative to the robot, with few numpy calls (the usual case: the
+        controller passes the neighbours in range, perception the points in range): all
+        of them, or the nearest if there are more than the slots. One out of range is
+        harmless, its features fade to exactly neutral. Non-finite values are left in
+        (``_fill`` detects them); None if the arrays do not pair up."""
+        nb = np.asarray(obs.neighbour_states, dtype=float).reshape(-1, 4)
+        nv = np.asarray(obs.neighbour_velocities, dtype=float).reshape(-1, 2)
+        pts = np.asarray(obs.obstacle_points, dtype=float).reshape(-1, 2)
+        pv = np.asarray(obs.obstacle_velocities, dtype=float).reshape(-1, 2)
+        if len(nv) != len(nb) or len(pv) != len(pts):
+            return None
+        px, py = state[0], state[1]
+        nb, pts = nb - (px, py, 0.0, 0.0), pts - (px, py)
+        if len(nb) > self.spec.max_neighbours:
+            keep = _nearest(nb[:, :2], self.spec.max_neighbours)
+            nb, nv = nb[keep], nv[keep]
+        if len(pts) > self.spec.max_obstacle_points:
+            keep = _nearest(pts, self.spec.max_obstacle_points)
+            pts, pv = pts[keep], pv[keep]
+        return Elements(nb, nv, pts, pv)
+
+    def _fill(self, el: Elements, states: Sequence[Sequence[float]], dt: float) -> bool:
+        spec = self.spec
+        self.batch = self._batch(slots_for(len(el.neighbours), spec.max_neighbours),
+                                 slots_for(len(el.points), spec.max_obstacle_points))
+        return self.batch.fill(el, states, dt)
 
     def infer(self) -> None:
-        """One onnxruntime call on the bound buffers as they stand."""
-        self.session.run_with_iobinding(self._binding)
+        """One onnxruntime call on the last filled batch as it stands."""
+        self.session.run_with_iobinding(self.batch.binding)
+
+
+def _nearest(rel: np.ndarray, n: int) -> np.ndarray:
+    """Indices of the n rows of rel (N, 2) nearest the origin (any order)."""
+    return np.argpartition((rel * rel).sum(axis=1), n - 1)[:n]
 
 
 def _all_finite(values: Sequence[float]) -> bool:
     """np.all(np.isfinite(values)) for a few plain floats, without numpy's per-call cost."""
     return all(map(math.isfinite, values))
-
-
-def step_and_jacobian(state: Sequence[float], u: Sequence[float], dt: float
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """The planning-model step (agent.dynamics.step) from ``state`` under ``u``, relative
-    to the start position ((dx, dy, theta, v), world frame), and its Jacobian (4, 2)
-    with respect to u = (a, omega)."""
-    step = dynamics.step(state, u, dt)
-    step[:2] -= state[:2]
-    th_mid = float(state[2]) + 0.5 * dt * float(u[1])
-    c, s = math.cos(th_mid), math.sin(th_mid)
-    length = dt * float(state[3]) + 0.5 * dt * dt * float(u[0])
-    jac = np.array([[0.5 * dt * dt * c, -0.5 * dt * length * s],
-                    [0.5 * dt * dt * s, 0.5 * dt * length * c],
-                    [0.0, dt],
-                    [dt, 0.0]])
-    return step, jac
 
 
 class SapieFilter(SafetyFilter):
@@ -175,9 +256,7 @@ class SapieFilter(SafetyFilter):
         return FilterResult(u=u, h=h, active=True, correction=corr, braking=True)
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
-        # 2-vectors as plain floats where the maths is scalar (numpy's per-call cost
-        # dominates at this size); products that numpy does with BLAS (G, c, the
-        # correction norm) stay numpy, so every number is the same as before.
+        # 2-vectors as plain floats: numpy's per-call cost dominates at this size.
         cfg = self.config
         state = np.asarray(obs.state, dtype=float).reshape(-1)
         u_in = np.asarray(u_nom, dtype=float).reshape(-1)
@@ -192,30 +271,27 @@ class SapieFilter(SafetyFilter):
         (a_lo, w_lo), (a_hi, w_hi) = lo_f, hi_f
         a_in, w_in = u_in.tolist()
         a_box, w_box = min(max(a_in, a_lo), a_hi), min(max(w_in, w_lo), w_hi)
-        u_box = np.array((a_box, w_box))
-        step, jac = step_and_jacobian(s, (a_box, w_box), cfg.dt)
-        h, h_ahead, grad = self.model.evaluate(obs, step, cfg.dt)
-        if not (math.isfinite(h) and math.isfinite(h_ahead) and _all_finite(grad.tolist())):
+        h, h_ahead, g_a, g_w = self.model.evaluate(obs, s, (a_box, w_box), cfg.dt)
+        if not _all_finite((h, h_ahead, g_a, g_w)):
             log.warning("sapie filter: non-finite model output, braking")
             return self._brake(state, u_in, -1.0)
         if h < 0.0:
             return self._recover(obs, u_in, h)
-        G = grad @ jac  # d h_{k+1} / d u at u_box
-        c = self._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
-        u, _, feasible = solve_cbf_qp(SCALAR, ScalarPair((a_box, w_box)), ScalarPair(G.tolist()), c, lo_f, hi_f,
-                                      cfg.filter_weight_omega)
+        # h_{k+1}(u) ~ h_ahead + G (u - u_box) >= decay h (+ the tolerance margin)
+        c = self._decay * h - h_ahead + (g_a * a_box + g_w * w_box) + 2.0 * cfg.filter_tolerance_m
+        u, _, feasible = solve_cbf_qp(SCALAR, ScalarPair((a_box, w_box)), ScalarPair((g_a, g_w)),
+                                      c, lo_f, hi_f, cfg.filter_weight_omega)
         a, w = u.tolist()
         a, w = min(max(a, a_lo), a_hi), min(max(w, w_lo), w_hi)
         if not (math.isfinite(a) and math.isfinite(w)):
             return self._brake(state, u_in, h)
         if not feasible:
             log.debug("sapie filter: CBF condition infeasible in the input box (h=%.3g)", h)
-        u = np.array((a, w))
         return FilterResult(
-            u=u,
+            u=np.array((a, w)),
             h=h,
             active=bool(abs(a - a_box) + abs(w - w_box) > 1e-9),
-            correction=float(np.linalg.norm(u - u_in)),
+            correction=math.hypot(a - a_in, w - w_in),
             braking=False,
         )
 

@@ -50,6 +50,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_OUT_DIR = Path(__file__).resolve().parent / "trained"
 MODEL_FILE = "sapie_cbf.onnx"
+RUNTIME_FILE = "sapie_cbf_runtime.onnx"
 REPORT_FILE = "training_report.json"
 
 
@@ -341,23 +342,27 @@ def main(config: TrainConfig, controller: ControllerConfig | None = None) -> dic
 
 def _export(model: SapieCBF, config: TrainConfig, ctrl: ControllerConfig,
             report: dict[str, Any]) -> dict[str, Any]:
-    from models.export import build_metadata, export_onnx
+    from models.export import build_metadata, export_onnx, export_runtime_onnx
 
     out = Path(config.out_dir)
-    path = out / MODEL_FILE
+    path, runtime = out / MODEL_FILE, out / RUNTIME_FILE
     sha = export_onnx(model, path)
+    runtime_sha = export_runtime_onnx(model, runtime)
     meta = build_metadata(
-        model, MODEL_FILE, sha, _safety_dict(ctrl), _jsonable(config.data.label), config.seed,
+        model, MODEL_FILE, sha, RUNTIME_FILE, runtime_sha, _safety_dict(ctrl),
+        _jsonable(config.data.label), config.seed,
         extra={"training": {"steps": report["steps"], "test": report["test"],
                             "derivative_test": report["derivative_test"],
                             "loss": _jsonable(config.loss)}})
     write_metadata(metadata_path(path), meta)
-    return {"model": path.name, "metadata": metadata_path(path).name, "sha256": sha,
-            "onnx_parity": _onnx_parity(model, path)}
+    return {"model": path.name, "runtime_model": runtime.name,
+            "metadata": metadata_path(path).name, "sha256": sha, "runtime_sha256": runtime_sha,
+            "onnx_parity": _onnx_parity(model, path, runtime)}
 
 
-def _onnx_parity(model: SapieCBF, path: Path, n: int = 64) -> dict[str, float]:
-    """Max |torch - onnxruntime| over random run-time-shaped inputs (h, grad, hdot)."""
+def _onnx_parity(model: SapieCBF, path: Path, runtime: Path, n: int = 64) -> dict[str, float]:
+    """Max |torch - onnxruntime| over random run-time-shaped inputs: the reference graph's
+    h, grad and hdot, and the run-time graph's h (``runtime_h``)."""
     import onnxruntime as ort
 
     rng = np.random.default_rng(123)
@@ -365,12 +370,16 @@ def _onnx_parity(model: SapieCBF, path: Path, n: int = 64) -> dict[str, float]:
     scene = dataclasses.replace(DataConfig().scene, max_neighbours=model.spec.max_neighbours,
                                 max_obstacle_points=model.spec.max_obstacle_points)
     t = _tensors(sample_scenes(rng, n, scene, ctrl))
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = sess.run(None, {k: t[k].numpy() for k in _INPUTS})
+    feeds = {k: t[k].numpy() for k in _INPUTS}
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feeds)
+    (h_runtime,) = ort.InferenceSession(str(runtime), providers=["CPUExecutionProvider"]).run(
+        None, feeds)
     with torch.no_grad():
         want = model(*(t[k] for k in _INPUTS), with_grad=True)
-    return {name: float(np.max(np.abs(g - w.numpy())))
-            for name, g, w in zip(("h", "grad_state", "hdot_others"), got, want)}
+    parity = {name: float(np.max(np.abs(g - w.numpy())))
+              for name, g, w in zip(("h", "grad_state", "hdot_others"), got, want)}
+    parity["runtime_h"] = float(np.max(np.abs(h_runtime - want[0].numpy())))
+    return parity
 
 
 if __name__ == "__main__":  # same as `swarm train`

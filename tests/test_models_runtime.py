@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import shutil
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 
 from agent.config import ControllerConfig
 from agent.safety import Observation, clearances, input_bounds, make_filter
 from models.metadata import ModelMetadataError
 from agent.dynamics import step as planning_step
-from models.cbf_qp import SCALAR, solve_cbf_qp
-from models.runtime import DEFAULT_MODEL_PATH, SapieFilter, step_and_jacobian
+from models.cbf_qp import solve_cbf_qp
+from models.features import PackedInputs, pack_observation
+from models.runtime import DA, DEFAULT_MODEL_PATH, DW, SapieFilter, slots_for, states_ahead
 
 CTRL = ControllerConfig()
 
@@ -45,12 +49,19 @@ def test_missing_or_mismatched_model_is_a_clear_error(tmp_path):
         SapieFilter(CTRL.replace(safety_distance_m=0.8))
     with pytest.raises(ModelMetadataError, match="neighbour_margin_m"):
         SapieFilter(CTRL.replace(neighbour_margin_m=CTRL.neighbour_margin_m + 0.1))
-    copy = tmp_path / "sapie_cbf.onnx"
-    shutil.copy(DEFAULT_MODEL_PATH, copy)
-    shutil.copy(DEFAULT_MODEL_PATH.with_suffix(".json"), copy.with_suffix(".json"))
-    copy.write_bytes(copy.read_bytes()[:-8])
-    with pytest.raises(ModelMetadataError, match="sha256"):
-        SapieFilter(CTRL, copy)
+    runtime = DEFAULT_MODEL_PATH.with_name("sapie_cbf_runtime.onnx")
+    for broken in ("sapie_cbf.onnx", "sapie_cbf_runtime.onnx"):
+        folder = tmp_path / broken
+        folder.mkdir()
+        for f in (DEFAULT_MODEL_PATH, DEFAULT_MODEL_PATH.with_suffix(".json"), runtime):
+            shutil.copy(f, folder / f.name)
+        SapieFilter(CTRL, folder / "sapie_cbf.onnx")  # the intact copy loads
+        (folder / broken).write_bytes((folder / broken).read_bytes()[:-8])
+        with pytest.raises(ModelMetadataError, match="sha256"):
+            SapieFilter(CTRL, folder / "sapie_cbf.onnx")
+        (folder / broken).unlink()
+        with pytest.raises(ModelMetadataError, match="not found"):
+            SapieFilter(CTRL, folder / "sapie_cbf.onnx")
 
 
 def test_free_space_passes_nominal_through(filt):
@@ -127,17 +138,14 @@ def test_head_on_keeps_h_nonnegative_and_distance(filt, lateral):
     assert min_d >= CTRL.safety_distance_m
 
 
-def test_step_and_jacobian_match_the_planning_model():
-    x, u, dt = np.array([1.0, -2.0, 0.7, 0.4]), np.array([0.3, -0.8]), CTRL.dt
-    step, jac = step_and_jacobian(x, u, dt)
-    want = planning_step(x, u, dt)
-    np.testing.assert_allclose(step[:2] + x[:2], want[:2], atol=1e-12)
-    np.testing.assert_allclose(step[2:], want[2:], atol=1e-12)
-    for j in range(2):
-        du = np.zeros(2)
-        du[j] = 1e-6
-        fd = (planning_step(x, u + du, dt) - planning_step(x, u - du, dt)) / 2e-6
-        np.testing.assert_allclose(jac[:, j], fd, atol=1e-8)
+def test_rows_ahead_are_the_planning_model_steps():
+    x, u, dt = [1.0, -2.0, 0.7, 0.4], (0.3, -0.8), CTRL.dt
+    rows = states_ahead(x, u, dt)
+    assert rows[0] == (0.0, 0.0, 0.7, 0.4)
+    for row, du in zip(rows[1:], ((0.0, 0.0), (DA, 0.0), (0.0, DW))):
+        want = planning_step(np.array(x), np.add(u, du), dt)
+        np.testing.assert_allclose(np.add(row[:2], x[:2]), want[:2], atol=1e-12)
+        np.testing.assert_allclose(row[2:], want[2:], atol=1e-12)
 
 
 @pytest.mark.parametrize("speed", [0.0, CTRL.v_max])
@@ -184,34 +192,80 @@ def _random_obs(rng):
     return _obs(state, nb, rng.normal(0, 0.5, (len(nb), 2)), pts, rng.normal(0, 0.1, pts.shape))
 
 
-def _reference_filter(filt, obs, u_nom):
-    """SapieFilter.filter's maths in its former all-numpy form (finite inputs)."""
-    cfg = filt.config
-    state = np.asarray(obs.state, dtype=float)
-    lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
-    u_box = np.minimum(np.maximum(u_nom, lo), hi)
-    step, jac = step_and_jacobian(state, u_box, cfg.dt)
-    h, h_ahead, grad = filt.model.evaluate(obs, step, cfg.dt)
-    G = grad @ jac
-    c = filt._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
-    if h < 0.0:
-        return None  # the analytic barrier's recovery, not this maths
-    u, _, _ = solve_cbf_qp(SCALAR, u_box, G, c, lo, hi, cfg.filter_weight_omega)
-    u = np.minimum(np.maximum(u, lo), hi)
-    return (u.tolist(), h, bool(float(np.abs(u - u_box).sum()) > 1e-9), float(np.linalg.norm(u - u_nom)))
+def _reference_rows(filt, obs, u):
+    """(h (2,), dh/du (2,)) of the reference export (exact gradient): the observation now
+    and one planning-model step ahead under u, padded to the full slot counts."""
+    cfg, spec = filt.config, filt.model.spec
+    inp = PackedInputs.allocate(spec, batch=2)
+    # The nearest that fit the slots, in range or not (one just outside may enter in a step).
+    spec = dataclasses.replace(spec, sensing_radius_m=1e9)
+    pack_observation(spec, inp, obs.state, obs.neighbour_states, obs.neighbour_velocities,
+                     obs.obstacle_points, obs.obstacle_velocities)
+    s = obs.state.tolist()
+    inp.state[:] = states_ahead(s, u, cfg.dt)[:2]
+    inp.nb_state[1, :, :2] += inp.nb_vel[0] * cfg.dt
+    inp.ob_pos[1] += inp.ob_vel[0] * cfg.dt
+    h, grad, _ = _reference_session().run(None, inp.feeds())
+    dt, th_mid = cfg.dt, s[2] + 0.5 * cfg.dt * u[1]
+    length = dt * s[3] + 0.5 * dt * dt * u[0]
+    jac = np.array([[0.5 * dt * dt * math.cos(th_mid), -0.5 * dt * length * math.sin(th_mid)],
+                    [0.5 * dt * dt * math.sin(th_mid), 0.5 * dt * length * math.cos(th_mid)],
+                    [0.0, dt], [dt, 0.0]])
+    return h, grad[1] @ jac
 
 
-def test_filter_matches_the_numpy_reference_bit_for_bit(filt):
+@functools.lru_cache(maxsize=1)
+def _reference_session():
+    return ort.InferenceSession(str(DEFAULT_MODEL_PATH), providers=["CPUExecutionProvider"])
+
+
+def test_run_time_graph_and_differences_match_the_reference_export(filt):
+    """h now and ahead from the run-time graph (in its smaller slots) equal the reference
+    export's; the forward differences follow its exact gradient dh/dx . dx/du."""
     rng = np.random.default_rng(7)
+    rel = []
+    for _ in range(300):
+        obs = _random_obs(rng)
+        u = (rng.uniform(-1.0, 0.5), rng.uniform(-0.25, 0.25))
+        h, h_ahead, g_a, g_w = filt.model.evaluate(obs, obs.state.tolist(), u, CTRL.dt)
+        want_h, want_g = _reference_rows(filt, obs, u)
+        np.testing.assert_allclose((h, h_ahead), want_h, atol=1e-5)
+        got_g, big = np.array((g_a, g_w)), np.abs(want_g) > 1e-3
+        rel.extend(np.abs(got_g[big] - want_g[big]) / np.abs(want_g[big]))
+    assert len(rel) > 300
+    assert np.median(rel) < 0.02 and np.percentile(rel, 90) < 0.15
+
+
+def test_filter_solves_the_qp_of_the_model_rows(filt):
+    rng = np.random.default_rng(9)
     compared = 0
+    cfg = filt.config
     for _ in range(200):
         obs, u_nom = _random_obs(rng), rng.uniform(-2, 2, 2)
         res = filt.filter(obs, u_nom)
-        expected = _reference_filter(filt, obs, u_nom)
-        if expected is not None:
-            assert (res.u.tolist(), res.h, res.active, res.correction) == expected
-            compared += 1
+        lo, hi = input_bounds(obs.state, cfg, obs.yaw_rate_command)
+        u_box = np.minimum(np.maximum(u_nom, lo), hi)
+        h, h_ahead, g_a, g_w = filt.model.evaluate(obs, obs.state.tolist(), u_box, cfg.dt)
+        assert res.h == h
+        if h < 0.0:
+            continue  # the analytic barrier's recovery, not this maths
+        G = np.array([g_a, g_w])
+        c = filt._decay * h - h_ahead + float(G @ u_box) + 2.0 * cfg.filter_tolerance_m
+        u, _, _ = solve_cbf_qp(np, u_box, G, c, lo, hi, cfg.filter_weight_omega)
+        np.testing.assert_allclose(res.u, np.minimum(np.maximum(u, lo), hi), atol=1e-9)
+        assert res.active == bool(np.abs(res.u - u_box).sum() > 1e-9)
+        compared += 1
     assert compared >= 100
+
+
+def test_slots_follow_the_element_count(filt):
+    assert [slots_for(n, 16) for n in (0, 1, 2, 3, 5, 16, 40)] == [1, 1, 2, 4, 8, 16, 16]
+    obs = _obs([0, 0, 0, 0.5], [[1.0, 0.5, 0.0, 0.3]] * 3, [[0.2, 0.0]] * 3,
+               [[1.5, y] for y in np.linspace(-1, 1, 5)], np.zeros((5, 2)))
+    filt.model.evaluate(obs, obs.state.tolist(), (0.0, 0.0), CTRL.dt)
+    assert filt.model.last_counts == (3, 5)
+    assert filt.model.batch.inputs.nb_mask.shape == (4, 4)
+    assert filt.model.batch.inputs.ob_pos.shape == (4, 8, 2)
 
 
 def test_filters_sharing_a_session_do_not_disturb_each_other():
