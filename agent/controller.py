@@ -346,9 +346,14 @@ class Controller:
         self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], obstacles: Obstacles | None
     ) -> Observation:
         """The filter's view: neighbours within the sensing radius, and scan obstacles."""
-        infos = list(neighbours.values())
-        states = np.array([info.state for info in infos], dtype=float).reshape(-1, 4)
-        near = _within(states[:, :2] - x[:2], self.config.sensing_radius_m)
+        px, py = float(x[0]), float(x[1])
+        radius = self.config.sensing_radius_m
+        near, rows = [], []
+        for info in neighbours.values():
+            row = np.asarray(info.state, dtype=float).reshape(4).tolist()
+            if _within(row[0] - px, row[1] - py, radius):
+                near.append(info)
+                rows.append(row)
         if obstacles is None:
             points, velocities = _NO_POINTS, _NO_POINTS
         else:
@@ -356,8 +361,8 @@ class Controller:
             velocities = np.asarray(obstacles.velocities, dtype=float).reshape(-1, 2)
         return Observation(
             state=x,
-            neighbour_states=states[near],
-            neighbour_velocities=world_velocities([infos[i] for i in near]),
+            neighbour_states=np.array(rows, dtype=float).reshape(-1, 4),
+            neighbour_velocities=world_velocities(near),
             obstacle_points=points,
             obstacle_velocities=velocities,
             yaw_rate_command=self._w_cmd,
@@ -430,19 +435,14 @@ _NO_POINTS = np.zeros((0, 2))
 _NO_POINTS.flags.writeable = False
 
 
-def _within(rel: np.ndarray, radius: float) -> list[int]:
-    """Indices of the rows of rel (N, 2) m with |rel| <= radius, decided as
-    np.linalg.norm(row) decides: plain floats (a few neighbours: numpy's per-call cost
-    dominates), and rows within a hair of the radius by np.linalg.norm itself (a BLAS dot,
-    which may round the last bit differently)."""
-    near = []
-    for i, (dx, dy) in enumerate(rel.tolist()):
-        dist = math.sqrt(dx * dx + dy * dy)
-        if abs(dist - radius) <= 1e-9 * radius:
-            dist = float(np.linalg.norm(rel[i]))
-        if dist <= radius:
-            near.append(i)
-    return near
+def _within(dx: float, dy: float, radius: float) -> bool:
+    """|(dx, dy)| <= radius (m), decided as np.linalg.norm decides: plain floats (numpy's
+    per-call cost dominates for a few neighbours), and within a hair of the radius by
+    np.linalg.norm itself (a BLAS dot, which may round the last bit differently)."""
+    dist = math.sqrt(dx * dx + dy * dy)
+    if abs(dist - radius) <= 1e-9 * radius:
+        dist = float(np.linalg.norm(np.array([dx, dy])))
+    return dist <= radius
 
 
 def _finite(value: float, default: float = 0.0) -> float:

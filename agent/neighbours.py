@@ -7,6 +7,7 @@ last published state.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -34,39 +35,28 @@ class NeighbourInfo:
     reference: np.ndarray | None = None
 
     def world_velocity(self) -> np.ndarray:
-        """(vx, vy) m/s, finite. ``world_velocities`` is the batched form: keep the two in step."""
-        if self.velocity is not None:
-            vel = np.asarray(self.velocity, dtype=float).reshape(2)
-            if np.all(np.isfinite(vel)):
-                return vel
-        return np.nan_to_num(velocity(np.asarray(self.state, dtype=float)))
+        """(vx, vy) m/s, finite. ``world_velocities`` is the batched form."""
+        return world_velocities([self])[0]
 
     def is_finite(self) -> bool:
         return bool(np.all(np.isfinite(np.asarray(self.state, dtype=float))))
 
 
 def world_velocities(infos: Sequence[NeighbourInfo]) -> np.ndarray:
-    """(N, 2) ``info.world_velocity()`` of each info, m/s (the same numbers), in a few
-    batched numpy calls (per-neighbour calls dominate at this size): the published ones in
-    one array, those missing or non-finite derived from the state in one batch."""
-    given = [info.velocity for info in infos]
-    if all(v is not None for v in given):
-        out = np.array(given, dtype=float).reshape(len(infos), 2)
-        derived = np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist()
-    else:
-        out = np.zeros((len(infos), 2))
-        derived = []
-        for i, v in enumerate(given):
-            if v is None:
-                derived.append(i)
-            else:
-                out[i] = np.asarray(v, dtype=float).reshape(2)
-        if len(derived) < len(infos):
-            derived = sorted(set(derived) | set(np.flatnonzero(~np.isfinite(out).all(axis=1)).tolist()))
-    if derived:
-        vel = velocity(np.array([infos[i].state for i in derived], dtype=float).reshape(-1, 4))
-        out[derived] = vel if np.isfinite(vel).all() else np.nan_to_num(vel)
-    return out
+    """(N, 2) world-frame velocity (vx, vy) m/s of each info, finite: the published one,
+    or where it is missing or not finite, v (cos theta, sin theta) from the state (0 where
+    that is not finite either). Plain floats, one array at the end: per-neighbour numpy
+    calls dominate at this size."""
+    rows = []
+    for info in infos:
+        v = info.velocity
+        row = None if v is None else np.asarray(v, dtype=float).reshape(2).tolist()
+        if row is None or not (math.isfinite(row[0]) and math.isfinite(row[1])):
+            _, _, theta, speed = np.asarray(info.state, dtype=float).reshape(4).tolist()
+            row = [speed * math.cos(theta), speed * math.sin(theta)]
+            row = [c if math.isfinite(c) else 0.0 for c in row]
+        rows.append(row)
+    return np.array(rows, dtype=float).reshape(len(infos), 2)
 
 
 def constant_velocity(state: np.ndarray, vel: np.ndarray, times: np.ndarray) -> np.ndarray:

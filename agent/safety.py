@@ -30,6 +30,7 @@ import logging
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -101,7 +102,15 @@ def input_bounds(
     the next speed v + a*dt stays in [v_min, v_max]. With ``yaw_rate_command`` (the last
     tick's omega, rad/s) omega is also kept within ``yaw_accel_max * dt`` of it (the
     robot's yaw slew)."""
-    # Plain floats: this runs on every tick of every filter, where numpy's scalar calls cost.
+    a_lo, w_lo, a_hi, w_hi = input_limits(state, config, yaw_rate_command)
+    return (np.array([a_lo, w_lo]), np.array([a_hi, w_hi]))
+
+
+def input_limits(
+    state: Sequence[float], config: ControllerConfig, yaw_rate_command: float | None = None
+) -> tuple[float, float, float, float]:
+    """input_bounds as plain floats (a_lo, omega_lo, a_hi, omega_hi): it runs on every tick
+    of every filter, where numpy's scalar calls cost."""
     v = float(state[3])
     v = v if math.isfinite(v) else 0.0
     a_lo = min(max((config.v_min - v) / config.dt, config.a_min), config.a_max)
@@ -111,7 +120,7 @@ def input_bounds(
         slew = config.yaw_accel_max * config.dt
         w_prev = min(max(float(yaw_rate_command), w_lo), w_hi)
         w_lo, w_hi = max(w_lo, w_prev - slew), min(w_hi, w_prev + slew)
-    return (np.array([a_lo, w_lo]), np.array([a_hi, w_hi]))
+    return a_lo, w_lo, a_hi, w_hi
 
 
 def braking_input(

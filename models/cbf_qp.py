@@ -40,13 +40,8 @@ class ScalarOps:
     minimum = staticmethod(min)
 
     @staticmethod
-    def stack(items: list[float], axis: int = -1) -> "np.ndarray":
-        import numpy as np
-
-        return np.array(items, dtype=float)
-
-
-SCALAR = ScalarOps()
+    def stack(items: list[float], axis: int = -1) -> "ScalarPair":
+        return ScalarPair(items)
 
 
 class ScalarPair(tuple):
@@ -57,6 +52,9 @@ class ScalarPair(tuple):
 
     def __getitem__(self, key: Any) -> Any:
         return tuple.__getitem__(self, key[-1] if isinstance(key, tuple) else key)
+
+
+SCALAR = ScalarOps()
 
 
 def input_box(xp: Any, v: Any, a_min: float, a_max: float, omega_max: float,

@@ -23,8 +23,8 @@ in closed form (models.cbf_qp; the same function training used). The continuous 
 lets a robot creep into the boundary one hold step at a time; this one does not. World
 frame, SI units; u = (a m/s^2, omega rad/s).
 
-Only the elements present are sent: the slots are the next power of two of their count
-(padding does not change h), so a sparse scene costs a sparse scene's compute.
+Only the elements present are sent: the slots are their count rounded up to a multiple of
+four (padding does not change h), so a sparse scene costs a sparse scene's compute.
 
 Where the model says the robot is already unsafe (h_k < 0) the learned slope is no guide:
 every training label there is "unsafe" whatever the robot does next (the margin is violated
@@ -52,7 +52,7 @@ import onnxruntime as ort
 
 from agent.config import ControllerConfig
 from agent.safety import (AnalyticFilter, FilterResult, Observation, SafetyFilter, braking_input,
-                          input_bounds)
+                          input_limits)
 from models.cbf_qp import SCALAR, ScalarPair, solve_cbf_qp
 from models.features import Elements, FeatureSpec, PackedInputs, select_elements
 from models.metadata import (INPUT_NAMES, RUNTIME_OUTPUT_NAMES, ModelMetadataError,
@@ -91,9 +91,18 @@ def _session(path: Path, sha256: str) -> ort.InferenceSession:
                                 providers=["CPUExecutionProvider"])
 
 
+SLOT_STEP = 4
+
+
 def slots_for(n: int, cap: int) -> int:
-    """Padded slots for n present elements: the next power of two, within [1, cap]."""
-    return min(cap, 1 << max(0, n - 1).bit_length())
+    """Padded slots for n present elements: the next multiple of SLOT_STEP, within
+    [1, cap] (a few sizes, each bound once; compute grows with the slots)."""
+    return min(cap, max(1, -(-n // SLOT_STEP) * SLOT_STEP))
+
+
+def _slot_sizes(cap: int) -> list[int]:
+    """Every value slots_for(n, cap) takes."""
+    return sorted({slots_for(n, cap) for n in range(cap + 1)})
 
 
 class _Batch:
@@ -121,9 +130,12 @@ class _Batch:
         inp.nb_state[1:, :n, :2] = nb[:, :2] + el.neighbour_velocities * dt
         inp.nb_vel[:, :n] = el.neighbour_velocities
         inp.nb_mask[:, :n] = 1.0
-        inp.ob_pos[0, :m] = el.points
-        inp.ob_pos[1:, :m] = el.points + el.point_velocities * dt
-        inp.ob_vel[:, :m] = el.point_velocities
+        if el.point_velocities.any():
+            inp.ob_pos[0, :m] = el.points
+            inp.ob_pos[1:, :m] = el.points + el.point_velocities * dt
+            inp.ob_vel[:, :m] = el.point_velocities
+        else:  # a static scene (the usual one): the same points in every row, velocities 0
+            inp.ob_pos[:, :m] = el.points
         inp.ob_mask[:, :m] = 1.0
         return bool(np.isfinite(inp.block).all())
 
@@ -167,15 +179,18 @@ class SapieModel:
             raise ModelMetadataError(
                 f"{self.runtime_path}: graph inputs {names} / outputs {outs} do not match the "
                 f"expected {INPUT_NAMES} / {RUNTIME_OUTPUT_NAMES}")
-        self._batches: dict[tuple[int, int], _Batch] = {}
-        self.batch = self._batch(self.spec.max_neighbours, self.spec.max_obstacle_points)
+        # Every slot size bound and run once now: a first binding or a first run of a
+        # shape costs a few tenths of a ms, which would otherwise land on control ticks.
+        self._batches = {
+            (k, m): _Batch(self.session, self.spec, k, m)
+            for k in _slot_sizes(self.spec.max_neighbours)
+            for m in _slot_sizes(self.spec.max_obstacle_points)}
+        for self.batch in self._batches.values():
+            self.infer()
         self.last_counts = (0, 0)
 
     def _batch(self, k: int, m: int) -> _Batch:
-        key = (k, m)
-        if key not in self._batches:
-            self._batches[key] = _Batch(self.session, self.spec, k, m)
-        return self._batches[key]
+        return self._batches[k, m]
 
     def evaluate(self, obs: Observation, state: Sequence[float], u: Sequence[float], dt: float
                  ) -> tuple[float, float, float, float]:
@@ -256,41 +271,42 @@ class SapieFilter(SafetyFilter):
         return FilterResult(u=u, h=h, active=True, correction=corr, braking=True)
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
-        # 2-vectors as plain floats: numpy's per-call cost dominates at this size.
+        # Plain floats: numpy's per-call cost dominates at this size.
         cfg = self.config
-        state = np.asarray(obs.state, dtype=float).reshape(-1)
-        u_in = np.asarray(u_nom, dtype=float).reshape(-1)
-        s = state.tolist()
+        s = np.asarray(obs.state, dtype=float).reshape(-1).tolist()
         if len(s) != 4 or not _all_finite(s):
             log.warning("sapie filter: non-finite state, braking")
             return self._brake(np.zeros(4), np.zeros(2), -1.0)
-        if u_in.shape != (2,) or not _all_finite(u_in.tolist()):
-            u_in = braking_input(state, cfg)
-        lo, hi = input_bounds(s, cfg, obs.yaw_rate_command)
-        lo_f, hi_f = ScalarPair(lo.tolist()), ScalarPair(hi.tolist())
-        (a_lo, w_lo), (a_hi, w_hi) = lo_f, hi_f
-        a_in, w_in = u_in.tolist()
+        u_in = np.asarray(u_nom, dtype=float).reshape(-1).tolist()
+        if len(u_in) != 2 or not _all_finite(u_in):
+            u_in = braking_input(s, cfg).tolist()
+        a_lo, w_lo, a_hi, w_hi = input_limits(s, cfg, obs.yaw_rate_command)
+        a_in, w_in = u_in
         a_box, w_box = min(max(a_in, a_lo), a_hi), min(max(w_in, w_lo), w_hi)
         h, h_ahead, g_a, g_w = self.model.evaluate(obs, s, (a_box, w_box), cfg.dt)
         if not _all_finite((h, h_ahead, g_a, g_w)):
             log.warning("sapie filter: non-finite model output, braking")
-            return self._brake(state, u_in, -1.0)
+            return self._brake(np.array(s), np.array(u_in), -1.0)
         if h < 0.0:
-            return self._recover(obs, u_in, h)
+            return self._recover(obs, np.array(u_in), h)
         # h_{k+1}(u) ~ h_ahead + G (u - u_box) >= decay h (+ the tolerance margin)
-        c = self._decay * h - h_ahead + (g_a * a_box + g_w * w_box) + 2.0 * cfg.filter_tolerance_m
-        u, _, feasible = solve_cbf_qp(SCALAR, ScalarPair((a_box, w_box)), ScalarPair((g_a, g_w)),
-                                      c, lo_f, hi_f, cfg.filter_weight_omega)
-        a, w = u.tolist()
+        margin = self._decay * h + 2.0 * cfg.filter_tolerance_m
+        if h_ahead >= margin:  # met at u_box: the QP's answer is u_box (most ticks)
+            return FilterResult(u=np.array((a_box, w_box)), h=h, active=False,
+                                correction=math.hypot(a_box - a_in, w_box - w_in), braking=False)
+        c = margin - h_ahead + (g_a * a_box + g_w * w_box)
+        (a, w), _, feasible = solve_cbf_qp(
+            SCALAR, ScalarPair((a_box, w_box)), ScalarPair((g_a, g_w)), c,
+            ScalarPair((a_lo, w_lo)), ScalarPair((a_hi, w_hi)), cfg.filter_weight_omega)
         a, w = min(max(a, a_lo), a_hi), min(max(w, w_lo), w_hi)
         if not (math.isfinite(a) and math.isfinite(w)):
-            return self._brake(state, u_in, h)
+            return self._brake(np.array(s), np.array(u_in), h)
         if not feasible:
             log.debug("sapie filter: CBF condition infeasible in the input box (h=%.3g)", h)
         return FilterResult(
             u=np.array((a, w)),
             h=h,
-            active=bool(abs(a - a_box) + abs(w - w_box) > 1e-9),
+            active=abs(a - a_box) + abs(w - w_box) > 1e-9,
             correction=math.hypot(a - a_in, w - w_in),
             braking=False,
         )

@@ -95,8 +95,9 @@ class RuntimeGraph(nn.Module):
             self.register_buffer("bh1", head[0].bias.detach().clone())
             self.register_buffer("wh2", head[1].weight.detach().t().contiguous())
             self.register_buffer("bh2", head[1].bias.detach().clone())
-        # The planes' rotation helpers: [ux, uy] @ PERP = [-uy, ux].
+        # [ux, uy] @ perp = [-uy, ux]; forward_axis: the body frame's x
         self.register_buffer("perp", torch.tensor([[0.0, 1.0], [-1.0, 0.0]]))
+        self.register_buffer("forward_axis", torch.tensor([1.0, 0.0]))
 
     def _encode(self, planes, wm, w1, c1, b1, w2, b2, neutral):
         z1 = wm * (planes @ w1 + c1) + b1
@@ -106,7 +107,6 @@ class RuntimeGraph(nn.Module):
     def forward(self, state, nb_state, nb_vel, nb_mask, ob_pos, ob_vel, ob_mask):
         spec = self.spec
         k = nb_mask.shape[1]
-        m = ob_mask.shape[1]
         origin, theta, v = state[:, None, :2], state[:, None, 2:3], state[:, None, 3:4]
         c, s = torch.cos(theta), torch.sin(theta)
         rot = torch.cat([c, -s, s, c], -1).reshape(-1, 2, 2)  # x R = R(theta)^T x, body frame
@@ -115,7 +115,7 @@ class RuntimeGraph(nn.Module):
         pb, wb = rel @ rot, vel @ rot
         dist = torch.sqrt((pb * pb).sum(-1, keepdim=True) + spec.distance_eps_m ** 2)
         u = pb / dist
-        rv = wb - torch.cat([v, v * 0.0], -1)
+        rv = wb - v * self.forward_axis  # own body-frame velocity is (v, 0)
         closing = -(u * rv).sum(-1, keepdim=True)
         tangential = ((u @ self.perp) * rv).sum(-1, keepdim=True)
         cp = torch.relu(closing)
@@ -124,8 +124,9 @@ class RuntimeGraph(nn.Module):
         mask = torch.cat([nb_mask, ob_mask], 1).unsqueeze(-1)
         wm = w * mask
         planes = torch.cat([pb, dist, u, rv, closing, tangential, wb, cp * cp], -1)
-        p_n, p_o = torch.split(planes, [k, m], 1)
-        wm_n, wm_o = torch.split(wm, [k, m], 1)
+        # neighbours first; slicing to the end needs no second shape in the graph
+        p_n, p_o = planes[:, :k], planes[:, k:]
+        wm_n, wm_o = wm[:, :k], wm[:, k:]
         dh = nb_state[..., 2:3] - theta
         p_n = torch.cat([p_n, torch.cos(dh), torch.sin(dh)], -1)
         pn = self._encode(p_n, wm_n, self.w1n, self.c1n, self.b1n, self.w2n, self.b2n,

@@ -259,13 +259,21 @@ def test_filter_solves_the_qp_of_the_model_rows(filt):
 
 
 def test_slots_follow_the_element_count(filt):
-    assert [slots_for(n, 16) for n in (0, 1, 2, 3, 5, 16, 40)] == [1, 1, 2, 4, 8, 16, 16]
+    assert [slots_for(n, 16) for n in (0, 1, 4, 5, 9, 16, 40)] == [1, 4, 4, 8, 12, 16, 16]
     obs = _obs([0, 0, 0, 0.5], [[1.0, 0.5, 0.0, 0.3]] * 3, [[0.2, 0.0]] * 3,
                [[1.5, y] for y in np.linspace(-1, 1, 5)], np.zeros((5, 2)))
     filt.model.evaluate(obs, obs.state.tolist(), (0.0, 0.0), CTRL.dt)
     assert filt.model.last_counts == (3, 5)
     assert filt.model.batch.inputs.nb_mask.shape == (4, 4)
     assert filt.model.batch.inputs.ob_pos.shape == (4, 8, 2)
+    cap = filt.model.spec.max_obstacle_points
+    wall = np.array([[1.5, y] for y in np.linspace(-2, 2, cap + 20)])
+    filt.model.evaluate(_obs([0, 0, 0, 0.5], pts=wall, pv=np.zeros_like(wall)), [0, 0, 0, 0.5],
+                        (0.0, 0.0), CTRL.dt)
+    assert filt.model.last_counts == (0, cap)
+    kept = filt.model.batch.inputs.ob_pos[0]
+    nearest = wall[np.argsort(np.abs(wall[:, 1]))[:cap]]
+    assert sorted(map(tuple, kept.astype(float).round(5))) == sorted(map(tuple, nearest.round(5)))
 
 
 def test_filters_sharing_a_session_do_not_disturb_each_other():
