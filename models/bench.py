@@ -50,6 +50,27 @@ def _observations(n: int, seed: int, ctrl: ControllerConfig, max_nb: int, max_pt
     return obs
 
 
+def optimised_kernels(model_path: Path) -> int | None:
+    """Nodes of an ONNX graph after onnxruntime's own optimisation (the kernels one call
+    runs); None without the ``onnx`` package (a train/test extra)."""
+    try:
+        import onnx
+    except ImportError:
+        return None
+    import tempfile
+
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "optimised.onnx"
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.optimized_model_filepath = str(out)
+        opts.log_severity_level = 3
+        ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+        return len(onnx.load(str(out)).graph.node)
+
+
 def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dict[str, Any]:
     from models.runtime import SapieFilter
 
@@ -91,6 +112,9 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
         "filter_unsafe_ms": percentiles(times[unsafe] * 1e3) if unsafe.any() else None,
         "unsafe_fraction": float(unsafe.mean()),
         "active_fraction": active / config.ticks,
+        # the run-time graph the filter calls, and the reference export (exact gradient)
+        "kernels": {"runtime": optimised_kernels(filt.model.runtime_path),
+                    "reference": optimised_kernels(filt.model.path)},
         "max_neighbours": spec.max_neighbours,
         "max_obstacle_points_offered": ctrl.max_obstacle_points,
         "max_obstacle_points_used": spec.max_obstacle_points,

@@ -64,11 +64,13 @@ log = logging.getLogger(__name__)
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "trained" / "sapie_cbf.onnx"
 
 # Forward-difference steps of the input: a m/s^2, omega rad/s. Small, because h bends
-# sharply in the speed near v = 0 (the braking gap's max(0, closing)): at 0.5 m/s^2 the
-# difference missed the exact slope by 3x there. At 0.02 the median error against the
-# reference graph's exact gradient is 0.5 %, at the float32 rounding floor (0.01 gives
-# the same median).
-DA, DW = 0.02, 0.02
+# sharply in places (near v = 0 the braking gap's max(0, closing); wherever the max
+# pooling switches elements): at 0.5 m/s^2 the difference missed the exact slope by 3x
+# at v = 0. Against the reference graph's exact gradient on training-like scenes, the
+# median error is about 0.4 % for steps of 0.01 to 0.02 (float32's rounding floor) and
+# the 99th percentile falls with the step (0.05: 80 %, 0.02: 50 %, 0.01: 16-25 %); below
+# 0.01 rounding would take over. tests/test_models_runtime.py checks the agreement.
+DA, DW = 0.01, 0.01
 ROWS = 4
 
 
@@ -185,12 +187,10 @@ class SapieModel:
             (k, m): _Batch(self.session, self.spec, k, m)
             for k in _slot_sizes(self.spec.max_neighbours)
             for m in _slot_sizes(self.spec.max_obstacle_points)}
-        for self.batch in self._batches.values():
-            self.infer()
+        for batch in self._batches.values():
+            self.session.run_with_iobinding(batch.binding)
+        self.batch = batch  # the last filled (here: the largest)
         self.last_counts = (0, 0)
-
-    def _batch(self, k: int, m: int) -> _Batch:
-        return self._batches[k, m]
 
     def evaluate(self, obs: Observation, state: Sequence[float], u: Sequence[float], dt: float
                  ) -> tuple[float, float, float, float]:
@@ -200,7 +200,8 @@ class SapieModel:
         states = states_ahead(state, u, dt)
         el = self._direct(obs, state)
         if el is None or not self._fill(el, states, dt):
-            # Something non-finite (or malformed): choose with care.
+            # Something non-finite (or malformed): choose with care (select_elements also
+            # drops what is out of range now).
             el = select_elements(self.spec, state, obs.neighbour_states,
                                  obs.neighbour_velocities, obs.obstacle_points,
                                  obs.obstacle_velocities)
@@ -234,8 +235,8 @@ class SapieModel:
 
     def _fill(self, el: Elements, states: Sequence[Sequence[float]], dt: float) -> bool:
         spec = self.spec
-        self.batch = self._batch(slots_for(len(el.neighbours), spec.max_neighbours),
-                                 slots_for(len(el.points), spec.max_obstacle_points))
+        self.batch = self._batches[slots_for(len(el.neighbours), spec.max_neighbours),
+                                   slots_for(len(el.points), spec.max_obstacle_points)]
         return self.batch.fill(el, states, dt)
 
     def infer(self) -> None:

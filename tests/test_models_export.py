@@ -13,6 +13,7 @@ import torch
 
 from agent.config import ControllerConfig
 from models.data import SceneConfig, sample_scenes
+from models.bench import optimised_kernels
 from models.export import build_metadata, export_onnx, export_runtime_onnx
 from models.features import FeatureSpec
 from models.metadata import (ModelMetadataError, check_config, check_model_file,
@@ -53,19 +54,7 @@ def test_run_time_graph_is_lean(exported):
     """The run-time graph exists to cut onnxruntime's per-kernel cost: after the session's
     own optimisation it must stay well under the reference graph's kernel count."""
     _, path, _, runtime, _ = exported
-
-    def kernels(p):  # nodes of the graph as the session optimised it
-        import onnx
-
-        out = p.with_suffix(".optimised.onnx")
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.optimized_model_filepath = str(out)
-        opts.log_severity_level = 3
-        ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
-        return len(onnx.load(str(out)).graph.node)
-
-    lean, full = kernels(runtime), kernels(path)
+    lean, full = optimised_kernels(runtime), optimised_kernels(path)
     assert lean < 100 and lean < full / 3
 
 

@@ -300,6 +300,7 @@ def test_filter_bench_splits_safe_and_unsafe_calls(tmp_path):
     out = tmp_path / "filter.json"
     report = bench_main(BenchConfig(ticks=120, warmup=5, json_out=out))
     assert 0.0 < report["unsafe_fraction"] < 1.0  # drawn like the training scenes: both kinds
+    assert 0 < report["kernels"]["runtime"] < report["kernels"]["reference"]
     for key in ("filter_ms", "filter_safe_ms", "filter_unsafe_ms", "inference_ms"):
         stats = report[key]
         assert 0 < stats["p50"] <= stats["p99"] <= stats["max"]
