@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from agent.config import ControllerConfig
-from agent.safety import Observation
+from agent.safety import Observation, input_bounds
 from swarmlink.bench import percentiles
 
 
@@ -50,6 +51,12 @@ def _observations(n: int, seed: int, ctrl: ControllerConfig, max_nb: int, max_pt
     return obs
 
 
+def _error_percentiles(errors: np.ndarray) -> dict[str, float] | None:
+    if not errors.size:
+        return None
+    return {"n": int(errors.size), **{f"p{q}": float(np.percentile(errors, q)) for q in (50, 90, 99)}}
+
+
 def optimised_kernels(model_path: Path) -> int | None:
     """Nodes of an ONNX graph after onnxruntime's own optimisation (the kernels one call
     runs); None without the ``onnx`` package (a train/test extra)."""
@@ -69,6 +76,49 @@ def optimised_kernels(model_path: Path) -> int | None:
         opts.log_severity_level = 3
         ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
         return len(onnx.load(str(out)).graph.node)
+
+
+def step_jacobian(state: Sequence[float], u: Sequence[float], dt: float) -> np.ndarray:
+    """d x_{k+1} / d u (4, 2) of the planning model (agent.dynamics.step) at ``state``
+    (px, py, theta, v) under u = (a m/s^2, omega rad/s)."""
+    th_mid = state[2] + 0.5 * dt * u[1]
+    c, s = math.cos(th_mid), math.sin(th_mid)
+    length = dt * state[3] + 0.5 * dt * dt * u[0]
+    return np.array([[0.5 * dt * dt * c, -0.5 * dt * length * s],
+                     [0.5 * dt * dt * s, 0.5 * dt * length * c],
+                     [0.0, dt],
+                     [dt, 0.0]])
+
+
+def exact_rows(model: Any, reference: Any, state: Sequence[float], u: Sequence[float],
+               dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(h now and one step ahead (2,), dh_{k+1}/du (2,)) from the reference export's exact
+    gradient (``reference``: its onnxruntime session), on the rows 0 and 1 that the last
+    ``model.evaluate`` (a models.runtime.SapieModel) filled, at the same ``state`` and u."""
+    feeds = {name: buf[:2].copy() for name, buf in model.batch.inputs.feeds().items()}
+    h, grad, _ = reference.run(None, feeds)
+    return h.astype(float), grad[1].astype(float) @ step_jacobian(state, u, dt)
+
+
+def _difference_errors(filt: Any, obs: list, u_nom: np.ndarray, ctrl: ControllerConfig
+                       ) -> np.ndarray:
+    """|forward difference - exact| / |exact| of dh_{k+1}/du, each component where the
+    exact one exceeds 1e-3 (h >= 0 scenes only: where the filter uses it)."""
+    import onnxruntime as ort
+
+    reference = ort.InferenceSession(str(filt.model.path), providers=["CPUExecutionProvider"])
+    errors = []
+    for o, u in zip(obs, u_nom):
+        s = np.asarray(o.state, dtype=float).tolist()
+        lo, hi = input_bounds(s, ctrl)
+        u_box = np.clip(u, lo, hi).tolist()
+        h, _, g_a, g_w = filt.model.evaluate(o, s, u_box, ctrl.dt)
+        if h < 0.0:
+            continue
+        _, exact = exact_rows(filt.model, reference, s, u_box, ctrl.dt)
+        big = np.abs(exact) > 1e-3
+        errors.extend(np.abs(np.array((g_a, g_w))[big] - exact[big]) / np.abs(exact[big]))
+    return np.array(errors)
 
 
 def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dict[str, Any]:
@@ -112,6 +162,8 @@ def main(config: BenchConfig, controller: ControllerConfig | None = None) -> dic
         "filter_unsafe_ms": percentiles(times[unsafe] * 1e3) if unsafe.any() else None,
         "unsafe_fraction": float(unsafe.mean()),
         "active_fraction": active / config.ticks,
+        # dh_{k+1}/du by forward differences against the reference export's exact gradient
+        "difference_relative_error": _error_percentiles(_difference_errors(filt, obs, u_nom, ctrl)),
         # the run-time graph the filter calls, and the reference export (exact gradient)
         "kernels": {"runtime": optimised_kernels(filt.model.runtime_path),
                     "reference": optimised_kernels(filt.model.path)},

@@ -16,6 +16,7 @@ from agent.safety import Observation, clearances, input_bounds, make_filter
 from models.metadata import ModelMetadataError
 from agent.dynamics import step as planning_step
 from models.cbf_qp import solve_cbf_qp
+from models.bench import step_jacobian
 from models.features import PackedInputs, pack_observation
 from models.runtime import DA, DEFAULT_MODEL_PATH, DW, SapieFilter, slots_for, states_ahead
 
@@ -148,6 +149,16 @@ def test_rows_ahead_are_the_planning_model_steps():
         np.testing.assert_allclose(row[2:], want[2:], atol=1e-12)
 
 
+def test_step_jacobian_matches_the_planning_model():
+    x, u, dt = np.array([1.0, -2.0, 0.7, 0.4]), np.array([0.3, -0.8]), CTRL.dt
+    jac = step_jacobian(x, u, dt)
+    for j in range(2):
+        du = np.zeros(2)
+        du[j] = 1e-6
+        fd = (planning_step(x, u + du, dt) - planning_step(x, u - du, dt)) / 2e-6
+        np.testing.assert_allclose(jac[:, j], fd, atol=1e-8)
+
+
 @pytest.mark.parametrize("speed", [0.0, CTRL.v_max])
 def test_does_not_creep_into_a_wall(filt, speed):
     """A robot pushed straight at a wall by its nominal stops short of the clearance and
@@ -194,11 +205,11 @@ def _random_obs(rng):
 
 def _reference_rows(filt, obs, u):
     """(h (2,), dh/du (2,)) of the reference export (exact gradient): the observation now
-    and one planning-model step ahead under u, padded to the full slot counts."""
-    cfg, spec = filt.config, filt.model.spec
+    and one planning-model step ahead under u, packed independently of the run time (all
+    slots, the nearest elements in range or not: one just outside may enter in a step)."""
+    cfg = filt.config
+    spec = dataclasses.replace(filt.model.spec, sensing_radius_m=1e9)
     inp = PackedInputs.allocate(spec, batch=2)
-    # The nearest that fit the slots, in range or not (one just outside may enter in a step).
-    spec = dataclasses.replace(spec, sensing_radius_m=1e9)
     pack_observation(spec, inp, obs.state, obs.neighbour_states, obs.neighbour_velocities,
                      obs.obstacle_points, obs.obstacle_velocities)
     s = obs.state.tolist()
@@ -206,12 +217,7 @@ def _reference_rows(filt, obs, u):
     inp.nb_state[1, :, :2] += inp.nb_vel[0] * cfg.dt
     inp.ob_pos[1] += inp.ob_vel[0] * cfg.dt
     h, grad, _ = _reference_session().run(None, inp.feeds())
-    dt, th_mid = cfg.dt, s[2] + 0.5 * cfg.dt * u[1]
-    length = dt * s[3] + 0.5 * dt * dt * u[0]
-    jac = np.array([[0.5 * dt * dt * math.cos(th_mid), -0.5 * dt * length * math.sin(th_mid)],
-                    [0.5 * dt * dt * math.sin(th_mid), 0.5 * dt * length * math.cos(th_mid)],
-                    [0.0, dt], [dt, 0.0]])
-    return h, grad[1] @ jac
+    return h, grad[1] @ step_jacobian(s, u, cfg.dt)
 
 
 @functools.lru_cache(maxsize=1)
@@ -301,6 +307,7 @@ def test_filter_bench_splits_safe_and_unsafe_calls(tmp_path):
     report = bench_main(BenchConfig(ticks=120, warmup=5, json_out=out))
     assert 0.0 < report["unsafe_fraction"] < 1.0  # drawn like the training scenes: both kinds
     assert 0 < report["kernels"]["runtime"] < report["kernels"]["reference"]
+    assert report["difference_relative_error"]["p50"] < 0.02
     for key in ("filter_ms", "filter_safe_ms", "filter_unsafe_ms", "inference_ms"):
         stats = report[key]
         assert 0 < stats["p50"] <= stats["p99"] <= stats["max"]
