@@ -66,10 +66,9 @@ DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "trained" / "sapie_cbf.on
 # Forward-difference steps of the input: a m/s^2, omega rad/s. Small, because h bends
 # sharply in places (near v = 0 the braking gap's max(0, closing); wherever the max
 # pooling switches elements): at 0.5 m/s^2 the difference missed the exact slope by 3x
-# at v = 0. Against the reference graph's exact gradient on training-like scenes, the
-# median error is about 0.4 % for steps of 0.01 to 0.02 (float32's rounding floor) and
-# the 99th percentile falls with the step (0.05: 80 %, 0.02: 50 %, 0.01: 16-25 %); below
-# 0.01 rounding would take over. tests/test_models_runtime.py checks the agreement.
+# at v = 0, and the error's tail shrinks with the step down to 0.01, where float32's
+# rounding of h is still far below the differences. ``swarm bench filter`` reports the
+# error against the reference graph's exact gradient; a test bounds it.
 DA, DW = 0.01, 0.01
 ROWS = 4
 
