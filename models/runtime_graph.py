@@ -30,12 +30,6 @@ from torch import nn
 from models.features import NEIGHBOUR_FEATURES, FeatureSpec
 from models.sapie import SapieCBF
 
-# The shared feature planes, in the order of the folded first-layer columns (then the
-# neighbours' cos/sin of the relative heading).
-PLANES = ("bx", "by", "dist", "ux", "uy", "rvx", "rvy", "closing", "tangential", "wbx", "wby",
-          "closing_pos_sq")
-
-
 def _silu(z: torch.Tensor) -> torch.Tensor:
     return z * torch.sigmoid(z)
 
@@ -123,6 +117,7 @@ class RuntimeGraph(nn.Module):
         w = t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
         mask = torch.cat([nb_mask, ob_mask], 1).unsqueeze(-1)
         wm = w * mask
+        # in the order of fold_first_layer's rows (the neighbours' heading planes follow)
         planes = torch.cat([pb, dist, u, rv, closing, tangential, wb, cp * cp], -1)
         # neighbours first; slicing to the end needs no second shape in the graph
         p_n, p_o = planes[:, :k], planes[:, k:]
