@@ -62,6 +62,9 @@ def read_metadata(path: Path) -> dict[str, Any]:
     runtime = meta["runtime"]
     if not isinstance(runtime, dict) or not {"file", "sha256"} <= set(runtime):
         raise ModelMetadataError(f"{path}: 'runtime' needs 'file' and 'sha256'")
+    if not isinstance(runtime["file"], str) or Path(runtime["file"]).name != runtime["file"]:
+        raise ModelMetadataError(
+            f"{path}: runtime file {runtime['file']!r} must be a file name in the model's folder")
     return meta
 
 

@@ -87,6 +87,10 @@ def test_metadata_round_trip_and_checks(exported, tmp_path):
     write_metadata(tmp_path / "bad.json", bad)
     with pytest.raises(ModelMetadataError, match="format"):
         read_metadata(tmp_path / "bad.json")
+    elsewhere = dict(meta, runtime=dict(meta["runtime"], file="../m_runtime.onnx"))
+    write_metadata(tmp_path / "elsewhere.json", elsewhere)
+    with pytest.raises(ModelMetadataError, match="file name"):
+        read_metadata(tmp_path / "elsewhere.json")
     no_runtime = {k: v for k, v in meta.items() if k != "runtime"}
     write_metadata(tmp_path / "old.json", no_runtime)
     with pytest.raises(ModelMetadataError, match="runtime"):
