@@ -309,8 +309,8 @@ class Elements:
     """The elements an observation feeds the network, relative to the robot (float64).
 
     neighbours: (n, 4) (rx m, ry m, theta rad, v m/s); neighbour_velocities: (n, 2) m/s;
-    points: (m, 2) m; point_velocities: (m, 2) m/s. World frame, at most the slot counts,
-    all finite."""
+    points: (m, 2) m; point_velocities: (m, 2) m/s. World frame, at most the slot counts;
+    all finite when select_elements made them."""
 
     neighbours: np.ndarray
     neighbour_velocities: np.ndarray
