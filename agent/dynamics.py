@@ -6,8 +6,9 @@ Input u = (a m/s^2, omega rad/s).
     x_dot = f(x) + g(x) u,   f(x) = (v cos theta, v sin theta, 0, 0),
                              g(x) = [[0, 0], [0, 0], [0, 1], [1, 0]]
 
-Every function takes the array module as ``xp`` (``numpy`` or ``casadi``) so the numpy
-simulation/prediction and the CasADi MPC share one definition.
+Every function takes the array module as ``xp`` (``numpy`` or ``casadi``, or ``math`` for
+plain floats in a tuple) so the numpy simulation/prediction, the CasADi MPC and the SAPIE
+filter's per-tick rows share one definition.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ INPUT_DIM = 2
 def _stack(xp: ModuleType, items: list[Any]) -> Any:
     if xp is ca:
         return ca.vertcat(*items)
+    if xp is math:  # a few scalars per tick: numpy's per-call cost would dominate
+        return tuple(items)
     return np.array(items, dtype=float)
 
 
@@ -67,6 +70,17 @@ def step(x: Any, u: Any, dt: float, xp: ModuleType = np) -> Any:
             v_next,
         ],
     )
+
+
+def step_jacobian(x: Any, u: Any, dt: float) -> np.ndarray:
+    """d step(x, u, dt) / d u (4, 2), numpy, for state x and input u (a, omega)."""
+    th_mid = x[2] + 0.5 * dt * u[1]
+    c, s = math.cos(th_mid), math.sin(th_mid)
+    length = dt * x[3] + 0.5 * dt * dt * u[0]
+    return np.array([[0.5 * dt * dt * c, -0.5 * dt * length * s],
+                     [0.5 * dt * dt * s, 0.5 * dt * length * c],
+                     [0.0, dt],
+                     [dt, 0.0]])
 
 
 def rollout(x0: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarray:

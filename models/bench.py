@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from agent import dynamics
 from agent.config import ControllerConfig
 from agent.safety import Observation, input_bounds
 from swarmlink.bench import percentiles
@@ -78,18 +78,6 @@ def optimised_kernels(model_path: Path) -> int | None:
         return len(onnx.load(str(out)).graph.node)
 
 
-def step_jacobian(state: Sequence[float], u: Sequence[float], dt: float) -> np.ndarray:
-    """d x_{k+1} / d u (4, 2) of the planning model (agent.dynamics.step) at ``state``
-    (px, py, theta, v) under u = (a m/s^2, omega rad/s)."""
-    th_mid = state[2] + 0.5 * dt * u[1]
-    c, s = math.cos(th_mid), math.sin(th_mid)
-    length = dt * state[3] + 0.5 * dt * dt * u[0]
-    return np.array([[0.5 * dt * dt * c, -0.5 * dt * length * s],
-                     [0.5 * dt * dt * s, 0.5 * dt * length * c],
-                     [0.0, dt],
-                     [dt, 0.0]])
-
-
 def exact_rows(model: Any, reference: Any, state: Sequence[float], u: Sequence[float],
                dt: float) -> tuple[np.ndarray, np.ndarray]:
     """(h now and one step ahead (2,), dh_{k+1}/du (2,)) from the reference export's exact
@@ -97,7 +85,7 @@ def exact_rows(model: Any, reference: Any, state: Sequence[float], u: Sequence[f
     ``model.evaluate`` (a models.runtime.SapieModel) filled, at the same ``state`` and u."""
     feeds = {name: buf[:2].copy() for name, buf in model.batch.inputs.feeds().items()}
     h, grad, _ = reference.run(None, feeds)
-    return h.astype(float), grad[1].astype(float) @ step_jacobian(state, u, dt)
+    return h.astype(float), grad[1].astype(float) @ dynamics.step_jacobian(state, u, dt)
 
 
 def _difference_errors(filt: Any, obs: list, u_nom: np.ndarray, ctrl: ControllerConfig

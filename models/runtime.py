@@ -50,6 +50,7 @@ from typing import Any, Sequence
 import numpy as np
 import onnxruntime as ort
 
+from agent import dynamics
 from agent.config import ControllerConfig
 from agent.safety import (AnalyticFilter, FilterResult, Observation, SafetyFilter, braking_input,
                           input_limits)
@@ -146,16 +147,10 @@ def states_ahead(state: Sequence[float], u: Sequence[float], dt: float
     """The robot rows of the batch, (dx m, dy m, theta rad, v m/s) relative to its
     position now: now, then one planning-model step (agent.dynamics.step) under u,
     u + (DA, 0) and u + (0, DW). Plain floats (four small steps a tick)."""
-    _, _, th, v = state
+    here = (0.0, 0.0, state[2], state[3])
     a, w = u
-    rows = [(0.0, 0.0, th, v)]
-    for da, dw in ((0.0, 0.0), (DA, 0.0), (0.0, DW)):
-        a_i, w_i = a + da, w + dw
-        v_next = v + dt * a_i
-        th_mid = th + 0.5 * dt * w_i
-        length = dt * (0.5 * (v + v_next))  # as agent.dynamics.step rounds it
-        rows.append((length * math.cos(th_mid), length * math.sin(th_mid), th + dt * w_i, v_next))
-    return rows
+    return [here] + [dynamics.step(here, (a + da, w + dw), dt, xp=math)
+                     for da, dw in ((0.0, 0.0), (DA, 0.0), (0.0, DW))]
 
 
 class SapieModel:

@@ -14,9 +14,8 @@ import pytest
 from agent.config import ControllerConfig
 from agent.safety import Observation, clearances, input_bounds, make_filter
 from models.metadata import ModelMetadataError
-from agent.dynamics import step as planning_step
+from agent.dynamics import step as planning_step, step_jacobian
 from models.cbf_qp import solve_cbf_qp
-from models.bench import step_jacobian
 from models.features import PackedInputs, pack_observation
 from models.runtime import DA, DEFAULT_MODEL_PATH, DW, SapieFilter, slots_for, states_ahead
 
