@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from scenarios.model import ROBOT_FOOTPRINTS
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -182,6 +184,14 @@ class ControllerConfig:
     (``agent/sapie/trained/sapie_cbf.onnx``). A model trained for another safety geometry
     is refused."""
 
+    formation_free_slots: bool = True
+    """A follower whose slot lies within the obstacle clearance (plus
+    ``free_slot_margin_m``) of a static obstacle of the map tracks the nearest free point
+    on the way to the formation's route instead (agent.slots): the formation narrows
+    through a corridor instead of pressing its wings into the walls."""
+    free_slot_margin_m: float = 0.05
+    """Clearance beyond the filter's obstacle distance that a slot needs to count as free, m."""
+
     # --- radii / safety -------------------------------------------------------------------
     sensing_radius_m: float = 3.0
     """Neighbours and scan points beyond this distance are ignored, m."""
@@ -221,6 +231,32 @@ class ControllerConfig:
     can touch it; but 0.05 here narrows the 1 m gaps of paper-scenario-1 to 0.1 m of play
     and the formation jams, so it is off by default (measurements in the README, "The
     controller, as built")."""
+    footprint_barrier: bool = True
+    """Barrier to obstacle points from the robot's footprint (an oriented rectangle,
+    ``footprint_*``), not from its centre: the trunk and legs are 0.38 x 0.30 m with the
+    rear knees ~0.40 m behind the centre, so a centre distance either wastes the side room
+    of a doorway or lets the rear swing into a wall when the robot turns in place. The
+    learned SAPIE-CBF keeps the centre clearance it was trained for and this barrier
+    guards it (``sapie_guard``)."""
+    footprint_front_m: float = 0.23
+    """Footprint ahead of the trunk centre, body frame, m (legs included, standing; set
+    from the robot type by ``config_for_scenario``)."""
+    footprint_rear_m: float = 0.40
+    """Footprint behind the trunk centre, m (the rear knees)."""
+    footprint_half_width_m: float = 0.155
+    """Footprint to each side of the trunk centre, m."""
+    footprint_margin_m: float = 0.05
+    """Distance kept from the footprint to obstacle points beyond ``cbf_margin_m``, m: the
+    trot swings the legs a few cm beyond the standing footprint (the rear knees ~3 cm) and
+    the gait tracks the planning model only to within a few cm per step."""
+    sapie_fd_step: float = 0.01
+    """Forward-difference step of the learned filter's input gradient, both inputs
+    (m/s^2 and rad/s); see agent.sapie.runtime."""
+    sapie_guard: bool = True
+    """After the learned filter, the analytic footprint barrier on obstacle points checks
+    its input and, where it would not hold, changes it as little as it must (the analytic
+    filter's QP, with the learned filter's input as its nominal). The SAPIE-CBF decides;
+    the geometric barrier is the recovery and the last word on the robot's own body."""
     cbf_samples: int = 21
     """Time samples of the backup barrier over the lookahead."""
     filter_tolerance_m: float = 1.0e-5
@@ -318,6 +354,13 @@ class ControllerConfig:
             problems.append("obstacle_margin_m must be >= 0")
         if self.neighbour_margin_m < 0:
             problems.append("neighbour_margin_m must be >= 0")
+        if not 0 < self.sapie_fd_step <= 0.5:
+            problems.append("need 0 < sapie_fd_step <= 0.5")
+        if self.footprint_margin_m < 0:
+            problems.append("footprint_margin_m must be >= 0")
+        for key in ("footprint_front_m", "footprint_rear_m", "footprint_half_width_m"):
+            if not getattr(self, key) > 0:
+                problems.append(f"{key} must be > 0")
         if self.follower_frame not in ("path", "neighbours"):
             problems.append('follower_frame must be "path" or "neighbours"')
         from agent.filters import FILTER_NAMES  # the registry imports this module
@@ -375,17 +418,34 @@ def _coerce(key: str, value: Any, kind: type) -> Any:
     return value
 
 
-def config_for_scenario(scenario: Any, overrides: Mapping[str, Any] | None = None) -> ControllerConfig:
-    """The controller configuration of a run.
+def config_for_scenario(
+    scenario: Any, overrides: Mapping[str, Any] | None = None, robot_id: str | None = None
+) -> ControllerConfig:
+    """The controller configuration of a run (of robot ``robot_id``'s agent, if given).
 
     Defaults, then the scenario's safety radii (``safety_distance_m``,
-    ``obstacle_clearance_m``), then its ``controller`` table, then ``overrides`` (e.g.
-    command-line flags). Unknown keys raise ``ValueError``.
+    ``obstacle_clearance_m``) and the robot type's footprint (with no ``robot_id``, the
+    envelope of the scenario's types), then its ``controller`` table, then ``overrides``
+    (e.g. command-line flags). Unknown keys raise ``ValueError``.
     """
     merged: dict[str, Any] = {
         "safety_distance_m": float(scenario.safety_distance_m),
         "obstacle_clearance_m": float(scenario.obstacle_clearance_m),
     }
+    merged.update(_footprint_fields(scenario, robot_id))
     merged.update(dict(scenario.controller or {}))
     merged.update(dict(overrides or {}))
     return ControllerConfig.from_overrides(merged)
+
+
+def _footprint_fields(scenario: Any, robot_id: str | None) -> dict[str, float]:
+    """footprint_* of the robot's type, or the largest of the scenario's types, m."""
+    types = [scenario.robot(robot_id).type] if robot_id is not None else [r.type for r in scenario.robots]
+    prints = [ROBOT_FOOTPRINTS[t] for t in types if t in ROBOT_FOOTPRINTS]
+    if not prints:
+        return {}
+    return {
+        "footprint_front_m": max(p.front for p in prints),
+        "footprint_rear_m": max(p.rear for p in prints),
+        "footprint_half_width_m": max(p.half_width for p in prints),
+    }

@@ -27,6 +27,7 @@ from agent.reference import Reference, nearest_segment_heading
 from agent.rotary import rotary_waypoints
 from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
+from agent.slots import FreeSlots
 from scenarios.model import Scenario
 
 log = logging.getLogger(__name__)
@@ -113,6 +114,9 @@ class Controller:
         # The formation's route (leader start, waypoints), world m: the frame of followers
         # that do not hear the leader (``follower_frame = "path"``).
         self.route = np.array([self.role.start[:2], *self.role.waypoints], dtype=float).reshape(-1, 2)
+        self.free_slots = None
+        if config.formation_free_slots and self.role.formation and not self.role.is_leader:
+            self.free_slots = FreeSlots(scenario.world, self.route, clearances(config)[1] + config.free_slot_margin_m)
         self._frame_heading: float | None = None
         # The last command (forward speed m/s, yaw rate rad/s): what the locomotion tracks.
         self._v_cmd: float | None = None
@@ -293,6 +297,8 @@ class Controller:
         )
         if xhat is not None:
             xhat[:, 2] = x[2] + dynamics.wrap_angle(xhat[:, 2] - x[2])  # nearest branch
+            if self.free_slots is not None:
+                xhat = self.free_slots.adjust(xhat)
         return xhat, reference_now, finished
 
     def _avoid_set(

@@ -173,12 +173,15 @@ def _sanitise(u_nom: np.ndarray, state: np.ndarray, config: ControllerConfig) ->
 @dataclass(frozen=True)
 class Others:
     """Everything the robot must keep away from: positions (N,2) m, velocities (N,2) m/s,
-    required distance D (N,) m, and whether each is a cooperating robot (N,) bool."""
+    required distance D (N,) m, whether each is a cooperating robot (N,) bool, and whether
+    D is kept from the robot's footprint rather than its centre (N,) bool (obstacle
+    points with ``footprint_barrier``)."""
 
     pos: np.ndarray
     vel: np.ndarray
     D: np.ndarray
     cooperative: np.ndarray
+    body: np.ndarray
 
 
 def gather_others(obs: Observation, config: ControllerConfig) -> Others:
@@ -195,6 +198,10 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     copies = 2 if config.cbf_neighbour_either else 1
     pos = np.concatenate([nb[:, :2]] * copies + [op])
     vel = np.concatenate([nv] * copies + [ov])
+    body = np.zeros(len(pos), dtype=bool)
+    if config.footprint_barrier:
+        d_ob = footprint_clearance(config)
+        body[copies * n :] = True
     D = np.full(len(pos), d_ob)
     D[: copies * n] = d_nb
     coop = np.zeros(len(pos), dtype=bool)
@@ -207,8 +214,33 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     keep = finite.all(axis=1)
     keep &= np.linalg.norm(np.where(finite, pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
     if keep.all():
-        return Others(pos, vel, D, coop)
-    return Others(pos[keep], vel[keep], D[keep], coop[keep])
+        return Others(pos, vel, D, coop, body)
+    return Others(pos[keep], vel[keep], D[keep], coop[keep], body[keep])
+
+
+def footprint_clearance(config: ControllerConfig) -> float:
+    """Distance the footprint barrier keeps from the robot's footprint to obstacle points, m."""
+    return config.cbf_margin_m + config.footprint_margin_m
+
+
+def footprint_distance(
+    rel_x: np.ndarray, rel_y: np.ndarray, theta: np.ndarray, config: ControllerConfig
+) -> np.ndarray:
+    """Signed distance (m, negative inside) from points to the robot's footprint rectangle.
+
+    ``rel_x``, ``rel_y``: point minus trunk centre, world frame, m (any shape whose leading
+    axis matches ``theta`` (C,), heading rad). The rectangle spans ``footprint_rear_m``
+    behind to ``footprint_front_m`` ahead and ``footprint_half_width_m`` to each side.
+    """
+    shape = (-1,) + (1,) * (rel_x.ndim - 1)
+    c, s = np.cos(theta).reshape(shape), np.sin(theta).reshape(shape)
+    ahead = rel_x * c + rel_y * s  # body frame x
+    aside = rel_y * c - rel_x * s  # body frame y
+    front, rear = config.footprint_front_m, config.footprint_rear_m
+    qx = np.abs(ahead - 0.5 * (front - rear)) - 0.5 * (front + rear)
+    qy = np.abs(aside) - config.footprint_half_width_m
+    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+    return outside + np.minimum(np.maximum(qx, qy), 0.0)
 
 
 def _braking_distance(speed: np.ndarray, tau: np.ndarray, decel: float) -> np.ndarray:
@@ -249,7 +281,17 @@ def backup_barrier(
     o_y = others.pos[:, 1:2] + move * others.vel[:, 1:2]
     dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
     dy = me_y[:, None, :] - o_y[None, :, :]
-    return np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
+    body = others.body
+    if not body.any():
+        return np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
+    dist = np.empty(dx.shape[:2])
+    centre = ~body
+    if centre.any():
+        cx, cy = dx[:, centre], dy[:, centre]
+        dist[:, centre] = np.sqrt(np.min(cx * cx + cy * cy, axis=2))
+    # The backup manoeuvre brakes straight, so the heading stays theta over tau.
+    dist[:, body] = np.min(footprint_distance(-dx[:, body], -dy[:, body], theta, config), axis=2)
+    return dist - others.D[None, :]
 
 
 def barrier_now(obs: Observation, config: ControllerConfig) -> tuple[np.ndarray, Others]:

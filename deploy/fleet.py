@@ -634,7 +634,7 @@ def agent_config(fleet: Fleet, robot_id: str, link: LinkConfig | None = None):
         scenario=fleet.scenario,
         robot_id=robot_id,
         link=link or link_config(fleet, robot_id),
-        controller=config_for_scenario(fleet.scenario, overrides),
+        controller=config_for_scenario(fleet.scenario, overrides, robot_id),
         lockstep=fleet.lockstep,
     )
 

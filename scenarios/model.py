@@ -13,15 +13,46 @@ x forward along the leader's heading, y to the leader's left.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
+
+import numpy as np
 
 SCENARIO_FORMAT_VERSION = 1
 ROBOT_TYPES = ("xg", "xg-black")
 MOVING_SHAPES = ("cylinder", "box")
 FIELD_SHAPES = ("cylinder", "box")
 ROBOT_ID_PATTERN = re.compile(r"^[a-z0-9_-]{1,32}$")
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The robot's plan-view extent about the trunk centre, body frame, m, legs included:
+    ``front`` ahead (+x), ``rear`` behind (-x), ``half_width`` to each side (±y)."""
+
+    front: float
+    rear: float
+    half_width: float
+
+    def __post_init__(self) -> None:
+        if not all(math.isfinite(v) and v > 0.0 for v in (self.front, self.rear, self.half_width)):
+            raise ValueError(f"footprint extents must be positive and finite, got {self}")
+
+    def corners(self) -> np.ndarray:
+        """(4,2) body-frame corners, m."""
+        f, r, w = self.front, self.rear, self.half_width
+        return np.array(((f, w), (f, -w), (-r, -w), (-r, w)))
+
+
+# Standing footprints of the robot types, every collision geom (simhost measures them from
+# the MJCF; a test keeps these within 15 mm above those): the knees point backwards, so the
+# rear reaches much further than the front.
+ROBOT_FOOTPRINTS = {
+    "xg": Footprint(front=0.23, rear=0.40, half_width=0.155),
+    "xg-black": Footprint(front=0.25, rear=0.435, half_width=0.19),
+}
 
 
 @dataclass(frozen=True)

@@ -42,28 +42,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scenarios.model import Footprint
 from swarmlink.messages import Scan
 
 log = logging.getLogger(__name__)
-
-@dataclass(frozen=True)
-class Footprint:
-    """The robot's plan-view extent about the trunk centre, body frame, m, legs included:
-    ``front`` ahead (+x), ``rear`` behind (-x), ``half_width`` to each side (±y)."""
-
-    front: float
-    rear: float
-    half_width: float
-
-    def __post_init__(self) -> None:
-        if not all(math.isfinite(v) and v > 0.0 for v in (self.front, self.rear, self.half_width)):
-            raise ValueError(f"footprint extents must be positive and finite, got {self}")
-
-    def corners(self) -> np.ndarray:
-        """(4,2) body-frame corners, m."""
-        f, r, w = self.front, self.rear, self.half_width
-        return np.array(((f, w), (f, -w), (-r, -w), (-r, w)))
-
 
 @dataclass(frozen=True)
 class ProtectiveStop:

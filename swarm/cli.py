@@ -224,7 +224,7 @@ def _agent(args: argparse.Namespace) -> int:
         scenario=scenario,
         robot_id=args.robot,
         link=link_config_from(args),
-        controller=config_for_scenario(scenario, overrides),
+        controller=config_for_scenario(scenario, overrides, args.robot),
         lockstep=args.lockstep,
     )
     return main(config)

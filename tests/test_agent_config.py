@@ -71,3 +71,16 @@ def test_replace_validates():
     assert cfg.deadlock_rotation_rad == pytest.approx(math.pi / 2)
     with pytest.raises(ValueError):
         ControllerConfig().replace(unknown=1)
+
+
+def test_the_footprint_follows_the_robot_type_and_a_file_or_flag_overrides_it():
+    from agent.config import config_for_scenario
+    from scenarios.model import ROBOT_FOOTPRINTS
+    from scenarios.registry import load_scenario
+
+    black = load_scenario("circle-swap", {"robots": "4", "robot_type": "xg-black"})
+    cfg = config_for_scenario(black, robot_id="r1")
+    assert (cfg.footprint_front_m, cfg.footprint_rear_m, cfg.footprint_half_width_m) == (
+        ROBOT_FOOTPRINTS["xg-black"].front, ROBOT_FOOTPRINTS["xg-black"].rear, ROBOT_FOOTPRINTS["xg-black"].half_width)
+    assert config_for_scenario(load_scenario("circle-swap", {"robots": "4"})).footprint_rear_m == ROBOT_FOOTPRINTS["xg"].rear
+    assert config_for_scenario(black, {"footprint_rear_m": 0.5}, "r1").footprint_rear_m == 0.5

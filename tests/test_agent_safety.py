@@ -8,7 +8,8 @@ import pytest
 from agent import dynamics
 from agent.config import ControllerConfig
 from agent.filters import FILTER_NAMES, make_filter
-from agent.safety import FilterResult, Observation, SafetyFilter, barrier_now, clearances, gather_others, input_bounds, solve_filter_qp
+from agent.safety import (FilterResult, Observation, SafetyFilter, barrier_now, clearances, footprint_clearance,
+                          gather_others, input_bounds, solve_filter_qp)
 
 CFG = ControllerConfig()
 
@@ -131,7 +132,8 @@ def test_barrier_is_velocity_aware():
     assert far_fast[0] < far_slow[0]
     # Driving away from it, speed does not hurt.
     away, _ = barrier_now(_obs([0, 0, np.pi, 0.8], points=[[1.0, 0.0]]), CFG)
-    assert away[0] == pytest.approx(1.0 - CFG.obstacle_clearance_m - CFG.cbf_margin_m)
+    # (The point is then behind it: the footprint's rear, the knees, is what keeps away.)
+    assert away[0] == pytest.approx(1.0 - CFG.footprint_rear_m - footprint_clearance(CFG))
 
 
 def test_two_variable_qp_is_exact():
@@ -163,18 +165,25 @@ def _reference_others(obs, config):
     else:
         nb_pos, nb_vel = nb[:, :2], nv
         nb_coop = np.full(len(nb), config.cbf_neighbour_braking)
+    if config.footprint_barrier:
+        d_ob = footprint_clearance(config)
     pos, vel = np.vstack([nb_pos, op]), np.vstack([nb_vel, ov])
     D = np.concatenate([np.full(len(nb_pos), d_nb), np.full(len(op), d_ob)])
     coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
+    body = np.concatenate([np.zeros(len(nb_pos), dtype=bool), np.full(len(op), config.footprint_barrier)])
     vel = np.where(np.isfinite(vel), vel, 0.0)
     keep = np.all(np.isfinite(pos), axis=1)
     keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
-    return pos[keep], vel[keep], D[keep], coop[keep]
+    return pos[keep], vel[keep], D[keep], coop[keep], body[keep]
+
+
+@pytest.mark.parametrize("footprint", [True, False])
 
 
 @pytest.mark.parametrize("either,braking", [(True, False), (False, False), (False, True)])
-def test_gather_others_matches_the_reference_bit_for_bit(either, braking):
-    cfg = dataclasses.replace(CFG, cbf_neighbour_either=either, cbf_neighbour_braking=braking)
+def test_gather_others_matches_the_reference_bit_for_bit(either, braking, footprint):
+    cfg = dataclasses.replace(CFG, cbf_neighbour_either=either, cbf_neighbour_braking=braking,
+                              footprint_barrier=footprint)
     rng = np.random.default_rng(11)
     for _ in range(200):
         state = np.array([*rng.normal(0, 2, 2), rng.uniform(-3, 3), rng.uniform(0, 0.8)])
@@ -188,5 +197,5 @@ def test_gather_others_matches_the_reference_bit_for_bit(either, braking):
         obs = Observation(state=state, neighbour_states=nb, neighbour_velocities=nv,
                           obstacle_points=op, obstacle_velocities=ov)
         got = gather_others(obs, cfg)
-        for g, w in zip((got.pos, got.vel, got.D, got.cooperative), _reference_others(obs, cfg)):
+        for g, w in zip((got.pos, got.vel, got.D, got.cooperative, got.body), _reference_others(obs, cfg)):
             assert g.dtype == w.dtype and np.array_equal(g, w)

@@ -13,7 +13,7 @@ import pytest
 
 from agent.config import ControllerConfig
 from agent.filters import make_filter
-from agent.safety import Observation, clearances, input_bounds
+from agent.safety import Observation, clearances, footprint_distance, input_bounds
 from agent.sapie.metadata import ModelMetadataError
 from agent.dynamics import step as planning_step, step_jacobian
 from agent.sapie.qp import solve_cbf_qp
@@ -21,7 +21,9 @@ from agent.sapie.features import PackedInputs, pack_observation
 from agent.sapie.metadata import SHIPPED_MODEL_PATH
 from agent.sapie.runtime import DA, DW, SapieFilter, slots_for, states_ahead
 
-CTRL = ControllerConfig()
+# The learned filter and its centre-distance recovery alone; the footprint guard is
+# tested on its own below.
+CTRL = ControllerConfig(footprint_barrier=False, sapie_guard=False)
 
 
 @pytest.fixture(scope="module")
@@ -313,3 +315,66 @@ def test_filter_bench_splits_safe_and_unsafe_calls(tmp_path):
         stats = report[key]
         assert 0 < stats["p50"] <= stats["p99"] <= stats["max"]
     assert out.exists()
+
+
+# --- the footprint guard (sapie_guard) ---------------------------------------------------
+
+GUARDED = ControllerConfig()
+
+
+@pytest.fixture(scope="module")
+def guarded() -> SapieFilter:
+    return SapieFilter(GUARDED)
+
+
+def _rear_wall(x_wall: float) -> np.ndarray:
+    return np.array([[x_wall, y] for y in np.linspace(-1.5, 1.5, 61)])
+
+
+def _footprint_gap(x, wall, cfg) -> float:
+    rel = wall - x[:2]
+    return float(np.min(footprint_distance(rel[None, :, 0], rel[None, :, 1], np.array([x[2]]), cfg)))
+
+
+@pytest.mark.parametrize("guard", [True, False])
+def test_the_guard_stops_the_rear_swinging_into_a_wall_when_turning_in_place(guard):
+    """A wall 0.47 m behind the trunk centre: the learned barrier (centre distance, 0.40 m)
+    lets the robot spin, which swings its rear knees 3 cm nearer the wall. The footprint
+    guard, inside its own margin there, forbids getting nearer."""
+    cfg = dataclasses.replace(GUARDED, sapie_guard=guard)
+    filt = SapieFilter(cfg)
+    wall = _rear_wall(-0.47)
+    x = np.array([0.0, 0.0, 0.0, 0.0])
+    start = _footprint_gap(x, wall, cfg)
+    gaps = []
+    for _ in range(20):
+        res = filt.filter(_obs(x, pts=wall, pv=np.zeros_like(wall)), np.array([0.0, cfg.omega_max]))
+        x = _step(x, res.u, cfg.dt)
+        x[3] = min(max(x[3], cfg.v_min), cfg.v_max)
+        gaps.append(_footprint_gap(x, wall, cfg))
+    if guard:
+        assert min(gaps) >= start - 1e-3
+    else:
+        assert min(gaps) < start - 0.02  # what the guard is for
+
+
+def test_the_guard_changes_the_learned_input_only_where_the_footprint_barrier_fails(guarded):
+    from agent.safety import barrier_next, barrier_now
+
+    plain = SapieFilter(dataclasses.replace(GUARDED, sapie_guard=False))
+    rng = np.random.default_rng(5)
+    changed = 0
+    tol = GUARDED.filter_tolerance_m
+    for _ in range(300):
+        obs, u_nom = _random_obs(rng), rng.uniform(-2, 2, 2)
+        on, off = guarded.filter(obs, u_nom), plain.filter(obs, u_nom)
+        assert on.h == off.h
+        if np.allclose(on.u, off.u, atol=1e-12):
+            continue
+        changed += 1
+        points = dataclasses.replace(obs, neighbour_states=np.zeros((0, 4)), neighbour_velocities=np.zeros((0, 2)))
+        h, others = barrier_now(points, GUARDED)
+        target = np.where(h >= 0.0, (1.0 - GUARDED.cbf_alpha * GUARDED.dt) * h, h)
+        assert np.min(barrier_next(obs.state, off.u[None, :], others, GUARDED)[0] - target) < -tol
+        assert on.active
+    assert changed > 0

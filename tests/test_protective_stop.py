@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import free_port
-from scenarios.model import Box, RobotSpec, Scenario
+from scenarios.model import ROBOT_FOOTPRINTS, Box, RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost.driver import DriverConfig
 from simhost.host import SimRobotDriver
@@ -287,3 +287,8 @@ def test_the_footprint_is_measured_from_the_robot_model_legs_included():
         xg, black = w.footprint("a"), w.footprint("b")
     assert 0.19 <= xg.front < 0.26 and 0.3 < xg.rear < 0.45 and 0.095 < xg.half_width < 0.17  # trunk 0.38 x 0.19
     assert black.half_width > xg.half_width and black.front > xg.front  # XG Black: wider, longer
+    # The controller's footprint barrier uses the per-type table: it must cover the model
+    # (measured from geom boxes, so a little larger at yaw 0 than at 0.7 rad).
+    for measured, table in ((xg, ROBOT_FOOTPRINTS["xg"]), (black, ROBOT_FOOTPRINTS["xg-black"])):
+        for side in ("front", "rear", "half_width"):
+            assert 0.0 <= getattr(table, side) - getattr(measured, side) <= 0.015, side

@@ -63,13 +63,13 @@ from agent.sapie.metadata import (INPUT_NAMES, RUNTIME_OUTPUT_NAMES, ModelMetada
 log = logging.getLogger(__name__)
 
 
-# Forward-difference steps of the input: a m/s^2, omega rad/s. Small, because h bends
-# sharply in places (near v = 0 the braking gap's max(0, closing); wherever the max
-# pooling switches elements): at 0.5 m/s^2 the difference missed the exact slope by 3x
-# at v = 0, and the error's tail shrinks with the step down to 0.01, where float32's
-# rounding of h is still far below the differences. ``swarm bench filter`` reports the
-# error against the reference graph's exact gradient; a test bounds it.
-DA, DW = 0.01, 0.01
+# Forward-difference steps of the input (a m/s^2, omega rad/s): ControllerConfig.sapie_fd_step,
+# the same for both. Small, because h bends sharply in places (near v = 0 the braking gap's
+# max(0, closing); wherever the max pooling switches elements): at 0.5 m/s^2 the difference
+# missed the exact slope by 3x at v = 0, and the error's tail shrinks with the step down to
+# 0.01, where float32's rounding of h is still far below the differences. ``swarm bench
+# filter`` reports the error against the reference graph's exact gradient; a test bounds it.
+DA = DW = ControllerConfig.sapie_fd_step
 ROWS = 4
 
 
@@ -141,15 +141,15 @@ class _Batch:
         return bool(np.isfinite(inp.block).all())
 
 
-def states_ahead(state: Sequence[float], u: Sequence[float], dt: float
+def states_ahead(state: Sequence[float], u: Sequence[float], dt: float, step: float = DA
                  ) -> list[tuple[float, float, float, float]]:
     """The robot rows of the batch, (dx m, dy m, theta rad, v m/s) relative to its
     position now: now, then one planning-model step (agent.dynamics.step) under u,
-    u + (DA, 0) and u + (0, DW). Plain floats (four small steps a tick)."""
+    u + (step, 0) and u + (0, step). Plain floats (four small steps a tick)."""
     here = (0.0, 0.0, state[2], state[3])
     a, w = u
     return [here] + [dynamics.step(here, (a + da, w + dw), dt, xp=math)
-                     for da, dw in ((0.0, 0.0), (DA, 0.0), (0.0, DW))]
+                     for da, dw in ((0.0, 0.0), (step, 0.0), (0.0, step))]
 
 
 class SapieModel:
@@ -158,6 +158,7 @@ class SapieModel:
     def __init__(self, config: ControllerConfig, model_path: Path | str | None = None) -> None:
         path = Path(model_path) if model_path is not None else configured_model_path(config)
         self.path = path
+        self.fd_step = config.sapie_fd_step
         self.metadata = read_metadata(metadata_path(path))
         self.runtime_path = runtime_path(path, self.metadata)
         # Both files, though only the run-time graph runs: a folder that mixes training
@@ -191,7 +192,8 @@ class SapieModel:
         """(h now, h one step ahead under u, dh_ahead/da, dh_ahead/domega) for a finite
         ``state`` (px m, py m, theta rad, v m/s, world frame) and u = (a m/s^2, omega rad/s);
         elements move with their velocities."""
-        states = states_ahead(state, u, dt)
+        step = self.fd_step
+        states = states_ahead(state, u, dt, step)
         el = self._direct(obs, state)
         if el is None or not self._fill(el, states, dt):
             # Something non-finite (or malformed): choose with care (select_elements also
@@ -203,7 +205,7 @@ class SapieModel:
         self.last_counts = (len(el.neighbours), len(el.points))
         self.infer()
         h_now, h_ahead, h_da, h_dw = self.batch.h.tolist()
-        return h_now, h_ahead, (h_da - h_ahead) / DA, (h_dw - h_ahead) / DW
+        return h_now, h_ahead, (h_da - h_ahead) / step, (h_dw - h_ahead) / step
 
     def _direct(self, obs: Observation, state: Sequence[float]) -> Elements | None:
         """The elements relative to the robot, with few numpy calls (the usual case: the
@@ -238,6 +240,10 @@ class SapieModel:
         self.session.run_with_iobinding(self.batch.binding)
 
 
+_NO_STATES = np.zeros((0, 4))
+_NO_VELOCITIES = np.zeros((0, 2))
+
+
 def _nearest(rel: np.ndarray, n: int) -> np.ndarray:
     """Indices of the n rows of rel (N, 2) nearest the origin (any order)."""
     return np.argpartition((rel * rel).sum(axis=1), n - 1)[:n]
@@ -258,6 +264,7 @@ class SapieFilter(SafetyFilter):
         self.model = SapieModel(config, model_path)
         self._decay = 1.0 - config.cbf_alpha * config.dt
         self._recovery = AnalyticFilter(config)
+        self._guard = AnalyticFilter(config)
 
     def _brake(self, state: np.ndarray, u_nom: np.ndarray, h: float) -> FilterResult:
         st = state if np.all(np.isfinite(state)) else np.zeros(4)
@@ -287,8 +294,9 @@ class SapieFilter(SafetyFilter):
         # h_{k+1}(u) ~ h_ahead + G (u - u_box) >= decay h (+ the tolerance margin)
         margin = self._decay * h + 2.0 * cfg.filter_tolerance_m
         if h_ahead >= margin:  # met at u_box: the QP's answer is u_box (most ticks)
-            return FilterResult(u=np.array((a_box, w_box)), h=h, active=False,
-                                correction=math.hypot(a_box - a_in, w_box - w_in), braking=False)
+            return self._guarded(obs, u_in, FilterResult(
+                u=np.array((a_box, w_box)), h=h, active=False,
+                correction=math.hypot(a_box - a_in, w_box - w_in), braking=False))
         c = margin - h_ahead + (g_a * a_box + g_w * w_box)
         (a, w), _, feasible = solve_cbf_qp(
             SCALAR, ScalarPair((a_box, w_box)), ScalarPair((g_a, g_w)), c,
@@ -298,13 +306,26 @@ class SapieFilter(SafetyFilter):
             return self._brake(np.array(s), np.array(u_in), h)
         if not feasible:
             log.debug("sapie filter: CBF condition infeasible in the input box (h=%.3g)", h)
-        return FilterResult(
+        return self._guarded(obs, u_in, FilterResult(
             u=np.array((a, w)),
             h=h,
             active=abs(a - a_box) + abs(w - w_box) > 1e-9,
             correction=math.hypot(a - a_in, w - w_in),
             braking=False,
-        )
+        ))
+
+    def _guarded(self, obs: Observation, u_in: Sequence[float], learned: FilterResult) -> FilterResult:
+        """The learned filter's input, checked by the analytic footprint barrier on the
+        obstacle points (``sapie_guard``) and changed only where that would not hold."""
+        if not self.config.sapie_guard or len(obs.obstacle_points) == 0:
+            return learned
+        points_only = dataclasses.replace(obs, neighbour_states=_NO_STATES, neighbour_velocities=_NO_VELOCITIES)
+        out = self._guard.filter(points_only, learned.u)
+        if not out.active:
+            return learned
+        return FilterResult(u=out.u, h=learned.h, active=True,
+                            correction=math.hypot(out.u[0] - u_in[0], out.u[1] - u_in[1]),
+                            braking=out.braking)
 
     def _recover(self, obs: Observation, u_in: np.ndarray, h: float) -> FilterResult:
         """Inside the learned unsafe set. There every label is "unsafe" whatever the robot

@@ -1,0 +1,69 @@
+"""Formation slots that respect the known map (world frame, m).
+
+A follower's nominal position (its slot: neighbours' or the leader's position plus the
+formation offset) can lie inside a wall or just beside it, where the robot cannot stand:
+a wedge's wings in a corridor narrower than the wedge. Tracking such a slot stalls the
+follower against the wall. ``FreeSlots`` moves a blocked slot the least distance towards
+the formation's route (the leader's start and waypoints, which the scenario keeps free) to
+the first point with the clearance, so the formation narrows through a bottleneck and
+widens again after it. Every follower applies the same rule to its own slot, from the
+scenario's static obstacles only (the map every agent loads), so no messages are needed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from scenarios.geometry import clearance_to, static_obstacles
+from scenarios.model import World
+
+# Candidate points on the way from the slot to the route (fractions of that way).
+STEPS = np.linspace(0.0, 1.0, 21)[1:]
+
+
+class FreeSlots:
+    """Moves nominal positions out of the static obstacles' ``clearance_m`` (m)."""
+
+    def __init__(self, world: World, route: np.ndarray, clearance_m: float) -> None:
+        self.obstacles = [obstacle for _, obstacle in static_obstacles(world)]
+        self.route = np.asarray(route, dtype=float).reshape(-1, 2)
+        self.clearance_m = float(clearance_m)
+
+    def clearance(self, point: np.ndarray) -> float:
+        """Distance (m) from ``point`` (2,) to the nearest static obstacle surface."""
+        p = (float(point[0]), float(point[1]))
+        return min((clearance_to(p, o) for o in self.obstacles), default=math.inf)
+
+    def adjust(self, xhat: np.ndarray) -> np.ndarray:
+        """x̂ (T, 4) with every blocked position moved towards the route until free (kept
+        where no point on the way is free). Headings and speeds are left as they are."""
+        if not self.obstacles or len(self.route) == 0:
+            return xhat
+        out = xhat
+        for k in range(len(xhat)):
+            p = xhat[k, :2]
+            if self.clearance(p) >= self.clearance_m:
+                continue
+            towards = nearest_on_polyline(self.route, p) - p
+            for s in STEPS:
+                candidate = p + s * towards
+                if self.clearance(candidate) >= self.clearance_m:
+                    if out is xhat:
+                        out = xhat.copy()
+                    out[k, :2] = candidate
+                    break
+        return out
+
+
+def nearest_on_polyline(points: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """The point (2,) of the polyline ``points`` (n, 2) nearest ``position`` (2,), m."""
+    if len(points) == 1:
+        return points[0].copy()
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    length2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    s = np.clip(np.einsum("ij,ij->i", position - a, ab) / length2, 0.0, 1.0)
+    foot = a + s[:, None] * ab
+    return foot[int(np.argmin(np.linalg.norm(foot - position, axis=1)))]
