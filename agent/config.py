@@ -186,11 +186,35 @@ class ControllerConfig:
 
     formation_free_slots: bool = True
     """A follower whose slot lies within the obstacle clearance (plus
-    ``free_slot_margin_m``) of a static obstacle of the map tracks the nearest free point
+    ``map_margin_m``) of a static obstacle of the map tracks the nearest free point
     on the way to the formation's route instead (agent.slots): the formation narrows
     through a corridor instead of pressing its wings into the walls."""
-    free_slot_margin_m: float = 0.05
-    """Clearance beyond the filter's obstacle distance that a slot needs to count as free, m."""
+    map_margin_m: float = 0.05
+    """Clearance beyond the filter's obstacle distance that the plans made on the map
+    (free slots, routes, passages) keep from its static obstacles, m."""
+    map_routes: bool = True
+    """A robot with its own goal whose straight line to it is blocked by the map's static
+    obstacles walks a planned route round them (agent.routes) instead, and its bottlenecks
+    are taken in turn (``passage_order``)."""
+    passage_order: bool = True
+    """Robots take a bottleneck of their routes in waves, one direction at a time
+    (agent.passage)."""
+    passage_min_band_m: float = 1.0
+    """A route is narrow where the band of free centre positions across it is narrower, m
+    (two robots abreast need the safety distance plus room to pass)."""
+    passage_join_m: float = 1.0
+    """Narrow stretches of different routes this close (middle to middle) are one passage, m."""
+    passage_headway_s: float = 3.0
+    """Robots of the first direction due at most this long after the first one of the other
+    direction still join its wave, s."""
+    passage_hold_m: float = 1.5
+    """A robot waiting for a passage stops this far (along its route) before it, m."""
+    passage_side_m: float = 0.6
+    """... and this far to the right of its route, out of the lane of those coming out, m."""
+    passage_exit_m: float = 0.6
+    """A robot has left a passage this far (along its route) past its narrow end, m."""
+    passage_unheard_s: float = 10.0
+    """A robot of an earlier wave never heard is waited for this long at most, s."""
 
     # --- radii / safety -------------------------------------------------------------------
     sensing_radius_m: float = 3.0
@@ -232,12 +256,12 @@ class ControllerConfig:
     and the formation jams, so it is off by default (measurements in the README, "The
     controller, as built")."""
     footprint_barrier: bool = True
-    """Barrier to obstacle points from the robot's footprint (an oriented rectangle,
-    ``footprint_*``), not from its centre: the trunk and legs are 0.38 x 0.30 m with the
-    rear knees ~0.40 m behind the centre, so a centre distance either wastes the side room
-    of a doorway or lets the rear swing into a wall when the robot turns in place. The
-    learned SAPIE-CBF keeps the centre clearance it was trained for and this barrier
-    guards it (``sapie_guard``)."""
+    """The barrier to obstacle points also keeps ``footprint_margin_m + cbf_margin_m`` from
+    the robot's footprint (an oriented rectangle, ``footprint_*``), on top of the centre
+    distance: the trunk and legs are ~0.5 x 0.3 m with the rear knees ~0.40 m behind the
+    centre, beyond the centre clearance, so a robot turning in place next to a wall swings
+    its knees into it. The learned SAPIE-CBF keeps the centre clearance it was trained for;
+    this barrier guards it (``sapie_guard``)."""
     footprint_front_m: float = 0.23
     """Footprint ahead of the trunk centre, body frame, m (legs included, standing; set
     from the robot type by ``config_for_scenario``)."""
@@ -245,10 +269,12 @@ class ControllerConfig:
     """Footprint behind the trunk centre, m (the rear knees)."""
     footprint_half_width_m: float = 0.155
     """Footprint to each side of the trunk centre, m."""
-    footprint_margin_m: float = 0.05
+    footprint_margin_m: float = 0.03
     """Distance kept from the footprint to obstacle points beyond ``cbf_margin_m``, m: the
-    trot swings the legs a few cm beyond the standing footprint (the rear knees ~3 cm) and
-    the gait tracks the planning model only to within a few cm per step."""
+    trot swings the rear knees ~3 cm beyond the standing footprint. Small enough that a
+    robot stopped at the centre clearance can still turn in place: the footprint's front
+    corners (0.28 m from the centre, 0.31 m on the XG Black) plus this plus cbf_margin_m
+    stay within obstacle_clearance_m + cbf_margin_m."""
     sapie_fd_step: float = 0.01
     """Forward-difference step of the learned filter's input gradient, both inputs
     (m/s^2 and rad/s); see agent.sapie.runtime."""

@@ -24,7 +24,9 @@ from agent.neighbours import NeighbourInfo, constant_velocity, predict, world_ve
 from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario, rotation
 from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
+from agent.passage import PassageGate, passage_gate
 from agent.rotary import rotary_waypoints
+from agent.routes import map_routes
 from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
 from agent.slots import FreeSlots
@@ -102,11 +104,19 @@ class Controller:
         self.scenario = scenario
         self.role: Role = role_from_scenario(scenario, robot_id, config)
         self.reference: Reference | None = None
+        self.gate: PassageGate | None = None
         if self.role.is_leader:
-            rotary = rotary_waypoints(scenario, robot_id, config)
-            # A roundabout route is conflict-free by construction: walk it near v_max.
-            waypoints, cruise = (rotary, config.rotary_cruise_speed) if rotary else (self.role.waypoints, self.role.cruise_speed)
+            routes = map_routes(scenario, config) if not self.role.formation else {}
+            # A route round the map is not the straight line the roundabouts are laid on.
+            detour = len(routes.get(robot_id, ())) > 1
+            rotary = None if detour else rotary_waypoints(scenario, robot_id, config)
+            if rotary:  # a roundabout route is conflict-free by construction: walk it near v_max
+                waypoints, cruise = rotary, config.rotary_cruise_speed
+            else:
+                waypoints, cruise = routes.get(robot_id, self.role.waypoints), self.role.cruise_speed
             self.reference = Reference(self.role.start, waypoints, cruise, config)
+            if robot_id in routes and config.passage_order:
+                self.gate = passage_gate(scenario, robot_id, routes, config)
         self.mpc = MpcClf(config)
         self.filter = make_filter(config.safety_filter, config)
         self.deadlock = DeadlockResolver(config)
@@ -116,7 +126,7 @@ class Controller:
         self.route = np.array([self.role.start[:2], *self.role.waypoints], dtype=float).reshape(-1, 2)
         self.free_slots = None
         if config.formation_free_slots and self.role.formation and not self.role.is_leader:
-            self.free_slots = FreeSlots(scenario.world, self.route, clearances(config)[1] + config.free_slot_margin_m)
+            self.free_slots = FreeSlots(scenario.world, self.route, clearances(config)[1] + config.map_margin_m)
         self._frame_heading: float | None = None
         # The last command (forward speed m/s, yaw rate rad/s): what the locomotion tracks.
         self._v_cmd: float | None = None
@@ -265,8 +275,15 @@ class Controller:
         reference_now = None
         finished = False
         if self.reference is not None:
+            if self.gate is not None:
+                self.reference.hold_s = self.gate.hold_s(
+                    {j: np.asarray(n.state, dtype=float)[:2] for j, n in neighbours.items()}, t)
             reference_now = self.reference.update(t, x[:2])
             ref_future = self.reference.predict(N, cfg.dt, x[:2])
+            if self.gate is not None:
+                aside = self.gate.waiting_offset(self.reference.s, self.reference.hold_s)
+                reference_now[:2] += aside
+                ref_future[:, :2] += aside
             finished = self.reference.finished
         elif role.hears_leader and role.leader_id in neighbours:
             leader = neighbours[role.leader_id]

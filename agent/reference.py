@@ -48,6 +48,9 @@ class Reference:
         self.s = 0.0
         self.speed = 0.0
         self.t_last: float | None = None
+        # Arc length (m) the reference may not pass for now (agent.passage: waiting for a
+        # bottleneck); it stops there as at the goal.
+        self.hold_s = math.inf
 
     @property
     def goal(self) -> np.ndarray:
@@ -70,7 +73,7 @@ class Reference:
 
     def _profile_speed(self, s: float, lag_m: float) -> float:
         """Reference speed m/s at arc length s when the tracker lags lag_m behind."""
-        remaining = max(self.length - s, 0.0)
+        remaining = max(min(self.length, self.hold_s) - s, 0.0)
         slow = math.sqrt(min(1.0, remaining / self.config.goal_slowdown_m))
         lead = self.config.reference_max_lead_m
         governor = float(np.clip(2.0 * (lead - lag_m) / lead, 0.0, 1.0))
@@ -84,7 +87,7 @@ class Reference:
         while remaining_t > 1e-12:
             h = min(dt, remaining_t)
             speed = self._profile_speed(s, lag_m)
-            s = min(self.length, s + speed * h)
+            s = max(s, min(self.length, self.hold_s, s + speed * h))
             remaining_t -= h
         return s, speed
 
@@ -138,7 +141,7 @@ class Reference:
             p, heading = self._point(s)
             out[k] = (p[0], p[1], heading, speed)
             speed = self._profile_speed(s, lag)
-            s = min(self.length, s + speed * dt)
+            s = max(s, min(self.length, self.hold_s, s + speed * dt))
         return out
 
 

@@ -200,7 +200,6 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     vel = np.concatenate([nv] * copies + [ov])
     body = np.zeros(len(pos), dtype=bool)
     if config.footprint_barrier:
-        d_ob = footprint_clearance(config)
         body[copies * n :] = True
     D = np.full(len(pos), d_ob)
     D[: copies * n] = d_nb
@@ -281,17 +280,13 @@ def backup_barrier(
     o_y = others.pos[:, 1:2] + move * others.vel[:, 1:2]
     dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
     dy = me_y[:, None, :] - o_y[None, :, :]
+    h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
     body = others.body
-    if not body.any():
-        return np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
-    dist = np.empty(dx.shape[:2])
-    centre = ~body
-    if centre.any():
-        cx, cy = dx[:, centre], dy[:, centre]
-        dist[:, centre] = np.sqrt(np.min(cx * cx + cy * cy, axis=2))
-    # The backup manoeuvre brakes straight, so the heading stays theta over tau.
-    dist[:, body] = np.min(footprint_distance(-dx[:, body], -dy[:, body], theta, config), axis=2)
-    return dist - others.D[None, :]
+    if body.any():
+        # The backup manoeuvre brakes straight, so the heading stays theta over tau.
+        rect = np.min(footprint_distance(-dx[:, body], -dy[:, body], theta, config), axis=2)
+        h[:, body] = np.minimum(h[:, body], rect - footprint_clearance(config))
+    return h
 
 
 def barrier_now(obs: Observation, config: ControllerConfig) -> tuple[np.ndarray, Others]:

@@ -12,11 +12,9 @@ scenario's static obstacles only (the map every agent loads), so no messages are
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from scenarios.geometry import clearance_to, static_obstacles
+from scenarios.geometry import clearance_field, static_obstacles
 from scenarios.model import World
 
 # Candidate points on the way from the slot to the route (fractions of that way).
@@ -33,8 +31,7 @@ class FreeSlots:
 
     def clearance(self, point: np.ndarray) -> float:
         """Distance (m) from ``point`` (2,) to the nearest static obstacle surface."""
-        p = (float(point[0]), float(point[1]))
-        return min((clearance_to(p, o) for o in self.obstacles), default=math.inf)
+        return float(clearance_field(self.obstacles, np.asarray(point, dtype=float)[:2]))
 
     def adjust(self, xhat: np.ndarray) -> np.ndarray:
         """x̂ (T, 4) with every blocked position moved towards the route until free (kept

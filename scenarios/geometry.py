@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from scenarios.model import Box, Cylinder, Formation, MovingObstacle, Scenario, World
 from scenarios.errors import KeyPath
 
@@ -25,6 +27,23 @@ def clearance_to(point: tuple[float, float], obstacle: Box | Cylinder) -> float:
     lx, ly = c * dx + s * dy, -s * dx + c * dy  # into the box frame
     qx, qy = abs(lx) - obstacle.half_size[0], abs(ly) - obstacle.half_size[1]
     return math.hypot(max(qx, 0.0), max(qy, 0.0)) + min(max(qx, qy), 0.0)
+
+
+def clearance_field(obstacles: list[Box | Cylinder], points: np.ndarray) -> np.ndarray:
+    """``clearance_to`` for many points at once: signed distance (m) from each point
+    (..., 2) to the nearest of ``obstacles``' surfaces (inf for none)."""
+    best = np.full(points.shape[:-1], np.inf)
+    for o in obstacles:
+        dx, dy = points[..., 0] - o.centre[0], points[..., 1] - o.centre[1]
+        if isinstance(o, Cylinder):
+            d = np.hypot(dx, dy) - o.radius
+        else:
+            c, s = math.cos(o.yaw), math.sin(o.yaw)
+            qx = np.abs(c * dx + s * dy) - o.half_size[0]
+            qy = np.abs(-s * dx + c * dy) - o.half_size[1]
+            d = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0)) + np.minimum(np.maximum(qx, qy), 0.0)
+        best = np.minimum(best, d)
+    return best
 
 
 def segment_distance(p: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:

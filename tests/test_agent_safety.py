@@ -165,8 +165,6 @@ def _reference_others(obs, config):
     else:
         nb_pos, nb_vel = nb[:, :2], nv
         nb_coop = np.full(len(nb), config.cbf_neighbour_braking)
-    if config.footprint_barrier:
-        d_ob = footprint_clearance(config)
     pos, vel = np.vstack([nb_pos, op]), np.vstack([nb_vel, ov])
     D = np.concatenate([np.full(len(nb_pos), d_nb), np.full(len(op), d_ob)])
     coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])

@@ -1,0 +1,128 @@
+"""Routes round the known map's static obstacles (world frame, m).
+
+A robot with its own goal walks the straight line to it unless the map's boxes and
+cylinders are in the way (a wall with a door): then ``plan_route`` finds the shortest
+path on a grid whose free cells keep ``clearance_m`` from every static obstacle, and
+shortens it to the few waypoints that still see each other with that clearance. Every
+agent plans from the scenario it loads, so each can also compute the others' routes.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+
+import numpy as np
+
+from scenarios.geometry import clearance_field, static_obstacles
+from scenarios.model import Box, Cylinder, World
+
+Point = tuple[float, float]
+
+# Grid cell size, m, and the spacing of the samples that check a segment's clearance, m.
+RESOLUTION_M = 0.1
+SAMPLE_M = 0.05
+
+
+def segment_is_free(obstacles: list[Box | Cylinder], a: Point, b: Point, clearance_m: float) -> bool:
+    """Whether every sample of a-b keeps ``clearance_m`` from the obstacles."""
+    n = max(1, math.ceil(math.dist(a, b) / SAMPLE_M))
+    s = np.linspace(0.0, 1.0, n + 1)[:, None]
+    pts = np.asarray(a) + s * (np.asarray(b) - np.asarray(a))
+    return bool(np.all(clearance_field(obstacles, pts) >= clearance_m))
+
+
+def plan_route(world: World, start: Point, goal: Point, clearance_m: float) -> tuple[Point, ...]:
+    """Waypoints (the goal last, the start not included) from ``start`` to ``goal`` keeping
+    ``clearance_m`` from the static obstacles where the map allows: ``(goal,)`` when the
+    straight line does, or when no such path exists (the filter then does what it can)."""
+    obstacles = [o for _, o in static_obstacles(world)]
+    if not obstacles or segment_is_free(obstacles, start, goal, clearance_m):
+        return (tuple(goal),)
+    grid = _Grid(world, obstacles, clearance_m)
+    cells = grid.shortest_path(grid.cell_of(start), grid.cell_of(goal))
+    if cells is None:
+        return (tuple(goal),)
+    path = [tuple(start)] + [grid.centre(c) for c in cells[1:-1]] + [tuple(goal)]
+    return tuple(_shortcut(obstacles, path, clearance_m)[1:])
+
+
+def _shortcut(obstacles: list[Box | Cylinder], path: list[Point], clearance_m: float) -> list[Point]:
+    """The path with every run of points that see each other replaced by its ends."""
+    out = [path[0]]
+    i = 0
+    while i < len(path) - 1:
+        j = len(path) - 1
+        while j > i + 1 and not segment_is_free(obstacles, path[i], path[j], clearance_m):
+            j -= 1
+        out.append(path[j])
+        i = j
+    return out
+
+
+class _Grid:
+    """Cells of the arena; a cell is free when its centre keeps the clearance."""
+
+    def __init__(self, world: World, obstacles: list[Box | Cylinder], clearance_m: float) -> None:
+        self.lo = np.asarray(world.origin, dtype=float) - 0.5 * np.asarray(world.size, dtype=float)
+        self.shape = tuple(int(math.ceil(s / RESOLUTION_M)) for s in world.size)
+        ix, iy = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij")
+        centres = self.lo + (np.stack([ix, iy], axis=-1) + 0.5) * RESOLUTION_M
+        self.free = clearance_field(obstacles, centres) >= clearance_m
+
+    def cell_of(self, p: Point) -> tuple[int, int]:
+        i = int(np.clip((p[0] - self.lo[0]) // RESOLUTION_M, 0, self.shape[0] - 1))
+        j = int(np.clip((p[1] - self.lo[1]) // RESOLUTION_M, 0, self.shape[1] - 1))
+        return i, j
+
+    def centre(self, cell: tuple[int, int]) -> Point:
+        return (float(self.lo[0] + (cell[0] + 0.5) * RESOLUTION_M), float(self.lo[1] + (cell[1] + 0.5) * RESOLUTION_M))
+
+    def shortest_path(self, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]] | None:
+        """A* over 8-connected cells. The start and goal cells may be blocked (a robot
+        standing within the clearance), every other cell on the path is free."""
+        moves = [(di, dj, math.hypot(di, dj)) for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]
+        best = {start: 0.0}
+        came: dict[tuple[int, int], tuple[int, int]] = {}
+        frontier = [(0.0, 0.0, start)]
+        while frontier:
+            _, cost, cell = heapq.heappop(frontier)
+            if cell == goal:
+                path = [cell]
+                while cell in came:
+                    cell = came[cell]
+                    path.append(cell)
+                return path[::-1]
+            if cost > best.get(cell, math.inf):
+                continue
+            for di, dj, step in moves:
+                nxt = (cell[0] + di, cell[1] + dj)
+                if not (0 <= nxt[0] < self.shape[0] and 0 <= nxt[1] < self.shape[1]):
+                    continue
+                if nxt != goal and not self.free[nxt]:
+                    continue
+                new = cost + step
+                if new < best.get(nxt, math.inf):
+                    best[nxt], came[nxt] = new, cell
+                    heapq.heappush(frontier, (new + math.hypot(goal[0] - nxt[0], goal[1] - nxt[1]), new, nxt))
+        return None
+
+
+def map_routes(scenario, config) -> dict[str, tuple[Point, ...]]:
+    """{robot id: waypoints} of every robot with its own goal in a map with static
+    obstacles (``config.map_routes``; a scenarios.model.Scenario and an
+    agent.config.ControllerConfig): ``(goal,)`` where the straight line keeps the
+    clearance, else a planned route. Every agent computes the same dict."""
+    from agent.safety import clearances  # here: agent.safety imports the config only
+
+    if not config.map_routes or not scenario.world.boxes and not scenario.world.cylinders:
+        return {}
+    formation = scenario.formation
+    members = set(formation.offsets) | {formation.leader} if formation is not None else set()
+    clearance = clearances(config)[1] + config.map_margin_m
+    routes = {}
+    for spec in scenario.robots:
+        if spec.id in members or spec.goal is None:
+            continue
+        routes[spec.id] = plan_route(scenario.world, tuple(spec.start[:2]), tuple(spec.goal), clearance)
+    return routes
