@@ -211,6 +211,9 @@ class ControllerConfig:
     """A robot waiting for a passage stops this far (along its route) before it, m."""
     passage_side_m: float = 0.6
     """... and this far to the right of its route, out of the lane of those coming out, m."""
+    passage_follow_m: float = 0.8
+    """A robot follows one going the same way into a passage once that one is this far
+    (along its route) into it, m: single file."""
     passage_exit_m: float = 0.6
     """A robot has left a passage this far (along its route) past its narrow end, m."""
     passage_unheard_s: float = 10.0

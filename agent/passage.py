@@ -17,9 +17,9 @@ deadlock rotation has room to open it. Every agent derives the same plan from th
 * a robot's reference stops ``passage_hold_m`` before the passage, ``passage_side_m`` to
   the right of its route, until every robot of an
   earlier wave coming the other way has left it (its progress along its own route, from
-  its published state, beyond the passage's end plus ``passage_exit_m``). Robots of one
-  direction follow each other through; one never heard is waited for ``passage_unheard_s``
-  at most.
+  its published state, beyond the passage's end plus ``passage_exit_m``), and every
+  robot before it going the same way is ``passage_follow_m`` into it (single file). One
+  never heard is waited for ``passage_unheard_s`` at most.
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ class Passage:
 
     stretches: dict[str, Stretch]
     wave: dict[str, int] = field(default_factory=dict)
+    order: list[str] = field(default_factory=list)  # by wave, then arrival, then id
 
 
 class Polyline:
@@ -166,6 +167,7 @@ def _assign_waves(passage: Passage, headway_s: float) -> None:
         members = [x for x in same if x.arrival_s <= due] or [lead]
         for x in members:
             passage.wave[x.robot_id] = wave
+        passage.order += [x.robot_id for x in members]
         remaining = [x for x in remaining if x.robot_id not in passage.wave]
         wave += 1
 
@@ -178,13 +180,15 @@ class PassageGate:
     """Robot ``robot_id``'s side of the passage plan: where its reference must hold."""
 
     def __init__(self, robot_id: str, routes: dict[str, Polyline], passages: list[Passage],
-                 hold_m: float, exit_m: float, unheard_s: float, side_m: float = 0.0) -> None:
+                 hold_m: float, exit_m: float, unheard_s: float, side_m: float = 0.0,
+                 follow_m: float = 0.0) -> None:
         self.robot_id = robot_id
         self.routes = routes
         self.mine = [p for p in passages if robot_id in p.stretches]
         self.hold_m, self.exit_m = hold_m, exit_m
         self.unheard_s = unheard_s
         self.side_m = side_m
+        self.follow_m = follow_m
         self.progress: dict[str, float] = {}
         self.opened: set[int] = set()
         self.t_first: float | None = None
@@ -203,11 +207,11 @@ class PassageGate:
             if k in self.opened:
                 continue
             me = passage.stretches[self.robot_id]
-            before = self._before_me(passage, me)
-            if all(self._left(passage, j) for j in before):
+            before = self._before_me(passage)
+            if all(self._clear(passage, me, j) for j in before):
                 self.opened.add(k)  # once open it stays open
                 continue
-            if waited >= self.unheard_s and all(self._left(passage, j) or j not in self.progress for j in before):
+            if waited >= self.unheard_s and all(self._clear(passage, me, j) or j not in self.progress for j in before):
                 continue  # the rest were never heard: not waited for longer (not latched)
             hold = min(hold, max(0.0, me.s_in - self.hold_m))
         return hold
@@ -223,14 +227,20 @@ class PassageGate:
         ramp = min(max(1.0 - (hold_s - s) / self.side_m, 0.0), 1.0)
         return self.side_m * ramp * np.array([d[1], -d[0]])
 
-    def _before_me(self, passage: Passage, me: Stretch) -> list[str]:
-        wave = passage.wave[self.robot_id]
-        return [j for j, st in passage.stretches.items()
-                if passage.wave[j] < wave and not _same_way(st, me)]
+    def _before_me(self, passage: Passage) -> list[str]:
+        return passage.order[: passage.order.index(self.robot_id)]
 
-    def _left(self, passage: Passage, robot_id: str) -> bool:
+    def _clear(self, passage: Passage, me: Stretch, robot_id: str) -> bool:
+        """Robot ``robot_id`` (before this one in the order) no longer in the way: one
+        coming the other way has left the passage, one going the same way is inside it
+        (single file: two robots converging on its mouth jam there)."""
         progress = self.progress.get(robot_id)
-        return progress is not None and progress >= passage.stretches[robot_id].s_out + self.exit_m
+        if progress is None:
+            return False
+        st = passage.stretches[robot_id]
+        if _same_way(st, me):
+            return progress >= st.s_in + self.follow_m
+        return progress >= st.s_out + self.exit_m
 
 
 def passage_gate(scenario, robot_id: str, routes: dict[str, tuple[tuple[float, float], ...]], config) -> PassageGate | None:
@@ -247,4 +257,4 @@ def passage_gate(scenario, robot_id: str, routes: dict[str, tuple[tuple[float, f
     if not any(robot_id in p.stretches for p in passages):
         return None
     return PassageGate(robot_id, lines, passages, config.passage_hold_m, config.passage_exit_m,
-                       config.passage_unheard_s, config.passage_side_m)
+                       config.passage_unheard_s, config.passage_side_m, config.passage_follow_m)

@@ -48,24 +48,29 @@ def test_a_doorway_swap_goes_in_two_waves_one_direction_at_a_time():
     first = [r for r in waves if waves[r] == 0]
     second = [r for r in waves if waves[r] == 1]
     starts = {r.id: np.array(r.start[:2]) for r in scenario.robots}
-    # Everyone at its start: the first wave walks, the second holds before the door.
-    for rid in first:
-        assert gates[rid].hold_s(starts, 0.0) == math.inf
-    for rid in second:
+    order = passage.order
+    assert order[:2] == sorted(first, key=lambda r: (passage.stretches[r].arrival_s, r))
+    # Everyone at its start: the first in the order walks, the rest hold before the door.
+    assert gates[order[0]].hold_s(starts, 0.0) == math.inf
+    for rid in order[1:]:
         hold = gates[rid].hold_s(starts, 0.0)
-        st = passage.stretches[rid]
-        assert hold == pytest.approx(max(0.0, st.s_in - cfg.passage_hold_m))
-    # The first wave through the door and past it: the second may go.
+        assert hold == pytest.approx(max(0.0, passage.stretches[rid].s_in - cfg.passage_hold_m))
+    # The first one in the door: the second of its wave follows, the other wave still holds.
+    lead = order[0]
+    inside = dict(starts)
+    inside[lead] = np.array([0.0, 0.0])
+    assert gates[order[1]].hold_s(inside, 0.5) == math.inf
+    for rid in second:
+        assert gates[rid].hold_s(inside, 0.5) < math.inf
+    # The first wave through the door and past it: the second may go, one after the other.
     through = dict(starts)
     for rid in first:
         through[rid] = np.array(scenario.robot(rid).goal) - (1.5, 0.0)
-    for rid in second:
-        assert gates[rid].hold_s(through, 1.0) == math.inf
+    assert gates[order[2]].hold_s(through, 1.0) == math.inf
+    assert gates[order[3]].hold_s(through, 1.0) < math.inf
     # A first-wave robot never heard is waited for passage_unheard_s, then no longer.
-    silent = {r: p for r, p in starts.items() if r != first[0]}
-    late = passage_gate(scenario, second[0], routes, cfg)
-    for rid in first[1:]:
-        silent[rid] = through[rid]
+    silent = {r: p for r, p in through.items() if r != order[0]}
+    late = passage_gate(scenario, order[2], routes, cfg)
     assert late.hold_s(silent, 0.0) < math.inf
     assert late.hold_s(silent, cfg.passage_unheard_s + 0.1) == math.inf
 
