@@ -55,10 +55,10 @@ def test_a_doorway_swap_goes_in_two_waves_one_direction_at_a_time():
     for rid in order[1:]:
         hold = gates[rid].hold_s(starts, 0.0)
         assert hold == pytest.approx(max(0.0, passage.stretches[rid].s_in - cfg.passage_hold_m))
-    # The first one in the door: the second of its wave follows, the other wave still holds.
+    # The first one through the door: the second of its wave follows, the other wave holds.
     lead = order[0]
     inside = dict(starts)
-    inside[lead] = np.array([0.0, 0.0])
+    inside[lead] = np.array([0.5, 0.0])  # past the middle of the door
     assert gates[order[1]].hold_s(inside, 0.5) == math.inf
     for rid in second:
         assert gates[rid].hold_s(inside, 0.5) < math.inf
