@@ -245,7 +245,7 @@ def shipped_suites() -> dict[str, Path]:
 
 
 def load_suite(spec: str) -> Suite:
-    """A shipped suite by name (``smoke``, ``standard``) or a suite file's path."""
+    """A shipped suite by name (``smoke``, ``standard``, ``robustness``) or a suite file's path."""
     shipped = shipped_suites()
     path = shipped.get(spec) or Path(spec)
     if spec not in shipped and not path.is_file():

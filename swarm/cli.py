@@ -454,7 +454,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     matrix.add_argument("--out", type=Path, metavar="DIR", help="results.json/.csv/.md (default out/matrix)")
     matrix.add_argument("--plots", action="store_true", help="record each cell and write its PNGs")
     suite = ev.add_argument_group("suite mode (--controllers and --out apply too)")
-    suite.add_argument("--suite", metavar="NAME|FILE", help="a shipped suite (smoke, standard) or a suite file")
+    suite.add_argument("--suite", metavar="NAME|FILE", help="a shipped suite (smoke, standard, robustness) or a suite file")
     suite.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
     suite.add_argument("--retry-failed", action="store_true", help="rerun the stored runs that failed")
     ev.set_defaults(run=_eval)

@@ -36,6 +36,9 @@ def test_shipped_suites_cover_what_they_promise():
     assert len({(run.ref, run.controller) for run in standard}) == len(standard)  # no run twice
     smoke = expand(load_suite("smoke"))
     assert 0 < len(smoke) <= 12 and {run.controller for run in smoke} == set(FILTER_NAMES)
+    robustness = expand(load_suite("robustness"))
+    steps = sorted(dict(run.entry.overrides).get("sapie_fd_step", 0.01) for run in robustness)
+    assert steps[0] <= 0.005 and steps[-1] >= 0.04 and {run.controller for run in robustness} == {"sapie"}
 
 
 def test_draws_are_seeded_and_within_their_ranges():
