@@ -97,12 +97,10 @@ def narrow_stretches(robot_id: str, route: Polyline, world: World, clearance_m: 
         return []
     s_all = np.arange(0.0, route.length + 1e-9, SAMPLE_M)
     across = np.arange(-ACROSS_M, ACROSS_M + 1e-9, SAMPLE_M)
-    narrow = np.zeros(len(s_all), dtype=bool)
-    for k, s in enumerate(s_all):
-        p, d = route.at(float(s))
-        n = np.array([-d[1], d[0]])
-        free = clearance_field(obstacles, p + across[:, None] * n) >= clearance_m
-        narrow[k] = _band_width(free, across) < min_band_m
+    frames = [route.at(float(s)) for s in s_all]
+    points = np.array([p + across[:, None] * np.array([-d[1], d[0]]) for p, d in frames])  # (S, A, 2)
+    free = clearance_field(obstacles, points) >= clearance_m
+    narrow = np.array([_band_width(row, across) < min_band_m for row in free], dtype=bool)
     out = []
     k = 0
     while k < len(s_all):
@@ -196,6 +194,8 @@ class PassageGate:
     def hold_s(self, positions: dict[str, np.ndarray], t: float) -> float:
         """Arc length (m) of this robot's route its reference may not pass at time ``t`` s
         (inf: none), from the other robots' ``positions`` (world m) heard this tick."""
+        if len(self.opened) == len(self.mine):
+            return math.inf  # every passage open for good: nothing to track
         if self.t_first is None:
             self.t_first = t
         for j, p in positions.items():

@@ -38,19 +38,16 @@ class FreeSlots:
         where no point on the way is free). Headings and speeds are left as they are."""
         if not self.obstacles or len(self.route) == 0:
             return xhat
+        blocked = np.flatnonzero(clearance_field(self.obstacles, xhat[:, :2]) < self.clearance_m)
         out = xhat
-        for k in range(len(xhat)):
+        for k in blocked:  # one field evaluation for the whole horizon: this runs every tick
             p = xhat[k, :2]
-            if self.clearance(p) >= self.clearance_m:
-                continue
-            towards = nearest_on_polyline(self.route, p) - p
-            for s in STEPS:
-                candidate = p + s * towards
-                if self.clearance(candidate) >= self.clearance_m:
-                    if out is xhat:
-                        out = xhat.copy()
-                    out[k, :2] = candidate
-                    break
+            candidates = p + STEPS[:, None] * (nearest_on_polyline(self.route, p) - p)
+            free = np.flatnonzero(clearance_field(self.obstacles, candidates) >= self.clearance_m)
+            if len(free):
+                if out is xhat:
+                    out = xhat.copy()
+                out[k, :2] = candidates[free[0]]
         return out
 
 
