@@ -29,6 +29,7 @@ from agent.rotary import rotary_waypoints
 from agent.routes import map_routes
 from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
+from agent.settle import Settler
 from agent.slots import FreeSlots
 from scenarios.model import Scenario
 
@@ -120,6 +121,7 @@ class Controller:
         self.mpc = MpcClf(config)
         self.filter = make_filter(config.safety_filter, config)
         self.deadlock = DeadlockResolver(config)
+        self.settler = Settler(config)
         self.goal_tolerance_m = scenario.goal_tolerance_m
         # The formation's route (leader start, waypoints), world m: the frame of followers
         # that do not hear the leader (``follower_frame = "path"``).
@@ -167,9 +169,12 @@ class Controller:
         hold = xhat is None
         if hold:
             xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
-        clf_now = float(clf_value(x, xhat[0], cfg))
         formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
-        dl = self.deadlock.update(t, x[3], clf_now, x[:2])
+        if not hold:
+            xhat = self.settler.aim(x, xhat, at_goal_ref)
+        clf_now = float(clf_value(x, xhat[0], cfg))
+        # Closing the last decimetres is not a jam (agent.settle).
+        dl = self.deadlock.update(t, x[3], clf_now, x[:2], settling=self.settler.settling)
         if dl.active:
             xhat = self.deadlock.perturb(x, xhat)
 

@@ -78,9 +78,11 @@ class DeadlockResolver:
             return False  # not a whole window yet
         return float(np.linalg.norm(p - p0)) < cfg.deadlock_progress_m_s * (t - t0)
 
-    def update(self, t: float, speed: float, clf: float, position: np.ndarray | None = None) -> DeadlockStatus:
+    def update(self, t: float, speed: float, clf: float, position: np.ndarray | None = None,
+               settling: bool = False) -> DeadlockStatus:
         """Advance the detector with this tick's speed (m/s), unperturbed V and (optional)
-        position (world m) at time t s."""
+        position (world m) at time t s. ``settling``: the robot is settling on a standing
+        nominal point (agent.settle), turning in place on purpose: not stuck."""
         cfg = self.config
         speed = abs(float(speed)) if np.isfinite(speed) else 0.0
         clf = float(clf) if np.isfinite(clf) else 0.0
@@ -94,7 +96,7 @@ class DeadlockResolver:
         if self._active_until is not None and t >= self._active_until:
             self._active_until = None
             self._armed_from = t  # the next occurrence is timed from the end of the hold
-        stuck = (speed < cfg.deadlock_speed_m_s or creeping) and clf > cfg.deadlock_clf_min
+        stuck = (speed < cfg.deadlock_speed_m_s or creeping) and clf > cfg.deadlock_clf_min and not settling
         detected = False
         if stuck and not self.active_at(t) and t >= self._armed_from:
             if self._stuck_since is None:

@@ -1,0 +1,55 @@
+"""Settling on a standing nominal state: aim at the point, then face the formation heading.
+
+The planning model is a unicycle that cannot back up (v >= 0). A robot that stops a
+tenth of a metre beside or past a nominal point that no longer moves (the formation
+has arrived, a passage holds it) cannot reduce the CLF's look-ahead error by driving
+forward, so the MPC leaves it there; in a formation each follower's nominal is built from
+its neighbours' positions, so such residuals add up along the topology (measured: 0.1-0.15 m
+per follower became 0.55 m at the outer slots in a real-time run of paper scenario 1).
+
+Once the task's reference has ended, a robot within ``settle_radius_m`` of its nominal
+point is *settling* (until it is farther than that again): farther than ``settle_tolerance_m`` from it, the nominal heading is
+replaced by the bearing from the robot to the point (which may still creep while the
+neighbours settle): the robot turns towards it, in place if it lies behind, and walks
+onto it. Within ``settle_exit_m`` the formation heading is given back and the robot turns
+to it. A settling robot is not a deadlock: turning in place is what it should do, and a
+rotated nominal state would throw it out of the formation it is closing.
+World frame, m and rad.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent import dynamics
+from agent.config import ControllerConfig
+
+
+class Settler:
+    """Per-robot settling state (aiming at the point or not); call ``aim`` every tick."""
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self.config = config
+        self.aiming = False
+        self.settling = False
+
+    def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool) -> np.ndarray:
+        """x̂ (N+1, 4) with its heading turned to the bearing of its point from the robot
+        at x (4,) while settling, else x̂ unchanged. ``finished``: the task's reference has
+        ended (the leader's, or for followers that do not hear it, the neighbours stand)."""
+        cfg = self.config
+        distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
+        # Latched: a follower's "finished" flickers while its neighbours settle (they move).
+        self.settling = (finished or self.settling) and 0.0 < cfg.settle_radius_m and distance <= cfg.settle_radius_m
+        if not self.settling or distance < cfg.settle_exit_m:
+            self.aiming = False
+        elif distance > cfg.settle_tolerance_m:
+            self.aiming = True
+        if not self.aiming:
+            return xhat
+        out = np.array(xhat, dtype=float, copy=True)
+        bearing = np.arctan2(out[:, 1] - x[1], out[:, 0] - x[0])
+        out[:, 2] = x[2] + dynamics.wrap_angle(bearing - x[2])  # nearest branch
+        return out
