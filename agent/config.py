@@ -174,9 +174,12 @@ class ControllerConfig:
     remaining error."""
     settle_radius_m: float = 0.5
     """Settling (agent.settle): once the task's reference has ended, within this distance
-    of its nominal point and farther than settle_tolerance_m, the robot aims at the point
+    of its nominal point and farther than settle_enter_m, the robot aims at the point
     instead of holding the formation heading, and is not checked for deadlock, m (0: off)."""
-    settle_exit_m: float = 0.03
+    settle_enter_m: float = 0.05
+    """Settling aims at the point from this distance on, m: below the goal tolerance, since
+    in a formation the neighbours' settling moves the point after the robot has stopped."""
+    settle_exit_m: float = 0.02
     """Closer than this to the point, settling gives the formation heading back, m."""
     plan_max_age_s: float = 0.5
     """A neighbour's published plan older than this is ignored (constant velocity used), s."""
@@ -385,8 +388,8 @@ class ControllerConfig:
             problems.append('nominal_heading must be "formation" or "mean"')
         if self.settle_tolerance_m <= 0:
             problems.append("settle_tolerance_m must be > 0")
-        if self.settle_radius_m > 0 and not 0 < self.settle_exit_m < self.settle_tolerance_m:
-            problems.append("need 0 < settle_exit_m < settle_tolerance_m")
+        if self.settle_radius_m > 0 and not 0 < self.settle_exit_m < self.settle_enter_m <= self.settle_radius_m:
+            problems.append("need 0 < settle_exit_m < settle_enter_m <= settle_radius_m")
         if self.obstacle_margin_m < 0:
             problems.append("obstacle_margin_m must be >= 0")
         if self.neighbour_margin_m < 0:

@@ -8,7 +8,7 @@ its neighbours' positions, so such residuals add up along the topology (measured
 per follower became 0.55 m at the outer slots in a real-time run of paper scenario 1).
 
 Once the task's reference has ended, a robot within ``settle_radius_m`` of its nominal
-point is *settling* (until it is farther than that again): farther than ``settle_tolerance_m`` from it, the nominal heading is
+point is *settling* (until it is farther than that again): farther than ``settle_enter_m`` from it, the nominal heading is
 replaced by the bearing from the robot to the point (which may still creep while the
 neighbours settle): the robot turns towards it, in place if it lies behind, and walks
 onto it. Within ``settle_exit_m`` the formation heading is given back and the robot turns
@@ -45,7 +45,7 @@ class Settler:
         self.settling = (finished or self.settling) and 0.0 < cfg.settle_radius_m and distance <= cfg.settle_radius_m
         if not self.settling or distance < cfg.settle_exit_m:
             self.aiming = False
-        elif distance > cfg.settle_tolerance_m:
+        elif distance > cfg.settle_enter_m:
             self.aiming = True
         if not self.aiming:
             return xhat

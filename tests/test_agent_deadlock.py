@@ -38,6 +38,13 @@ def test_does_not_fire_at_the_goal_or_while_moving():
     assert at_goal.detections == 0 and moving.detections == 0
 
 
+def test_a_settling_robot_turning_in_place_is_not_a_jam():
+    n = int(round(CFG.deadlock_detect_s / CFG.dt)) + 10
+    settling = DeadlockResolver(CFG)
+    assert not any(settling.update(k * CFG.dt, 0.0, 1.0, settling=True).detected for k in range(n))
+    assert settling.detections == 0
+
+
 def test_resolution_counted_when_the_robot_moves_again_and_hold_expires():
     resolver = DeadlockResolver(CFG)
     n_stuck = int(round(CFG.deadlock_detect_s / CFG.dt)) + 1
