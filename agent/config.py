@@ -138,8 +138,10 @@ class ControllerConfig:
     plan_speed_tol: float = 1.0e-3
     """A returned plan whose speeds leave [v_min, v_max] by more than this is rejected
     (braking instead), m/s."""
-    solve_deadline_s: float = 0.05
-    """A solve slower than this is 'late': its result is replaced by braking, s."""
+    solve_deadline_s: float = 0.1
+    """A solve slower than this is 'late': its result is replaced by braking, s. One control
+    period: until then the plan's first input is still the one to apply (the robot goes on
+    with the last command meanwhile); a slower solve has been overtaken by the next tick."""
 
     # --- nominal state / reference -------------------------------------------------------
     neighbour_weight: float = 1.0
