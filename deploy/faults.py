@@ -589,6 +589,8 @@ def _score(sim: dict, robots: int, wall_s: float) -> dict:
         "success": run_succeeded(robots, reached, collisions, falls),
         "min_separation_m": gt["min_separation_m"],
         "min_clearance_m": gt["min_clearance_m"],
+        "min_body_clearance_m": gt.get("min_body_clearance_m"),
+        "contact_events": gt.get("contact_events", []),
         "reached": reached,
         "makespan_s": sim["makespan_s"],
         "sim_time_s": sim["sim_time_s"],

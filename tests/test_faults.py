@@ -267,6 +267,8 @@ def test_a_two_robot_run_with_loss_and_delay_between_agents_completes(tmp_path, 
     assert cell["relay_bytes"] > 0            # agent-to-agent data went through the relay
     assert cell["direct_agent_links"] == 0    # and never around it
     assert cell["dropped_packets"] > 0        # the loss rules were in its path
+    assert len(cell["contact_events"]) == cell["collisions"]  # every contact, as in the eval JSON
+    assert "min_body_clearance_m" in cell  # None here: circle-swap has no obstacles
     assert json.loads((tmp_path / "faults.json").read_text())["cells"] == report["cells"]
     table = (tmp_path / "faults.md").read_text().strip().splitlines()
     assert len(table) == 3 and table[2].startswith("| circle-swap:robots=2,radius=1.5 | 10 % | 50 ± 10 ms |")
