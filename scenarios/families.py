@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import inspect
 import math
+import random
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 from scenarios.perturb import perturbed
 from scenarios.model import ROBOT_TYPES, Box, Cylinder, Formation, MovingObstacle, RobotSpec, Scenario, World
-from scenarios.random_fields import RandomField
+from scenarios.random_fields import RandomField, uniform
 from scenarios.errors import ScenarioError
 from scenarios.reader import add_random_fields
 from scenarios.checks import check_scenario
@@ -39,6 +40,7 @@ __all__ = [
     "corridor",
     "doorway",
     "moving_obstacle",
+    "random_goals",
     "formation_layout",
     "LAYOUT",
 ]
@@ -173,14 +175,23 @@ def _formation_scenario(
 # ------------------------------------------------------------------ families
 
 
-def circle_swap(robots: int = 8, radius: float = 4.0, robot_type: str = "xg", seed: int = 0) -> Scenario:
+CIRCLE_SWAP_RADIUS_M = 4.0
+
+
+def circle_swap(robots: int = 8, radius: float | None = None, robot_type: str = "xg", seed: int = 0) -> Scenario:
     """``robots`` on a circle of ``radius`` m about the origin, each going to its antipode.
 
-    Exactly symmetric (no noise): robot k starts at angle 2πk/N facing the centre.
+    Exactly symmetric (no noise): robot k starts at angle 2πk/N facing the centre. The
+    default radius is 4 m, or for more than 32 robots the least radius that starts them
+    0.7 m apart (rounded up to 0.1 m).
     """
+    gap = Scenario.safety_distance_m + 0.1
+    if radius is None:
+        least = gap / (2 * math.sin(math.pi / robots)) if robots > 1 else 0.0
+        radius = max(CIRCLE_SWAP_RADIUS_M, math.ceil(least * 10) / 10)
     chord = 2 * radius * math.sin(math.pi / robots)
-    if robots > 1 and chord < Scenario.safety_distance_m + 0.1:
-        need = (Scenario.safety_distance_m + 0.1) / (2 * math.sin(math.pi / robots))
+    if robots > 1 and chord < gap:
+        need = gap / (2 * math.sin(math.pi / robots))
         raise ScenarioError(
             f"{robots} robots on radius {radius} m start {chord:.2f} m apart; use radius >= {need:.2f}",
             path=("radius",), source="circle-swap",
@@ -343,6 +354,65 @@ def moving_obstacle(formation_size: int = 2, obstacle_speed: float = 1.0, crossi
     return scenario
 
 
+def random_goals(robots: int = 8, density: float = 0.1, obstacle_density: float = 0.0, min_spacing: float = 1.0,
+                 seed: int | None = None, robot_type: str = "xg", *, scenario_seed: int = 0) -> Scenario:
+    """``robots`` with random starts and random goals in a square (the learned-CBF
+    literature's random-goal task), each start facing its goal.
+
+    The square's side is sqrt(robots / density) m (``density``: robots per m²), centred on
+    the origin; starts are at least ``min_spacing`` m apart, and so are goals, each at least
+    0.5 m inside the square. Random cylinders (r 0.2–0.4 m), ``obstacle_density`` per m²
+    of the square (rounded down), stand in it, at least ``min_spacing`` apart and 1 m clear of
+    every start and goal. ``seed`` pins the layout, otherwise
+    ``scenario_seed`` (the scenario's seed, ``--seed``) draws it.
+    """
+    side = math.sqrt(robots / density)
+    half = side / 2 - 0.5
+    layout_seed = scenario_seed if seed is None else seed
+    rng = random.Random(f"swarm-random-goals:{layout_seed}")
+
+    def draw(what: str) -> list[tuple[float, float]]:
+        points: list[tuple[float, float]] = []
+        for _ in range(RANDOM_GOALS_ATTEMPTS_PER_ROBOT * robots):
+            if len(points) == robots:
+                return points
+            p = (round(uniform(rng, -half, half), 6), round(uniform(rng, -half, half), 6))
+            if all(math.dist(p, q) >= min_spacing for q in points):
+                points.append(p)
+        raise ScenarioError(
+            f"could not place {robots} {what} {min_spacing} m apart in a {side:.1f} m square; "
+            "lower density or min_spacing", path=("density",), source="random-goals",
+        )
+
+    starts, goals = draw("starts"), draw("goals")
+    specs = tuple(
+        RobotSpec(id=rid, type=robot_type, start=(*start, round(math.atan2(goal[1] - start[1], goal[0] - start[0]), 6)),
+                  goal=goal)
+        for rid, start, goal in zip(_ids(robots), starts, goals)
+    )
+    longest = max(math.dist(r.start[:2], r.goal) for r in specs)
+    obstacles = int(obstacle_density * side * side + 1e-9)
+    params = {"robots": robots, "density": density, "obstacle_density": obstacle_density, "min_spacing": min_spacing,
+              "seed": seed, "robot_type": robot_type}
+    base = Scenario(
+        name="random-goals",
+        description=f"{robots} robots to random goals in a {side:.1f} m square"
+                    + (f" with {obstacles} obstacles" if obstacles else ""),
+        robots=specs, world=_world_around([(half, half), (-half, -half)]),
+        time_limit_s=_time_limit(longest), seed=scenario_seed, params=params,
+    )
+    check_scenario(base)
+    if not obstacles:
+        return base
+    field_spec = RandomField(region_min=(-half, -half), region_max=(half, half), count=obstacles,
+                             shapes=("cylinder",), radius=(0.2, 0.4), min_gap_m=min_spacing, seed=layout_seed)
+    scenario, _ = add_random_fields(base, [field_spec])
+    return _checked(scenario)
+
+
+RANDOM_GOALS_ATTEMPTS_PER_ROBOT = 2000  # rejection-sampling tries per robot before giving up
+
+
 # ------------------------------------------------------------------ registry
 
 
@@ -401,8 +471,9 @@ FAMILIES: dict[str, Family] = {
     f.name: f
     for f in (
         Family("circle-swap", "N robots on a circle swap to their antipodes", circle_swap, (
-            Param("robots", int, "number of robots", 2, 32),
-            Param("radius", float, "circle radius, m (needs 2·radius·sin(π/robots) >= 0.7)", 1.0, 12.0),
+            Param("robots", int, "number of robots", 2, 128),
+            Param("radius", float, "circle radius, m (needs 2·radius·sin(π/robots) >= 0.7; default 4, "
+                  "or the least that fits)", 1.0, 24.0, optional=True),
             _TYPE,
         ), seed_param="seed"),
         Family("crossing", "groups of robots meet at a point and cross to the far side", crossing, (
@@ -431,6 +502,14 @@ FAMILIES: dict[str, Family] = {
             Param("per_side", int, "robots on each side", 1, 6),
             _TYPE,
         ), seed_param="seed"),
+        Family("random-goals", "N robots from random starts to random goals in a square", random_goals, (
+            Param("robots", int, "number of robots", 1, 128),
+            Param("density", float, "robots per m² of the square (side sqrt(robots/density))", 0.01, 0.3),
+            Param("obstacle_density", float, "random cylinders per m² of the square", 0.0, 0.05),
+            Param("min_spacing", float, "least distance between two starts, and between two goals, m", 0.7, 2.0),
+            Param("seed", int, "layout seed (default: the scenario seed)", 0, 2**31 - 1, optional=True),
+            _TYPE,
+        ), seed_param="scenario_seed"),
         Family("moving-obstacle", "a formation while an obstacle crosses its path", moving_obstacle, (
             Param("formation_size", int, "robots in the formation", 1, 6),
             Param("obstacle_speed", float, "obstacle speed, m/s", 0.2, 2.0),

@@ -79,7 +79,7 @@ def test_values_are_coerced_from_strings_and_type_errors_are_named():
 
 
 @pytest.mark.parametrize("name,key,value", [
-    ("circle-swap", "robots", "1"), ("circle-swap", "robots", "33"), ("circle-swap", "radius", "0.5"),
+    ("circle-swap", "robots", "1"), ("circle-swap", "robots", "129"), ("circle-swap", "radius", "0.5"),
     ("crossing", "groups", "9"), ("corridor", "width", "0.9"), ("doorway", "per_side", "0"),
     ("moving-obstacle", "crossing_angle_deg", "10"), ("moving-obstacle", "obstacle_speed", "nan"),
     ("obstacle-field", "obstacles", "31"),
@@ -191,7 +191,7 @@ def test_seeds_of_every_family_are_different_runs(name):
 @pytest.mark.parametrize("name", sorted(FAMILIES))
 @pytest.mark.parametrize("seed", [1, 7, 12345])
 def test_the_perturbation_is_small_and_moves_only_free_goals(name, seed):
-    params = {"seed": "3"} if name == "obstacle-field" else None  # pin the field: compare layouts
+    params = {"seed": "3"} if name in ("obstacle-field", "random-goals") else None  # pin the layout: compare
     base, moved = build_family(name, params, 0), build_family(name, params, seed)
     assert [r.id for r in moved.robots] == [r.id for r in base.robots]
     for a, b in zip(base.robots, moved.robots):
@@ -211,3 +211,35 @@ def test_dense_layouts_stay_valid_under_every_seed():
         starts = [r.start[:2] for r in s.robots]
         closest = min(math.dist(p, q) for i, p in enumerate(starts) for q in starts[i + 1:])
         assert closest >= 2 * 4 * math.sin(math.pi / 32) - 1e-6  # never closer than the family made them
+
+
+def test_random_goals_keep_their_spacing_and_obstacles_clear_at_128_robots():
+    s = build_family("random-goals", {"robots": "128", "density": "0.2", "obstacle_density": "0.02"}, seed=4)
+    side = math.sqrt(128 / 0.2)
+    assert len(s.robots) == 128 and len(s.world.cylinders) == int(0.02 * side * side)
+    for points in ([r.start[:2] for r in s.robots], [r.goal for r in s.robots]):
+        closest = min(math.dist(p, q) for i, p in enumerate(points) for q in points[i + 1:])
+        assert closest >= 1.0 - 2 * PERTURBATION.position_m - 1e-9  # the seed's perturbation moves each by <= 0.25 m
+        assert all(abs(c) <= side / 2 for p in points for c in p)
+    for r in s.robots:
+        assert min(clearance_to(r.goal, c) for c in s.world.cylinders) >= 1.0 - PERTURBATION.position_m - 1e-9
+        heading = math.atan2(r.goal[1] - r.start[1], r.goal[0] - r.start[0])
+        assert abs((r.start[2] - heading + math.pi) % (2 * math.pi) - math.pi) <= math.radians(PERTURBATION.yaw_deg) + 0.2
+
+
+def test_random_goals_layout_follows_the_seed_and_too_dense_a_square_is_refused():
+    a, b = build_family("random-goals", None, 0), build_family("random-goals", None, 1)
+    assert [r.goal for r in a.robots] != [r.goal for r in b.robots]
+    pinned = build_family("random-goals", {"seed": "5"}, 0), build_family("random-goals", {"seed": "5"}, 9)
+    assert [r.goal for r in pinned[0].robots] != [r.goal for r in a.robots]
+    assert all(math.dist(p.goal, q.goal) <= PERTURBATION.position_m + 1e-9 for p, q in zip(*(x.robots for x in pinned)))
+    with pytest.raises(ScenarioError, match="lower density or min_spacing"):
+        build_family("random-goals", {"robots": "60", "density": "0.3", "min_spacing": "2.0"})
+
+
+def test_circle_swap_grows_its_default_radius_past_32_robots():
+    assert build_family("circle-swap", {"robots": "32"}).params["radius"] == 4.0
+    s = build_family("circle-swap", {"robots": "128"})
+    starts = [r.start[:2] for r in s.robots]
+    assert min(math.dist(starts[k], starts[k - 1]) for k in range(len(starts))) >= 0.7
+    assert s.params["radius"] == pytest.approx(14.3)
