@@ -354,19 +354,18 @@ def moving_obstacle(formation_size: int = 2, obstacle_speed: float = 1.0, crossi
     return scenario
 
 
-def random_goals(robots: int = 8, density: float = 0.1, obstacle_density: float = 0.0, min_spacing: float = 1.0,
+def random_goals(robots: int = 8, density: float = 10.0, obstacles: int = 0, min_spacing: float = 1.0,
                  seed: int | None = None, robot_type: str = "xg", *, scenario_seed: int = 0) -> Scenario:
     """``robots`` with random starts and random goals in a square (the learned-CBF
     literature's random-goal task), each start facing its goal.
 
-    The square's side is sqrt(robots / density) m (``density``: robots per m²), centred on
-    the origin; starts are at least ``min_spacing`` m apart, and so are goals, each at least
-    0.5 m inside the square. Random cylinders (r 0.2–0.4 m), ``obstacle_density`` per m²
-    of the square (rounded down), stand in it, at least ``min_spacing`` apart and 1 m clear of
-    every start and goal. ``seed`` pins the layout, otherwise
+    The square's side is 10·sqrt(robots / density) m (``density``: robots per 100 m²),
+    centred on the origin; starts are at least ``min_spacing`` m apart, and so are goals, each at least
+    0.5 m inside the square. ``obstacles`` random cylinders (r 0.2–0.4 m) stand in it, at
+    least ``min_spacing`` apart and 1 m clear of every start and goal. ``seed`` pins the layout, otherwise
     ``scenario_seed`` (the scenario's seed, ``--seed``) draws it.
     """
-    side = math.sqrt(robots / density)
+    side = 10.0 * math.sqrt(robots / density)
     half = side / 2 - 0.5
     layout_seed = scenario_seed if seed is None else seed
     rng = random.Random(f"swarm-random-goals:{layout_seed}")
@@ -391,8 +390,7 @@ def random_goals(robots: int = 8, density: float = 0.1, obstacle_density: float 
         for rid, start, goal in zip(_ids(robots), starts, goals)
     )
     longest = max(math.dist(r.start[:2], r.goal) for r in specs)
-    obstacles = int(obstacle_density * side * side + 1e-9)
-    params = {"robots": robots, "density": density, "obstacle_density": obstacle_density, "min_spacing": min_spacing,
+    params = {"robots": robots, "density": density, "obstacles": obstacles, "min_spacing": min_spacing,
               "seed": seed, "robot_type": robot_type}
     base = Scenario(
         name="random-goals",
@@ -504,8 +502,8 @@ FAMILIES: dict[str, Family] = {
         ), seed_param="seed"),
         Family("random-goals", "N robots from random starts to random goals in a square", random_goals, (
             Param("robots", int, "number of robots", 1, 128),
-            Param("density", float, "robots per m² of the square (side sqrt(robots/density))", 0.01, 0.3),
-            Param("obstacle_density", float, "random cylinders per m² of the square", 0.0, 0.05),
+            Param("density", float, "robots per 100 m² of the square (side 10·sqrt(robots/density) m)", 1.0, 30.0),
+            Param("obstacles", int, "random cylinders in the square (the most fit the largest squares)", 0, 64),
             Param("min_spacing", float, "least distance between two starts, and between two goals, m", 0.7, 2.0),
             Param("seed", int, "layout seed (default: the scenario seed)", 0, 2**31 - 1, optional=True),
             _TYPE,

@@ -13,17 +13,22 @@ from scenarios.geometry import clearance_to, goal_positions
 from scenarios.checks import check_scenario
 
 
+# A range end that needs another parameter away from its default to fit.
+COMPANIONS = {("random-goals", "obstacles"): {"robots": "64"}}
+
+
 def _range_cases():
     """(family, params) for defaults and each parameter at its ends / each choice."""
     cases = []
     for family in FAMILIES.values():
         cases.append((family.name, {}))
         for p in family.params:
+            extra = COMPANIONS.get((family.name, p.name), {})
             if p.choices:
                 cases += [(family.name, {p.name: c}) for c in p.choices]
             elif p.minimum is not None:
                 cases += [(family.name, {p.name: str(p.minimum if p.kind is float else int(p.minimum))}),
-                          (family.name, {p.name: str(p.maximum if p.kind is float else int(p.maximum))})]
+                          (family.name, extra | {p.name: str(p.maximum if p.kind is float else int(p.maximum))})]
     return cases
 
 
@@ -214,9 +219,9 @@ def test_dense_layouts_stay_valid_under_every_seed():
 
 
 def test_random_goals_keep_their_spacing_and_obstacles_clear_at_128_robots():
-    s = build_family("random-goals", {"robots": "128", "density": "0.2", "obstacle_density": "0.02"}, seed=4)
-    side = math.sqrt(128 / 0.2)
-    assert len(s.robots) == 128 and len(s.world.cylinders) == int(0.02 * side * side)
+    s = build_family("random-goals", {"robots": "128", "density": "20", "obstacles": "40"}, seed=4)
+    side = 10 * math.sqrt(128 / 20)
+    assert len(s.robots) == 128 and len(s.world.cylinders) == 40
     for points in ([r.start[:2] for r in s.robots], [r.goal for r in s.robots]):
         closest = min(math.dist(p, q) for i, p in enumerate(points) for q in points[i + 1:])
         assert closest >= 1.0 - 2 * PERTURBATION.position_m - 1e-9  # the seed's perturbation moves each by <= 0.25 m
@@ -234,7 +239,7 @@ def test_random_goals_layout_follows_the_seed_and_too_dense_a_square_is_refused(
     assert [r.goal for r in pinned[0].robots] != [r.goal for r in a.robots]
     assert all(math.dist(p.goal, q.goal) <= PERTURBATION.position_m + 1e-9 for p, q in zip(*(x.robots for x in pinned)))
     with pytest.raises(ScenarioError, match="lower density or min_spacing"):
-        build_family("random-goals", {"robots": "60", "density": "0.3", "min_spacing": "2.0"})
+        build_family("random-goals", {"robots": "60", "density": "30", "min_spacing": "2.0"})
 
 
 def test_circle_swap_grows_its_default_radius_past_32_robots():
