@@ -16,6 +16,9 @@ World frame, m, rad, s. Scan beam angles are in the body frame (x forward, y lef
 
 from __future__ import annotations
 
+import bisect
+import math
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +36,55 @@ class Obstacles:
     def __post_init__(self) -> None:
         if np.shape(self.points) != np.shape(self.velocities):
             raise ValueError("points and velocities must have the same shape (M, 2)")
+
+
+class PoseHistory:
+    """The robot's recent poses (x m, y m, yaw rad, world frame) by time (s, the robot's
+    clock), to place a scan where the robot stood when it was taken. In real time a scan
+    is up to a scan period old when the agent uses it (10 Hz scans, an agent tick on its
+    own phase), and meanwhile the robot has walked up to v_max x 0.1 s and turned up to
+    omega_max x 0.1 s (0.15 rad: 15 cm at a point 1 m away): projected from the current
+    pose, the obstacles would sit that much off. Thread-safe (fed from a subscription
+    callback)."""
+
+    def __init__(self, span_s: float = 1.0) -> None:
+        self.span_s = span_s
+        self._times: list[float] = []
+        self._poses: list[tuple[float, float, float]] = []
+        self._lock = threading.Lock()
+
+    def add(self, t: float, pose: tuple[float, float, float]) -> None:
+        """Record ``pose`` at time t s; a time earlier than the last (the clock restarted,
+        e.g. a new simulator) starts the history over."""
+        if not (math.isfinite(t) and all(math.isfinite(v) for v in pose)):
+            return
+        with self._lock:
+            if self._times and t < self._times[-1]:
+                self._times.clear()
+                self._poses.clear()
+            if self._times and t == self._times[-1]:
+                self._poses[-1] = tuple(pose)
+                return
+            self._times.append(t)
+            self._poses.append(tuple(pose))
+            cut = bisect.bisect_left(self._times, t - self.span_s)
+            if cut:
+                del self._times[:cut], self._poses[:cut]
+
+    def at(self, t: float, default: np.ndarray) -> np.ndarray:
+        """The pose (3,) at time t s: a recorded one at exactly t, else interpolated between
+        the two around t (yaw the short way round); ``default`` when t lies outside the
+        recorded span (nothing to interpolate from)."""
+        with self._lock:
+            k = bisect.bisect_left(self._times, t)
+            if k < len(self._times) and self._times[k] == t:
+                return np.array(self._poses[k], dtype=float)
+            if k == 0 or k == len(self._times):
+                return np.asarray(default, dtype=float)
+            (t0, p0), (t1, p1) = (self._times[k - 1], self._poses[k - 1]), (self._times[k], self._poses[k])
+        w = (t - t0) / (t1 - t0)
+        turn = math.remainder(p1[2] - p0[2], 2.0 * math.pi)
+        return np.array([p0[0] + w * (p1[0] - p0[0]), p0[1] + w * (p1[1] - p0[1]), p0[2] + w * turn])
 
 
 def scan_to_points(

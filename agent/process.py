@@ -39,7 +39,7 @@ import numpy as np
 from agent.config import ControllerConfig
 from agent.controller import ControlOutput, Controller
 from agent.neighbours import NeighbourInfo
-from agent.perception import Obstacles, ObstacleTracker
+from agent.perception import Obstacles, ObstacleTracker, PoseHistory
 from scenarios.model import Scenario
 from swarmlink import COMMAND, EVENT, STATE, LinkConfig, Received, Session
 from swarmlink.messages import AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
@@ -136,7 +136,9 @@ class Agent:
         self._peer_cond = threading.Condition()  # before the subscriptions whose callbacks use it
         self.session = Session(config.link, f"agent-{rid}")
         keys = self.session.keys
-        self.robot_state = self.session.subscribe(keys.robot(rid, "state"), RobotState, deadline_s=config.state_deadline_s)
+        self.poses = PoseHistory()  # before the subscription whose callback fills it
+        self.robot_state = self.session.subscribe(keys.robot(rid, "state"), RobotState, self._on_robot_state,
+                                                  deadline_s=config.state_deadline_s)
         self.scan = self.session.subscribe(keys.robot(rid, "scan"), Scan)
         self.peer_states = self.session.subscribe(
             keys.all_agents("state"), AgentState, self._on_peer_state, history=True, deadline_s=config.neighbour_deadline_s
@@ -181,6 +183,10 @@ class Agent:
             self._last_tick = tick.tick
             self._ticks.append(tick)
             self._tick_cond.notify_all()
+
+    def _on_robot_state(self, received: Received[RobotState]) -> None:
+        state = received.message
+        self.poses.add(state.sim_time_s, (state.position[0], state.position[1], state.rpy[2]))
 
     def _on_peer_state(self, _received: Received[AgentState]) -> None:
         with self._peer_cond:
@@ -271,7 +277,9 @@ class Agent:
             ranges = np.asarray(scan.ranges)
             angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
             centres = np.array([n.state[:2] for n in neighbours.values()]).reshape(-1, 2)
-            self.obstacles = self.tracker.update(ranges, angles, pose, scan.range_max, scan.sim_time_s, centres)
+            # Where the robot stood when the scan was taken (real time: up to a scan period ago).
+            scan_pose = self.poses.at(scan.sim_time_s, pose)
+            self.obstacles = self.tracker.update(ranges, angles, scan_pose, scan.range_max, scan.sim_time_s, centres)
         extra = self._lost_points(lost)
         if not len(extra):
             return self.obstacles

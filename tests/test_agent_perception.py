@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from agent.config import ControllerConfig
 from agent.perception import ObstacleTracker, cluster_consecutive, downsample, remove_neighbours, scan_to_points
@@ -86,3 +87,42 @@ def test_static_cylinder_has_zero_velocity_and_limits_apply():
 def test_bad_pose_gives_no_obstacles():
     out = ObstacleTracker(CFG).update(np.ones(360), ANGLES, np.array([np.nan, 0, 0]), 10.0, 0.0)
     assert out.points.shape == (0, 2) and out.velocities.shape == (0, 2)
+
+
+# ------------------------------------------------------------ where a scan was taken
+
+
+def test_pose_history_gives_the_recorded_pose_interpolates_between_and_falls_back_outside():
+    from agent.perception import PoseHistory
+
+    history = PoseHistory(span_s=1.0)
+    history.add(0.00, (0.0, 0.0, 3.1))
+    history.add(0.02, (0.01, 0.0, -3.1))  # turned through ±pi
+    np.testing.assert_array_equal(history.at(0.02, np.zeros(3)), [0.01, 0.0, -3.1])  # exactly as recorded
+    mid = history.at(0.01, np.zeros(3))
+    assert mid[0] == pytest.approx(0.005) and abs(math.remainder(mid[2] - math.pi, 2 * math.pi)) < 1e-9  # the short way
+    fallback = np.array([9.0, 9.0, 0.0])
+    np.testing.assert_array_equal(history.at(0.5, fallback), fallback)   # newer than anything recorded
+    np.testing.assert_array_equal(history.at(-0.5, fallback), fallback)  # older
+    history.add(2.0, (1.0, 1.0, 0.0))  # the span drops the old samples
+    np.testing.assert_array_equal(history.at(0.01, fallback), fallback)
+    history.add(0.1, (5.0, 5.0, 0.0))  # the clock went back (a new simulator): start over
+    np.testing.assert_array_equal(history.at(2.0, fallback), fallback)
+    history.add(0.2, (float("nan"), 0.0, 0.0))  # never recorded
+    np.testing.assert_array_equal(history.at(0.2, fallback), fallback)
+
+
+def test_a_scan_placed_at_its_own_pose_finds_the_obstacle_where_it_is():
+    """A robot turning at 1.5 rad/s uses a scan 0.1 s old: from the current pose the wall
+    point 2 m ahead lands 0.3 m to the side; from the pose of the scan's time it is exact."""
+    from agent.perception import PoseHistory, scan_to_points
+
+    history = PoseHistory()
+    for k in range(6):
+        history.add(0.02 * k, (0.0, 0.0, 1.5 * 0.02 * k))
+    ranges, angles = np.array([2.0]), np.array([0.0])  # taken at t = 0 facing +x: the point is (2, 0)
+    now = np.array([0.0, 0.0, 0.15])
+    stale = scan_to_points(ranges, angles, now, 10.0, 3.0)[0]
+    placed = scan_to_points(ranges, angles, history.at(0.0, now), 10.0, 3.0)[0]
+    assert np.linalg.norm(stale - [2.0, 0.0]) > 0.29
+    np.testing.assert_allclose(placed, [2.0, 0.0])

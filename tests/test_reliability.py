@@ -170,6 +170,29 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
 
 
 @pytest.mark.integration
+def test_a_scan_is_placed_where_the_robot_stood_when_it_was_taken(agent_and_link):
+    """The robot turned 0.15 rad after its scan was taken: the agent projects the scan from
+    the pose of the scan's time (its robot's state history), not from the current pose."""
+    agent, link = agent_and_link
+    keys = link.keys
+    own = link.publisher(keys.robot("r1", "state"), RobotState, STATE)
+    scan_pub = link.publisher(keys.robot("r1", "scan"), Scan, STATE)
+    _publish_until(agent.robot_state, keys.robot("r1", "state"),
+                   lambda: own.publish(robot_state(1.5, 0.0, math.pi, ROBOT_CLOCK_S)))
+    later = ROBOT_CLOCK_S + 0.1
+    assert wait_until(lambda: (own.publish(robot_state(1.5, 0.0, math.pi + 0.15, later)),
+                               agent.robot_state.latest().message.sim_time_s == later)[1], 5.0, 0.05)
+    beams = 180  # one beam straight ahead hits something 1 m away
+    ranges = tuple(1.0 if k == beams // 2 else 8.0 for k in range(beams))
+    _publish_until(agent.scan, keys.robot("r1", "scan"),
+                   lambda: scan_pub.publish(Scan("r1", ROBOT_CLOCK_S, -math.pi, 2 * math.pi / beams, 8.0, ranges)))
+    now = np.array([1.5, 0.0, math.pi + 0.15])
+    seen = agent._update_obstacles(now, {}, {})
+    assert len(seen.points) == 1
+    np.testing.assert_allclose(seen.points[0], [0.5, 0.0], atol=1e-9)  # not 0.15 m aside
+
+
+@pytest.mark.integration
 @pytest.mark.parametrize("skew_s", [5.0, -5.0])
 def test_neighbour_clock_skew_does_not_shift_it_in_time(agent_and_link, skew_s):
     """r2's host clock is ``skew_s`` ahead of r1's robot: its state and plan stamps (sim
