@@ -178,6 +178,9 @@ class ControllerConfig:
     """Settling (agent.settle): once the task's reference has ended, within this distance
     of its nominal point and farther than settle_enter_m, the robot aims at the point
     instead of holding the formation heading, and is not checked for deadlock, m (0: off)."""
+    settle_goal_radius_m: float = 1.0
+    """Settling only where the nominal point is this close to where the robot ends (its
+    goal, or its slot at the formation's last waypoint), m."""
     settle_enter_m: float = 0.05
     """Settling aims at the point from this distance on, m: below the goal tolerance, since
     in a formation the neighbours' settling moves the point after the robot has stopped."""

@@ -31,6 +31,7 @@ from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
 from agent.settle import Settler
 from agent.slots import FreeSlots
+from scenarios.geometry import goal_positions
 from scenarios.model import Scenario
 
 log = logging.getLogger(__name__)
@@ -121,7 +122,7 @@ class Controller:
         self.mpc = MpcClf(config)
         self.filter = make_filter(config.safety_filter, config)
         self.deadlock = DeadlockResolver(config)
-        self.settler = Settler(config)
+        self.settler = Settler(config, goal_positions(scenario).get(robot_id, self.role.waypoints[-1]))
         self.goal_tolerance_m = scenario.goal_tolerance_m
         # The formation's route (leader start, waypoints), world m: the frame of followers
         # that do not hear the leader (``follower_frame = "path"``).

@@ -7,8 +7,10 @@ forward, so the MPC leaves it there; in a formation each follower's nominal is b
 its neighbours' positions, so such residuals add up along the topology (measured: 0.1-0.15 m
 per follower became 0.55 m at the outer slots in a real-time run of paper scenario 1).
 
-Once the task's reference has ended, a robot within ``settle_radius_m`` of its nominal
-point is *settling* (until it is farther than that again): farther than ``settle_enter_m`` from it, the nominal heading is
+Once the task's reference has ended and the nominal point lies within
+``settle_goal_radius_m`` of where the robot ends (its goal, or its slot at the formation's
+last waypoint: every agent knows it from the task), a robot within ``settle_radius_m`` of
+its nominal point is *settling* (until it is farther than that again): farther than ``settle_enter_m`` from it, the nominal heading is
 replaced by the bearing from the robot to the point (which may still creep while the
 neighbours settle): the robot turns towards it, in place if it lies behind, and walks
 onto it. Within ``settle_exit_m`` the formation heading is given back and the robot turns
@@ -30,8 +32,11 @@ from agent.config import ControllerConfig
 class Settler:
     """Per-robot settling state (aiming at the point or not); call ``aim`` every tick."""
 
-    def __init__(self, config: ControllerConfig) -> None:
+    def __init__(self, config: ControllerConfig, goal: tuple[float, float]) -> None:
+        """``goal``: where the robot ends when the task is done (world m: its goal, or its
+        slot with the leader at the formation's last waypoint)."""
         self.config = config
+        self.goal = (float(goal[0]), float(goal[1]))
         self.aiming = False
         self.settling = False
 
@@ -41,8 +46,11 @@ class Settler:
         ended (the leader's, or for followers that do not hear it, the neighbours stand)."""
         cfg = self.config
         distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
+        # Only at the task's end: a formation also stands still before it sets off.
+        at_end = math.hypot(float(xhat[0, 0]) - self.goal[0], float(xhat[0, 1]) - self.goal[1]) <= cfg.settle_goal_radius_m
         # Latched: a follower's "finished" flickers while its neighbours settle (they move).
-        self.settling = (finished or self.settling) and 0.0 < cfg.settle_radius_m and distance <= cfg.settle_radius_m
+        self.settling = ((finished or self.settling) and at_end and 0.0 < cfg.settle_radius_m
+                         and distance <= cfg.settle_radius_m)
         if not self.settling or distance < cfg.settle_exit_m:
             self.aiming = False
         elif distance > cfg.settle_enter_m:

@@ -19,7 +19,7 @@ def _standing(point, heading=0.0, n=CFG.horizon + 1):
 
 
 def test_a_point_behind_the_robot_is_aimed_at_until_the_exit_distance():
-    settler = Settler(CFG)
+    settler = Settler(CFG, (0.0, 0.0))
     x = np.array([0.2, 0.0, 0.0, 0.0])  # 0.2 m past its point, facing away from it
     out = settler.aim(x, _standing((0.0, 0.0)), finished=True)
     assert settler.settling and settler.aiming
@@ -32,18 +32,22 @@ def test_a_point_behind_the_robot_is_aimed_at_until_the_exit_distance():
     assert settler.settling and not settler.aiming
 
 
-def test_no_settling_while_the_task_runs_or_far_from_the_point():
-    settler = Settler(CFG)
+def test_no_settling_while_the_task_runs_or_far_from_the_point_or_from_the_goal():
+    settler = Settler(CFG, (0.0, 0.0))
     x = np.array([0.2, 0.0, 0.0, 0.0])
     np.testing.assert_array_equal(settler.aim(x, _standing((0.0, 0.0)), finished=False)[:, 2], 0.0)
     assert not settler.settling
+    # A formation standing at its start: the nominal is still, but nowhere near the end.
+    before = Settler(CFG, (10.0, 0.0))
+    np.testing.assert_array_equal(before.aim(x, _standing((0.0, 0.0)), finished=True)[:, 2], 0.0)
+    assert not before.settling
     far = np.array([CFG.settle_radius_m + 0.1, 0.0, 0.0, 0.0])
     settler.aim(far, _standing((0.0, 0.0)), finished=True)
     assert not settler.settling and not settler.aiming
 
 
 def test_settling_latches_while_a_follower_s_finished_flag_flickers():
-    settler = Settler(CFG)
+    settler = Settler(CFG, (0.0, 0.0))
     x = np.array([0.3, 0.0, 0.0, 0.0])
     settler.aim(x, _standing((0.0, 0.0)), finished=True)
     out = settler.aim(x, _standing((0.0, 0.0)), finished=False)  # a neighbour moved
