@@ -233,6 +233,7 @@ def _agent(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from deploy.command_line import parse_set_items
     from deploy.evaluate import EvalConfig, main
+    from deploy.matrix import parse_entry
     from scenarios.registry import ScenarioRef
 
     if args.suite:
@@ -243,10 +244,11 @@ def _eval(args: argparse.Namespace) -> int:
         return _eval_matrix(args)
     if args.param and ":" in args.scenario[0]:
         raise ValueError("give family parameters either with -p or as SPEC:key=value, not both")
+    spec, inline, resolution = parse_entry(args.scenario[0])  # the matrix's SPEC[:k=v,...][!nodl]
     report = main(EvalConfig(
-        scenario=ScenarioRef.of(args.scenario[0], parse_params(args.param), args.seed),
+        scenario=ScenarioRef.of(spec, inline or parse_params(args.param), args.seed),
         controller=args.controller,
-        deadlock_resolution=not args.no_deadlock_resolution,
+        deadlock_resolution=resolution and not args.no_deadlock_resolution,
         overrides=parse_set_items(args.set),
         json_out=args.json,
         log_dir=args.logs,

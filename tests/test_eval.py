@@ -29,7 +29,8 @@ CONTRACT_KEYS = {
 def swap_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval") / "swap.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "swarm", "eval", "circle-swap", "-p", "robots=2", "-p", "radius=2",
+        # SPEC:key=value, as in a matrix: the reproducibility test below compares it with -p.
+        [sys.executable, "-m", "swarm", "eval", "circle-swap:robots=2,radius=2",
          "--seed", "3", "--controller", "analytic", "--json", str(out)],
         capture_output=True, text=True, timeout=600,
     )
