@@ -125,13 +125,17 @@ def agent_argv(scenario: ScenarioRef, robot_id: str, options: AgentOptions = Age
 
 
 def sim_argv(scenario: ScenarioRef, *, lockstep: bool = False, duration_s: float | None = None,
-             results: Path | None = None, protective_stop: bool = False, link: Sequence[str] = ()) -> list[str]:
-    """``sim SCENARIO... [--lockstep] [--duration S] [--results OUT] [--protective-stop] [link flags]``.
-    ``duration_s``: simulated seconds (None: the scenario's time limit). ``protective_stop``:
-    every robot driver's own protective stop on."""
+             results: Path | None = None, protective_stop: bool = False, start_with_fleet: bool = False,
+             link: Sequence[str] = ()) -> list[str]:
+    """``sim SCENARIO... [--lockstep] [--start-with-fleet] [--duration S] [--results OUT]
+    [--protective-stop] [link flags]``. ``duration_s``: simulated seconds (None: the
+    scenario's time limit). ``protective_stop``: every robot driver's own protective stop
+    on. ``start_with_fleet``: in real time, the clock starts once every agent is up."""
     args = ["sim", *scenario.args()]
     if lockstep:
         args.append("--lockstep")
+    elif start_with_fleet:
+        args.append("--start-with-fleet")
     if protective_stop:
         args.append("--protective-stop")
     if duration_s is not None:

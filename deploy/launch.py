@@ -126,8 +126,10 @@ class LocalFleet:
 
     def start_sim(self) -> subprocess.Popen:
         spec = self.spec
+        # A launched fleet starts together: the world's clock waits for every agent.
         return self._start(SIM, sim_argv(spec.scenario, lockstep=spec.lockstep, duration_s=spec.sim_duration_s,
                                          results=spec.sim_results, protective_stop=spec.protective_stop,
+                                         start_with_fleet=True,
                                          link=self._link(self.sim_port, [self.tool_port])))
 
     def start_agent(self, robot_id: str) -> subprocess.Popen:

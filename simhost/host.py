@@ -46,6 +46,9 @@ _ERROR_CODES = {"none": ERROR_NONE, "fallen": ERROR_FALLEN, "not-upright": ERROR
 class SimConfig:
     """control_dt: lockstep tick (s). tick_timeout_s: wall time to wait for a tick's commands.
     startup_timeout_s: wall time to wait for all agents before the first lockstep tick.
+    start_with_fleet: in real time too, hold the clock at 0 (publishing the robots' states
+    and scans) until every agent of the scenario is up, for at most startup_timeout_s: a
+    launched fleet then starts together instead of in the order its processes came up.
     duration_s: sim time to run (None: the scenario's time limit). stop_when_done: end
     ``settle_s`` after every robot is at its goal."""
 
@@ -58,6 +61,7 @@ class SimConfig:
     status_rate_hz: float = 10.0
     tick_timeout_s: float = 5.0
     startup_timeout_s: float = 180.0
+    start_with_fleet: bool = False
     duration_s: float | None = None
     stop_when_done: bool = True
     settle_s: float = 3.0
@@ -279,7 +283,28 @@ class SimHost:
             self.ticks_without_agent[rid] += not present
 
     # ------------------------------------------------ real time
+    def _await_fleet_realtime(self) -> None:
+        """Hold the clock at 0 until every agent is up (bounded), publishing the robots'
+        states and scans meanwhile so the agents are ready when it starts."""
+        expected = set(self.drivers)
+        deadline = time.monotonic() + self.config.startup_timeout_s
+        period = 1.0 / self.config.scan_rate_hz
+        while not self.stop.is_set():
+            for driver in self.drivers.values():
+                driver.publish_state()
+                driver.publish_scan()
+            if self.agents.wait_for(lambda m: expected <= {mid for _, mid in m}, period):
+                log.info("real time: %d agents up, starting the clock", len(expected))
+                return
+            if time.monotonic() >= deadline:
+                missing = expected - self.agents.members("agent")
+                log.warning("starting without agents %s (not up within %.0f s)", sorted(missing),
+                            self.config.startup_timeout_s)
+                return
+
     def run_realtime(self) -> None:
+        if self.config.start_with_fleet:
+            self._await_fleet_realtime()
         chunk = 1.0 / self.config.state_rate_hz
         scan_every = max(1, round(self.config.state_rate_hz / self.config.scan_rate_hz))
         status_every = max(1, round(self.config.state_rate_hz / self.config.status_rate_hz))

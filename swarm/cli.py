@@ -182,6 +182,7 @@ def _sim(args: argparse.Namespace) -> int:
         scenario=load_scenario_from(args),
         link=link_config_from(args),
         lockstep=args.lockstep,
+        start_with_fleet=args.start_with_fleet,
         duration_s=args.duration,
         results_path=args.results,
         driver=DriverConfig(protective_stop=ProtectiveStop(enabled=args.protective_stop)),
@@ -409,6 +410,8 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     sim = sub.add_parser("sim", help="run the MuJoCo world behind the robot-driver interface")
     add_scenario_args(sim)
     sim.add_argument("--lockstep", action="store_true", help="advance only when every agent answered a tick")
+    sim.add_argument("--start-with-fleet", action="store_true",
+                     help="real time: hold the clock at 0 until every agent of the scenario is up")
     sim.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's time limit)")
     sim.add_argument("--results", type=Path, metavar="OUT", help="write ground truth and scores as JSON")
     add_protective_stop_flag(sim)

@@ -81,6 +81,8 @@ def test_sim_argv_parses_back_to_every_value(tmp_path):
     assert args.mode == "peer" and args.listen == ["tcp/127.0.0.1:9"] and not args.no_multicast
     assert not args.protective_stop
     assert build_parser().parse_args(sim_argv(ScenarioRef("doorway"), protective_stop=True)).protective_stop
+    assert not args.start_with_fleet  # lockstep waits for the fleet anyway
+    assert build_parser().parse_args(sim_argv(ScenarioRef("doorway"), start_with_fleet=True)).start_with_fleet
 
 
 def test_scenario_ref_label_and_args():

@@ -380,6 +380,32 @@ def sim_process(port, fleet, tmp_path):
         proc.communicate()
 
 
+@pytest.mark.integration
+def test_a_real_time_world_started_with_its_fleet_holds_its_clock_until_every_agent_is_up(port, fleet, tmp_path):
+    """``swarm sim --start-with-fleet`` (what the launcher runs): robot states flow from the
+    start, but the clock stays at 0 until both agents' liveliness tokens are up."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarm", "sim", *TWO_ROBOTS.args(), "--duration", "2", "--start-with-fleet",
+         "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast", "--fleet", fleet],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        with Session(loopback(free_port(), (port,), fleet=fleet), "test") as session:
+            watch = Watch(session)
+            assert wait_until(lambda: watch.last("r1") is not None and watch.last("r2") is not None, 60.0)
+            first = session.announce("agent", "r1")
+            time.sleep(1.5)
+            assert watch.last("r1").sim_time_s == 0.0  # one agent of two: the world waits
+            second = session.announce("agent", "r2")
+            assert wait_until(lambda: watch.last("r1").sim_time_s > 0.5, 10.0)  # both up: it runs
+            assert proc.wait(timeout=30) == 0
+            del first, second
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
 FLOOD_S = 4.0
 FLOOD_RATE_HZ = 5000.0
 AGENT_RATE_HZ = 20.0
