@@ -19,7 +19,8 @@ Where each column comes from:
   m); otherwise the shortest beam of the robot's scan (which also sees robots and walls).
   ``world/status`` only has the fleet-wide minimum, which the fleet line shows.
 - fleet line: ``world/status`` (collisions, falls, min separation and clearance so far,
-  sim time, real-time factor) and the mean formation error of the online robots.
+  the drivers' protective stops, sim time, real-time factor) and the mean formation error
+  of the online robots.
 - restarts: how often the launcher restarted the robot's crashed agent, ``N X`` once it
   gave up on it (only on a dashboard of ``swarm launch``/``swarm demo``, which supervise).
 """
@@ -145,6 +146,7 @@ class FleetRow:
     min_separation_m: float | None = None
     observed_min_separation_m: float | None = None
     min_clearance_m: float | None = None
+    protective_stops: int | None = None
     mean_formation_error_m: float | None = None
     sim_time_s: float | None = None
     real_time_factor: float | None = None
@@ -283,6 +285,7 @@ def _fleet_items(s: DashSnapshot) -> list[Text]:
         Text.assemble(("falls ", "dim"), (_count(f.falls), "bold red" if f.falls else "")),
         Text.assemble(("min sep ", "dim"), (f"{_num(sep, '.2f')} m{sep_note}", "")),
         Text.assemble(("clearance ", "dim"), (f"{_num(f.min_clearance_m, '.2f')} m", "")),
+        Text.assemble(("prot stops ", "dim"), (_count(f.protective_stops), "bold yellow" if f.protective_stops else "")),
         Text.assemble(("form err ", "dim"), (f"{_num(f.mean_formation_error_m, '.3f')} m", "")),
         Text.assemble(("sim ", "dim"), (f"{_num(f.sim_time_s, '.1f')} s", "")),
         Text.assemble(("RTF ", "dim"), (_num(f.real_time_factor, ".2f") + (" lockstep" if f.lockstep else ""), "")),
@@ -555,7 +558,7 @@ class FleetStreams:
             w: WorldStatus = world.message
             values.update(
                 collisions=w.collisions, falls=w.falls, min_separation_m=w.min_separation_m,
-                min_clearance_m=w.min_clearance_m, sim_time_s=w.sim_time_s,
+                min_clearance_m=w.min_clearance_m, protective_stops=w.protective_stops, sim_time_s=w.sim_time_s,
                 real_time_factor=w.real_time_factor, lockstep=w.lockstep,
                 world_link=STALE if self.world.is_stale(world.key, now) else ONLINE,
             )

@@ -53,8 +53,8 @@ SNAPSHOT = DashSnapshot(
         RobotRow("r10", OFFLINE),
     ),
     fleet=FleetRow(robots_online=1, robots_known=3, collisions=0, falls=1, min_separation_m=0.71,
-                   min_clearance_m=0.44, mean_formation_error_m=0.125, sim_time_s=12.3, real_time_factor=0.98,
-                   world_link=ONLINE, rejected_here=2),
+                   min_clearance_m=0.44, protective_stops=3, mean_formation_error_m=0.125, sim_time_s=12.3,
+                   real_time_factor=0.98, world_link=ONLINE, rejected_here=2),
     clock="21:00:00",
 )
 
@@ -73,7 +73,7 @@ def test_render_wide_shows_every_column_and_the_fleet_line():
         assert column.header in text
     assert "fleet lab" in text and "online 1/3" in text and "falls 1" in text
     assert "min sep 0.71 m" in text and "clearance 0.44 m" in text and "sim 12.3 s" in text and "RTF 0.98" in text
-    assert "form err 0.125 m" in text and "rejected here 2" in text
+    assert "form err 0.125 m" in text and "rejected here 2" in text and "prot stops 3" in text
     r1, r2, r10 = line_of(lines, "r1"), line_of(lines, "r2"), line_of(lines, "r10")
     assert "online" in r1 and "1.2, -2.5" in r1 and "1.31" in r1 and "ACT" in r1 and "ok 2/2" in r1
     assert r1.split()[-4:] == ["50/10", "1.2", "1", "0"]  # rates, latency (ms), rejected, restarts
