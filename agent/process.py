@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -43,6 +42,7 @@ from agent.perception import Obstacles, ObstacleTracker, PoseHistory
 from scenarios.model import Scenario
 from swarmlink import COMMAND, EVENT, STATE, LinkConfig, Received, Session
 from swarmlink.messages import AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
+from swarmlink.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -464,9 +464,7 @@ class Agent:
 def main(config: AgentConfig, stop: threading.Event | None = None) -> int:
     """Run one agent until SIGINT/SIGTERM or ``stop``."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     with Agent(config, stop) as agent:
         log.info("agent %s up (%s, filter %s)", config.robot_id, "lockstep" if config.lockstep else "real time",
                  agent.controller.filter.name)

@@ -35,7 +35,6 @@ import logging
 import math
 import random
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -50,6 +49,7 @@ from deploy.command_line import PYTHON_SWARM, AgentOptions, agent_argv, link_arg
 from deploy.processes import ProcessFailed, ProcessTimeout
 from scenarios.registry import ScenarioRef
 from scenarios.scoring import run_succeeded
+from swarmlink.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -281,9 +281,7 @@ def relay_main(config: RelayConfig, stop: threading.Event | None = None, stats_o
                max_wall_s: float = 3600.0) -> dict:
     """Run a relay until SIGTERM/SIGINT, ``stop`` or ``max_wall_s``; returns (and writes) stats."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     with FaultRelay(config) as relay:
         log.info("relay up: ports %s, delay %.3f s, jitter %.3f s", relay.ports, config.delay_s, config.jitter_s)
         stop.wait(max_wall_s)

@@ -40,6 +40,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
 from swarmlink import Keys, LinkConfig, Received, Session
+from swarmlink.lifecycle import stopping_on_signals
 from swarmlink.messages import (
     AgentState, AgentStatus, Command, ContactEvent, Plan, RobotState, Scan, Tick, WorldStatus,
 )
@@ -363,7 +364,7 @@ def main(
     (summary and index written) in every one of those cases."""
     stop_event = stop_event or threading.Event()
     end = None if duration_s is None else time.monotonic() + duration_s
-    with _stop_on_sigterm(stop_event), Session(link_config, name="recorder") as session:
+    with stopping_on_signals(stop_event, (signal.SIGTERM,)), Session(link_config, name="recorder") as session:
         with Recorder(session, output, scenario=scenario, metadata=metadata):
             try:
                 while not stop_event.is_set():
@@ -374,20 +375,6 @@ def main(
             except KeyboardInterrupt:  # Ctrl-C is the normal way to stop a recording
                 log.info("stopping the recording")
     return 0
-
-
-@contextlib.contextmanager
-def _stop_on_sigterm(stop_event: threading.Event):
-    """Turn SIGTERM (how launchers stop their children) into a clean stop; only the main
-    thread may set signal handlers, elsewhere this does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop_event.set())
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 # ----------------------------------------------------------------- reading back

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from collections import Counter
@@ -36,6 +35,7 @@ from simhost.driver import DriverConfig, RobotDriver
 from simhost.world import World, WorldConfig
 from swarmlink import EVENT, LinkConfig, Session
 from swarmlink.messages import ERROR_FALLEN, ERROR_NONE, ContactEvent, RobotState, Scan, Tick, WorldStatus
+from swarmlink.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -229,9 +229,15 @@ class SimHost:
 
     # ------------------------------------------------ lockstep
     def wait_for_agents(self, expected: set[str]) -> None:
-        if not self.agents.wait_for(lambda m: expected <= {mid for _, mid in m}, self.config.startup_timeout_s):
-            missing = expected - self.agents.members("agent")
-            raise TimeoutError(f"agents never came up: {sorted(missing)}")
+        """Until every agent in ``expected`` is up, ``stop`` is set, or the startup timeout
+        (then TimeoutError)."""
+        deadline = time.monotonic() + self.config.startup_timeout_s
+        while not self.stop.is_set():
+            if self.agents.wait_for(lambda m: expected <= {mid for _, mid in m}, 0.1):
+                return
+            if time.monotonic() >= deadline:
+                missing = expected - self.agents.members("agent")
+                raise TimeoutError(f"agents never came up: {sorted(missing)}")
 
     def run_lockstep(self) -> None:
         dt = self.config.control_dt
@@ -377,9 +383,7 @@ def main(config: SimConfig, stop: threading.Event | None = None) -> dict:
     """Run the simulator until the duration, done, ``stop`` or SIGTERM/SIGINT (in the main
     thread); returns (and writes) the results."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):  # a launcher stops its children with SIGTERM
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)  # a launcher stops its children with SIGTERM
     with SimHost(config, stop) as host:
         if config.lockstep:
             host.run_lockstep()

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import logging
-import signal
 import threading
 
 from swarmlink.config import LinkConfig
 from swarmlink.session import Session
+from swarmlink.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -15,9 +15,7 @@ log = logging.getLogger(__name__)
 def main(config: LinkConfig, stop: threading.Event | None = None) -> int:
     """Run a router until SIGINT/SIGTERM (or ``stop`` is set)."""
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     with Session(config, "router") as session:
         session.announce("tool", "router")
         log.info("router up: listen %s, connect %s", list(config.listen) or "default", list(config.connect) or "-")
