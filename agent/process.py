@@ -369,18 +369,13 @@ class Agent:
         depend on connection timing. An agent that joins a running world (restarted: its
         ticks do not start at 0) waits for no one: the world waits for every live agent,
         so one held back by a neighbour that is gone would hold up the world."""
-        everyone = set(self.config.scenario.robot_ids)
-        deadline = time.monotonic() + self.config.fleet_wait_s
-        while not self.agents.wait_for(lambda m: everyone <= {mid for role, mid in m if role == "agent"},
-                                       min(_FLEET_POLL_S, max(deadline - time.monotonic(), 0.0))):
-            if self._world_running():
-                log.info("%s: joining a running world at tick %d", self.robot_id, self._last_tick)
-                return
-            if time.monotonic() >= deadline:
-                missing = everyone - self.agents.members("agent")
-                log.warning("starting without agents %s (not heard within %.0f s)", sorted(missing),
-                            self.config.fleet_wait_s)
-                return
+        missing = self.agents.await_all("agent", set(self.config.scenario.robot_ids), self.config.fleet_wait_s,
+                                        poll_s=_FLEET_POLL_S, on_poll=self._world_running)
+        if self._world_running():
+            log.info("%s: joining a running world at tick %d", self.robot_id, self._last_tick)
+        elif missing:
+            log.warning("starting without agents %s (not heard within %.0f s)", sorted(missing),
+                        self.config.fleet_wait_s)
 
     def _world_running(self) -> bool:
         with self._tick_cond:

@@ -231,13 +231,9 @@ class SimHost:
     def wait_for_agents(self, expected: set[str]) -> None:
         """Until every agent in ``expected`` is up, ``stop`` is set, or the startup timeout
         (then TimeoutError)."""
-        deadline = time.monotonic() + self.config.startup_timeout_s
-        while not self.stop.is_set():
-            if self.agents.wait_for(lambda m: expected <= {mid for _, mid in m}, 0.1):
-                return
-            if time.monotonic() >= deadline:
-                missing = expected - self.agents.members("agent")
-                raise TimeoutError(f"agents never came up: {sorted(missing)}")
+        missing = self.agents.await_all("agent", expected, self.config.startup_timeout_s, on_poll=self.stop.is_set)
+        if missing and not self.stop.is_set():
+            raise TimeoutError(f"agents never came up: {sorted(missing)}")
 
     def run_lockstep(self) -> None:
         dt = self.config.control_dt
@@ -292,21 +288,20 @@ class SimHost:
     def _await_fleet_realtime(self) -> None:
         """Hold the clock at 0 until every agent is up (bounded), publishing the robots'
         states and scans meanwhile so the agents are ready when it starts."""
-        expected = set(self.drivers)
-        deadline = time.monotonic() + self.config.startup_timeout_s
-        period = 1.0 / self.config.scan_rate_hz
-        while not self.stop.is_set():
+        def publish() -> bool:
             for driver in self.drivers.values():
                 driver.publish_state()
                 driver.publish_scan()
-            if self.agents.wait_for(lambda m: expected <= {mid for _, mid in m}, period):
-                log.info("real time: %d agents up, starting the clock", len(expected))
-                return
-            if time.monotonic() >= deadline:
-                missing = expected - self.agents.members("agent")
-                log.warning("starting without agents %s (not up within %.0f s)", sorted(missing),
-                            self.config.startup_timeout_s)
-                return
+            return self.stop.is_set()
+
+        publish()
+        missing = self.agents.await_all("agent", set(self.drivers), self.config.startup_timeout_s,
+                                        poll_s=1.0 / self.config.scan_rate_hz, on_poll=publish)
+        if missing:
+            log.warning("starting without agents %s (not up within %.0f s)", sorted(missing),
+                        self.config.startup_timeout_s)
+        else:
+            log.info("real time: %d agents up, starting the clock", len(self.drivers))
 
     def run_realtime(self) -> None:
         if self.config.start_with_fleet:

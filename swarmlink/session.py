@@ -312,6 +312,19 @@ class Membership:
                 self._cond.wait(remaining)
             return True
 
+    def await_all(self, role: str, expected: set[str], timeout_s: float, *, poll_s: float = 0.1,
+                  on_poll: Callable[[], bool] | None = None) -> set[str]:
+        """Wait until every id in ``expected`` is alive as ``role``, at most ``timeout_s``
+        wall seconds; every ``poll_s`` s ``on_poll`` runs and ends the wait early by
+        returning True. Returns the ids still missing (empty: all up)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.wait_for(lambda m: expected <= {mid for r, mid in m if r == role},
+                             min(poll_s, max(deadline - time.monotonic(), 0.0))):
+                return set()
+            if (on_poll is not None and on_poll()) or time.monotonic() >= deadline:
+                return expected - self.members(role)
+
     def close(self) -> None:
         try:
             self._zsub.undeclare()
