@@ -172,7 +172,7 @@ class Controller:
             xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
         formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
         if not hold:
-            xhat = self.settler.aim(x, xhat, at_goal_ref)
+            xhat = self.settler.aim(x, xhat, at_goal_ref, waiting=self._waiting())
         clf_now = float(clf_value(x, xhat[0], cfg))
         # Closing the last decimetres is not a jam (agent.settle).
         dl = self.deadlock.update(t, x[3], clf_now, x[:2], settling=self.settler.settling)
@@ -323,6 +323,11 @@ class Controller:
             if self.free_slots is not None:
                 xhat = self.free_slots.adjust(xhat)
         return xhat, reference_now, finished
+
+    def _waiting(self) -> bool:
+        """The reference stands at a passage's hold point (the gate keeps it there)."""
+        ref = self.reference
+        return self.gate is not None and math.isfinite(ref.hold_s) and ref.s >= ref.hold_s - 1e-9
 
     def _avoid_set(
         self, x: np.ndarray, neighbours: Mapping[str, NeighbourInfo], futures: "_Futures", obstacles: Obstacles | None

@@ -40,16 +40,19 @@ class Settler:
         self.aiming = False
         self.settling = False
 
-    def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool) -> np.ndarray:
+    def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool, waiting: bool = False) -> np.ndarray:
         """x̂ (N+1, 4) with its heading turned to the bearing of its point from the robot
         at x (4,) while settling, else x̂ unchanged. ``finished``: the task's reference has
-        ended (the leader's, or for followers that do not hear it, the neighbours stand)."""
+        ended (the leader's, or for followers that do not hear it, the neighbours stand).
+        ``waiting``: the reference stands at a passage's hold point: the robot settles on
+        the waiting point as on its goal (waiting in turn is not a jam either)."""
         cfg = self.config
         distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
         # Only at the task's end: a formation also stands still before it sets off.
-        at_end = math.hypot(float(xhat[0, 0]) - self.goal[0], float(xhat[0, 1]) - self.goal[1]) <= cfg.settle_goal_radius_m
+        at_end = waiting or math.hypot(float(xhat[0, 0]) - self.goal[0],
+                                       float(xhat[0, 1]) - self.goal[1]) <= cfg.settle_goal_radius_m
         # Latched: a follower's "finished" flickers while its neighbours settle (they move).
-        self.settling = ((finished or self.settling) and at_end and 0.0 < cfg.settle_radius_m
+        self.settling = ((finished or waiting or self.settling) and at_end and 0.0 < cfg.settle_radius_m
                          and distance <= cfg.settle_radius_m)
         if not self.settling or distance < cfg.settle_exit_m:
             self.aiming = False

@@ -90,3 +90,12 @@ def test_followers_past_their_slots_settle_onto_them():
     assert max(settled.values()) < 0.15, settled
     unsettled = _slot_errors({"settle_radius_m": 0.0})
     assert max(unsettled.values()) > 0.3, unsettled
+
+
+def test_a_robot_held_at_a_passage_settles_on_its_waiting_point_and_is_no_jam():
+    settler = Settler(CFG, (20.0, 0.0))  # its goal is far beyond the door
+    x = np.array([0.3, 0.0, 0.0, 0.0])
+    out = settler.aim(x, _standing((0.0, 0.0)), finished=False, waiting=True)
+    assert settler.settling and settler.aiming and out[0, 2] == math.pi
+    settler.aim(x, _standing((1.0, 0.0)), finished=False, waiting=False)  # the door opened: on it goes
+    assert not settler.settling

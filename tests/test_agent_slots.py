@@ -32,16 +32,21 @@ def test_nearest_point_on_a_polyline():
 
 
 def _corridor_run(free_slots: bool):
+    """(all three at their slots from t s or None, deadlocks detected) on the planning model."""
     scenario = load_scenario("corridor", {"width": "1.5"})
     cfg = config_for_scenario(scenario, {"safety_filter": "sapie", "formation_free_slots": free_slots})
     result = simulate(scenario, cfg, scenario.time_limit_s)
-    return result, sum(o.status.at_goal for o in result.outputs[-1].values())
+    arrived = next((k * cfg.dt for k, tick in enumerate(result.outputs)
+                    if all(o.status.at_goal for o in tick.values())), None)
+    return arrived, sum(o.status.deadlocks_detected for o in result.outputs[-1].values())
 
 
 def test_a_wedge_narrows_through_a_corridor_narrower_than_itself():
     """The wedge's wings (1 m aside) do not fit a 1.5 m corridor: with free slots the
-    formation passes and re-forms; without, the wings stall at the walls."""
-    result, reached = _corridor_run(True)
-    assert reached == 3
-    _, reached_blind = _corridor_run(False)
-    assert reached_blind < 3
+    formation passes and re-forms without a jam; without, the wings stall at the walls
+    until deadlock rotations free them, and it takes far longer (or never arrives)."""
+    arrived, jams = _corridor_run(True)
+    assert arrived is not None and jams == 0
+    arrived_blind, jams_blind = _corridor_run(False)
+    assert jams_blind > 0
+    assert arrived_blind is None or arrived_blind > 1.5 * arrived
