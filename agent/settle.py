@@ -1,21 +1,21 @@
-"""Settling on a standing nominal state: aim at the point, then face the formation heading.
+"""Settling on a standing nominal point: aim at the point, then face the formation heading.
 
 The planning model is a unicycle that cannot back up (v >= 0). A robot that stops a
-tenth of a metre beside or past a nominal point that no longer moves (the formation
-has arrived, a passage holds it) cannot reduce the CLF's look-ahead error by driving
-forward, so the MPC leaves it there; in a formation each follower's nominal is built from
-its neighbours' positions, so such residuals add up along the topology (measured: 0.1-0.15 m
-per follower became 0.55 m at the outer slots in a real-time run of paper scenario 1).
+tenth of a metre beside or past a nominal point that no longer moves (the formation has
+arrived, a passage holds it) cannot reduce the CLF's look-ahead error by driving forward,
+so the MPC leaves it there; in a formation each follower's nominal is built from its
+neighbours' positions, so such residuals add up along the topology.
 
-Once the task's reference has ended and the nominal point lies within
-``settle_goal_radius_m`` of where the robot ends (its goal, or its slot at the formation's
-last waypoint: every agent knows it from the task), a robot within ``settle_radius_m`` of
-its nominal point is *settling* (until it is farther than that again): farther than ``settle_enter_m`` from it, the nominal heading is
-replaced by the bearing from the robot to the point (which may still creep while the
-neighbours settle): the robot turns towards it, in place if it lies behind, and walks
-onto it. Within ``settle_exit_m`` the formation heading is given back and the robot turns
-to it. A settling robot is not a deadlock: turning in place is what it should do, and a
-rotated nominal state would throw it out of the formation it is closing.
+A robot is *settling* while it is within ``settle_radius_m`` of its nominal point and
+either the task's reference has ended with that point within ``settle_goal_radius_m`` of
+where the robot ends (its goal, or its slot at the formation's last waypoint: every agent
+knows it from the task), or its reference waits at a passage's hold point. Farther than
+``settle_enter_m`` from the point, the nominal heading is replaced by the bearing from
+the robot to the point (which may still creep while the neighbours settle): the robot
+turns towards it, in place if it lies behind, and walks onto it. Within
+``settle_exit_m`` the formation heading is given back and the robot turns to it. A
+settling robot is not a deadlock: turning in place or waiting its turn is what it should
+do, and a rotated nominal state would throw it off the point it is closing on.
 World frame, m and rad.
 """
 
