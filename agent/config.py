@@ -175,9 +175,10 @@ class ControllerConfig:
     the scenario's goal tolerance of its nominal position, m: standing freezes any
     remaining error."""
     settle_radius_m: float = 0.5
-    """Settling (agent.settle): once the task's reference has ended, within this distance
-    of its nominal point and farther than settle_enter_m, the robot aims at the point
-    instead of holding the formation heading, and is not checked for deadlock, m (0: off)."""
+    """Settling (agent.settle): once the task's reference has ended (or while it waits at
+    a passage's hold point), within this distance of its nominal point and farther than
+    settle_enter_m, the robot aims at the point instead of holding the formation heading,
+    and is not checked for deadlock, m (0: off)."""
     settle_goal_radius_m: float = 1.0
     """Settling only where the nominal point is this close to where the robot ends (its
     goal, or its slot at the formation's last waypoint), m."""

@@ -354,16 +354,19 @@ def moving_obstacle(formation_size: int = 2, obstacle_speed: float = 1.0, crossi
     return scenario
 
 
+RANDOM_GOALS_ATTEMPTS_PER_ROBOT = 2000  # rejection-sampling tries per robot before giving up
+
+
 def random_goals(robots: int = 8, density: float = 10.0, obstacles: int = 0, min_spacing: float = 1.0,
                  seed: int | None = None, robot_type: str = "xg", *, scenario_seed: int = 0) -> Scenario:
     """``robots`` with random starts and random goals in a square (the learned-CBF
     literature's random-goal task), each start facing its goal.
 
     The square's side is 10·sqrt(robots / density) m (``density``: robots per 100 m²),
-    centred on the origin; starts are at least ``min_spacing`` m apart, and so are goals, each at least
-    0.5 m inside the square. ``obstacles`` random cylinders (r 0.2–0.4 m) stand in it, at
-    least ``min_spacing`` apart and 1 m clear of every start and goal. ``seed`` pins the layout, otherwise
-    ``scenario_seed`` (the scenario's seed, ``--seed``) draws it.
+    centred on the origin; starts are at least ``min_spacing`` m apart, and so are goals,
+    each at least 0.5 m inside the square. ``obstacles`` random cylinders (r 0.2–0.4 m)
+    stand in it, at least ``min_spacing`` apart and 1 m clear of every start and goal.
+    ``seed`` pins the layout, otherwise ``scenario_seed`` (``--seed``) draws it.
     """
     side = 10.0 * math.sqrt(robots / density)
     half = side / 2 - 0.5
@@ -373,11 +376,11 @@ def random_goals(robots: int = 8, density: float = 10.0, obstacles: int = 0, min
     def draw(what: str) -> list[tuple[float, float]]:
         points: list[tuple[float, float]] = []
         for _ in range(RANDOM_GOALS_ATTEMPTS_PER_ROBOT * robots):
-            if len(points) == robots:
-                return points
             p = (round(uniform(rng, -half, half), 6), round(uniform(rng, -half, half), 6))
             if all(math.dist(p, q) >= min_spacing for q in points):
                 points.append(p)
+                if len(points) == robots:
+                    return points
         raise ScenarioError(
             f"could not place {robots} {what} {min_spacing} m apart in a {side:.1f} m square; "
             "lower density or min_spacing", path=("density",), source="random-goals",
@@ -406,9 +409,6 @@ def random_goals(robots: int = 8, density: float = 10.0, obstacles: int = 0, min
                              shapes=("cylinder",), radius=(0.2, 0.4), min_gap_m=min_spacing, seed=layout_seed)
     scenario, _ = add_random_fields(base, [field_spec])
     return _checked(scenario)
-
-
-RANDOM_GOALS_ATTEMPTS_PER_ROBOT = 2000  # rejection-sampling tries per robot before giving up
 
 
 # ------------------------------------------------------------------ registry
