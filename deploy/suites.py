@@ -32,6 +32,7 @@ from typing import Any, Callable
 
 from agent.config import ControllerConfig
 from agent.filters import FILTER_NAMES
+from agent.sapie.metadata import ModelMetadataError, check_model
 from deploy.chaos import kill_plan, parse_chaos, parse_kill
 from deploy.command_line import format_override
 from deploy.processes import POLL_S, ProcessGroup
@@ -270,12 +271,14 @@ def scenario_ref(suite: Suite, entry: Entry, seed: int) -> ScenarioRef:
 @dataclass(frozen=True)
 class Run:
     """One entry at one seed with one controller; ``protective_stop``: the drivers' own
-    protective stop on."""
+    protective stop on; ``overrides``: controller settings for the whole suite (``--set``),
+    applied after the entry's own."""
 
     entry: Entry
     ref: ScenarioRef
     controller: str
     protective_stop: bool = False
+    overrides: tuple[tuple[str, Any], ...] = ()
 
     @property
     def key(self) -> str:
@@ -286,6 +289,8 @@ class Run:
             parts.append("protective_stop")
         if self.entry.chaos or self.entry.kills:  # the same: only with chaos
             parts.append([self.entry.chaos, list(self.entry.kills)])
+        if self.overrides:  # the same: only with suite-wide overrides
+            parts.append(["set", [[k, v] for k, v in self.overrides]])
         return json.dumps(parts, default=str)
 
     @property
@@ -296,7 +301,7 @@ class Run:
     def argv(self, json_out: Path, log_dir: Path) -> list[str]:
         argv = [sys.executable, "-m", "swarm", "eval", *self.ref.args(), "--controller", self.controller,
                 "--json", str(json_out), "--logs", str(log_dir)]
-        for key, value in self.entry.overrides:
+        for key, value in (*self.entry.overrides, *self.overrides):
             argv += ["--set", f"{key}={format_override(value)}"]
         if not self.entry.deadlock_resolution:
             argv.append("--no-deadlock-resolution")
@@ -309,15 +314,38 @@ class Run:
         return argv
 
 
-def expand(suite: Suite, controllers: tuple[str, ...] | None = None, protective_stop: bool = False) -> list[Run]:
+def expand(suite: Suite, controllers: tuple[str, ...] | None = None, protective_stop: bool = False,
+           overrides: tuple[tuple[str, Any], ...] = ()) -> list[Run]:
     """Every run of ``suite``, entry by entry, seed by seed, controller by controller.
-    ``protective_stop``: every run with the drivers' protective stop on (else the entry's)."""
+    ``protective_stop``: every run with the drivers' protective stop on (else the entry's).
+    ``overrides``: controller settings for every run (checked here, before anything runs)."""
     chosen = controllers or suite.controllers
     for name in chosen:
         if name not in FILTER_NAMES:
             raise SuiteError(f"unknown controller {name!r} (valid: {', '.join(FILTER_NAMES)})")
-    return [Run(entry, scenario_ref(suite, entry, seed), c, protective_stop or entry.protective_stop)
+    try:
+        ControllerConfig.from_overrides(dict(overrides))
+    except (TypeError, ValueError) as err:
+        raise SuiteError(f"--set: {err}") from None
+    return [Run(entry, scenario_ref(suite, entry, seed), c, protective_stop or entry.protective_stop, overrides)
             for entry in suite.entries for seed in entry.seeds for c in chosen]
+
+
+def check_models(runs: list[Run]) -> None:
+    """Every SAPIE-CBF model the ``sapie`` runs name exists and fits their settings, before
+    any of them starts (SuiteError otherwise, naming the entry)."""
+    seen = set()
+    for run in runs:
+        if run.controller != "sapie":
+            continue
+        config = ControllerConfig.from_overrides(dict((*run.entry.overrides, *run.overrides)))
+        if (config.sapie_model, config) in seen:
+            continue
+        seen.add((config.sapie_model, config))
+        try:
+            check_model(config)
+        except ModelMetadataError as err:
+            raise SuiteError(f"entry {run.entry.label!r}: {err}", path=run.entry.path) from None
 
 
 def _stored(path: Path, run: Run) -> dict | None:
@@ -475,10 +503,19 @@ def _runs_wall_s(records: list[dict]) -> float:
     return sum(float(r.get("wall_time_s") or 0.0) for r in records)
 
 
+def _model_lines(records: list[dict]) -> list[str]:
+    """Which SAPIE-CBF model(s) the ``sapie`` runs ran, by sha256 (the path is this machine's)."""
+    models = dict.fromkeys((r.get("sapie_model_sha256"), r.get("sapie_model")) for r in records
+                           if r.get("controller") == "sapie" and "error" not in r)
+    return [f"SAPIE-CBF model `{Path(path).parent.name}/{Path(path).name}`, sha256 `{digest}`." if digest
+            else "SAPIE-CBF model not recorded." for digest, path in models] + ([""] if models else [])
+
+
 def markdown(suite: Suite, records: list[dict], summary: list[dict], wall_s: float) -> str:
     lines = [f"# Suite `{suite.name}`", "", suite.description, "",
              f"{len(records)} runs, {wall_s / 60:.1f} min of wall time in this invocation "
              f"({_runs_wall_s(records) / 60:.1f} min summed over the runs, stored ones included).", "",
+             *_model_lines(records),
              "| controller | family | runs | safe rate | success rate | makespan / ideal (median, worst) "
              "| contacts | deadlocks det/res | protective stops | min clearance m | min body clearance m | failed |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -539,7 +576,8 @@ def write_results(out: Path, suite: Suite, records: list[dict], summary: list[di
 class SuiteConfig:
     """``suite``: a shipped suite's name or a file. ``controllers`` None: the suite's own.
     ``jobs``: runs at once. ``retry_failed``: rerun stored failures when resuming.
-    ``protective_stop``: every run with the drivers' protective stop on."""
+    ``protective_stop``: every run with the drivers' protective stop on. ``overrides``:
+    controller settings for every run (``--set``, for example another ``sapie_model``)."""
 
     suite: str
     out_dir: Path
@@ -547,6 +585,7 @@ class SuiteConfig:
     jobs: int = 1
     retry_failed: bool = False
     protective_stop: bool = False
+    overrides: tuple[tuple[str, Any], ...] = ()
     progress: bool = True
     run_timeout_s: float = RUN_TIMEOUT_S
 
@@ -564,7 +603,8 @@ def main(config: SuiteConfig, on_record: Callable[[dict], None] | None = None) -
     if config.jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {config.jobs}")
     suite = load_suite(config.suite)
-    runs = expand(suite, config.controllers, config.protective_stop)
+    runs = expand(suite, config.controllers, config.protective_stop, config.overrides)
+    check_models(runs)
     out = Path(config.out_dir)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     records: dict[int, dict] = {}

@@ -272,10 +272,11 @@ def _run_exit_code(partial: bool, reason: str | None) -> int:
 
 
 def _eval_suite(args: argparse.Namespace) -> int:
+    from deploy.command_line import parse_set_items
     from deploy.suites import SuiteConfig, main, print_summary
 
     single_run = (("SCENARIO", args.scenario), ("-p", args.param), ("--seed", args.seed is not None),
-                  ("--controller", args.controller), ("--set", args.set), ("--json", args.json),
+                  ("--controller", args.controller), ("--json", args.json),
                   ("--logs", args.logs), ("--record", args.record), ("--matrix", args.matrix),
                   ("--repeat", args.repeat), ("--plots", args.plots), ("--kill", args.kill), ("--chaos", args.chaos),
                   ("--no-deadlock-resolution", args.no_deadlock_resolution))
@@ -287,7 +288,7 @@ def _eval_suite(args: argparse.Namespace) -> int:
     results = main(SuiteConfig(
         suite=args.suite, out_dir=args.out, jobs=args.jobs, retry_failed=args.retry_failed,
         controllers=tuple(args.controllers.split(",")) if args.controllers else None,
-        protective_stop=args.protective_stop,
+        protective_stop=args.protective_stop, overrides=tuple(parse_set_items(args.set).items()),
     ))
     print_summary(results)
     return 0 if all("error" not in r for r in results["runs"]) else 1
@@ -458,7 +459,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     matrix.add_argument("--repeat", type=int, metavar="N", help="seeds 0..N-1")
     matrix.add_argument("--out", type=Path, metavar="DIR", help="results.json/.csv/.md (default out/matrix)")
     matrix.add_argument("--plots", action="store_true", help="record each cell and write its PNGs")
-    suite = ev.add_argument_group("suite mode (--controllers and --out apply too)")
+    suite = ev.add_argument_group("suite mode (--controllers, --out, --set and --protective-stop apply too)")
     suite.add_argument("--suite", metavar="NAME|FILE", help="a shipped suite (smoke, standard, robustness) or a suite file")
     suite.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
     suite.add_argument("--retry-failed", action="store_true", help="rerun the stored runs that failed")

@@ -119,6 +119,36 @@ def test_the_protective_stop_is_one_flag_or_an_entry_option_and_summarised_apart
     assert rows[("sapie", True, "all")]["protective_stops"] == 3 and rows[("sapie", True, "all")]["runs"] == 1
 
 
+def test_suite_wide_settings_reach_every_run_and_a_bad_model_is_refused_before_any(tmp_path):
+    import shutil
+
+    from agent.sapie.metadata import SHIPPED_MODEL_PATH
+    from deploy.suites import check_models, markdown
+
+    suite = parse_suite_text(TINY.replace('["analytic"]', '["sapie"]') + 'set = { v_max = 0.5 }\n', "tiny.toml")
+    model = tmp_path / "m" / "sapie_cbf.onnx"
+    shutil.copytree(SHIPPED_MODEL_PATH.parent, model.parent)
+    (plain,), (chosen,) = expand(suite), expand(suite, overrides=(("sapie_model", str(model)),))
+    argv = chosen.argv(Path("o.json"), Path("logs"))
+    assert argv[-4:] == ["--set", "v_max=0.5", "--set", f"sapie_model={model}"]
+    assert chosen.key != plain.key and chosen.slug == plain.slug
+    assert plain.key == expand(suite, overrides=())[0].key  # runs stored without --set stay valid
+    check_models([chosen])
+    with pytest.raises(SuiteError, match="not found"):
+        check_models(expand(suite, overrides=(("sapie_model", str(tmp_path / "none.onnx")),)))
+    meta = json.loads((model.parent / "sapie_cbf.json").read_text())
+    meta["safety"]["safety_distance_m"] += 0.1
+    (model.parent / "sapie_cbf.json").write_text(json.dumps(meta))
+    with pytest.raises(SuiteError, match="'pair'.*safety_distance_m"):
+        check_models([chosen])
+    with pytest.raises(SuiteError, match="--set"):
+        expand(suite, overrides=(("no_such_field", 1),))
+    record = {**_record("sapie", "crossing"), "sapie_model": str(model), "sapie_model_sha256": "ab" * 32,
+              "cell": "pair", "seed": 1, "params": {}, "reached": 2, "robots": 2}
+    text = markdown(suite, [record], summarise([record]), 1.0)
+    assert f"SAPIE-CBF model `m/sapie_cbf.onnx`, sha256 `{'ab' * 32}`" in text
+
+
 @pytest.mark.integration
 def test_a_suite_resumes_and_records_a_killed_run_with_its_log(tmp_path):
     suite = tmp_path / "tiny.toml"

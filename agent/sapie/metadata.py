@@ -129,3 +129,16 @@ def check_config(meta: dict[str, Any], config: Any) -> list[str]:
         if k in safety and abs(float(safety[k]) - float(getattr(config, k))) > MATCH_TOL:
             warn.append(f"{k}: model trained with {safety[k]}, config {getattr(config, k)}")
     return warn
+
+
+def check_model(config: Any, path: Path | None = None) -> tuple[dict[str, Any], list[str]]:
+    """Everything about the model ``config`` names (or ``path``) that can be checked
+    without running it: its metadata, both graphs' hashes, and the safety geometry it was
+    trained for. Returns (metadata, warnings); raises ModelMetadataError."""
+    path = Path(path) if path is not None else model_path(config)
+    meta = read_metadata(metadata_path(path))
+    # Both files, though only the run-time graph runs: a folder that mixes training runs
+    # is an error, not a model.
+    check_model_file(path, meta)
+    check_model_file(runtime_path(path, meta), meta, meta["runtime"]["sha256"])
+    return meta, check_config(meta, config)

@@ -56,9 +56,8 @@ from agent.safety import (AnalyticFilter, FilterResult, Observation, SafetyFilte
                           input_limits)
 from agent.sapie.qp import SCALAR, ScalarPair, solve_cbf_qp
 from agent.sapie.features import Elements, FeatureSpec, PackedInputs, select_elements
-from agent.sapie.metadata import (INPUT_NAMES, RUNTIME_OUTPUT_NAMES, ModelMetadataError, check_config,
-                                  check_model_file, metadata_path, model_path as configured_model_path,
-                                  read_metadata, runtime_path)
+from agent.sapie.metadata import (INPUT_NAMES, RUNTIME_OUTPUT_NAMES, ModelMetadataError, check_model,
+                                  model_path as configured_model_path, runtime_path)
 
 log = logging.getLogger(__name__)
 
@@ -159,13 +158,9 @@ class SapieModel:
         path = Path(model_path) if model_path is not None else configured_model_path(config)
         self.path = path
         self.fd_step = config.sapie_fd_step
-        self.metadata = read_metadata(metadata_path(path))
+        self.metadata, warnings = check_model(config, path)
         self.runtime_path = runtime_path(path, self.metadata)
-        # Both files, though only the run-time graph runs: a folder that mixes training
-        # runs is an error, not a model.
-        check_model_file(path, self.metadata)
-        check_model_file(self.runtime_path, self.metadata, self.metadata["runtime"]["sha256"])
-        for warning in check_config(self.metadata, config):
+        for warning in warnings:
             log.warning("SAPIE-CBF model %s: %s", path.name, warning)
         log.info("SAPIE-CBF model %s (sha256 %s)", path, self.metadata["model_sha256"])
         self.spec = FeatureSpec.from_dict(self.metadata["features"])
