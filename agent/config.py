@@ -211,6 +211,9 @@ class ControllerConfig:
     """A robot with its own goal whose straight line to it is blocked by the map's static
     obstacles walks a planned route round them (agent.routes) instead, and its bottlenecks
     are taken in turn (``passage_order``)."""
+    route_prefer_clearance_m: float = 1.0
+    """Planned routes keep up to this clearance from the static obstacles where the map
+    allows (passing closer costs extra), so a route runs through the middle of a door, m."""
     passage_order: bool = True
     """Robots take a bottleneck of their routes in waves, one direction at a time
     (agent.passage)."""
@@ -335,6 +338,9 @@ class ControllerConfig:
     """Exponential smoothing factor of cluster velocities (0: none, ->1: slow)."""
     static_speed_m_s: float = 0.08
     """Cluster speeds below this are reported as zero (static), m/s."""
+    map_static_tolerance_m: float = 0.1
+    """Scan points this close to the surface of one of the known map's static obstacles
+    are that obstacle: static, never tracked (agent.perception), m."""
 
     # --- deadlock (paper III.D) -------------------------------------------------------------
     deadlock_resolution: bool = True
@@ -404,6 +410,10 @@ class ControllerConfig:
             problems.append("need 0 < sapie_fd_step <= 0.5")
         if self.footprint_margin_m < 0:
             problems.append("footprint_margin_m must be >= 0")
+        if self.map_static_tolerance_m < 0:
+            problems.append("map_static_tolerance_m must be >= 0")
+        if self.route_prefer_clearance_m < 0:
+            problems.append("route_prefer_clearance_m must be >= 0")
         for key in ("footprint_front_m", "footprint_rear_m", "footprint_half_width_m"):
             if not getattr(self, key) > 0:
                 problems.append(f"{key} must be > 0")

@@ -9,7 +9,12 @@ robot per cell) -> the ``max_obstacle_points`` nearest points.
 
 Velocity estimation tracks small clusters only (extent up to ``cluster_max_extent_m``,
 e.g. a pushed chair): the visible part of a wall changes as the robot moves, so its
-centroid "moves" with the robot and is treated as static.
+centroid "moves" with the robot and is treated as static. For the same reason points on
+the known map's static obstacles (within ``map_static_tolerance_m`` of a box's or
+cylinder's surface) are static and left out of the clusters: a door post's end or a
+cylinder's visible arc is a small cluster whose centroid slides as the robot walks past
+it, and tracked it would read as an obstacle closing at up to 1 m/s (a door the robot
+then cannot enter).
 
 World frame, m, rad, s. Scan beam angles are in the body frame (x forward, y left).
 """
@@ -19,11 +24,14 @@ from __future__ import annotations
 import bisect
 import math
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from agent.config import ControllerConfig
+from scenarios.geometry import clearance_field
+from scenarios.model import Box, Cylinder
 
 
 @dataclass(frozen=True)
@@ -150,10 +158,12 @@ class _Track:
 
 
 class ObstacleTracker:
-    """Scan-to-obstacles pipeline with cluster velocity estimates across successive scans."""
+    """Scan-to-obstacles pipeline with cluster velocity estimates across successive scans.
+    ``static_map``: the known map's static boxes and cylinders (world frame)."""
 
-    def __init__(self, config: ControllerConfig) -> None:
+    def __init__(self, config: ControllerConfig, static_map: Sequence[Box | Cylinder] = ()) -> None:
         self.config = config
+        self.static_map = list(static_map)
         self._tracks: list[_Track] = []
 
     def update(
@@ -176,8 +186,9 @@ class ObstacleTracker:
         labels = cluster_consecutive(points, cfg.cluster_gap_m)
         velocities = np.zeros_like(points)
         tracks: list[_Track] = []
-        for label in np.unique(labels):
-            members = labels == label
+        unknown = self._off_map(points)
+        for label in np.unique(labels[unknown]):
+            members = (labels == label) & unknown
             cluster = points[members]
             centroid = cluster.mean(axis=0)
             extent = float(np.linalg.norm(cluster.max(axis=0) - cluster.min(axis=0)))
@@ -193,6 +204,12 @@ class ObstacleTracker:
             nearest = np.argsort(np.linalg.norm(points - pose[:2], axis=1))[: cfg.max_obstacle_points]
             points, velocities = points[nearest], velocities[nearest]
         return Obstacles(points=points, velocities=velocities)
+
+    def _off_map(self, points: np.ndarray) -> np.ndarray:
+        """(M,) bool: the points not on a static obstacle of the known map."""
+        if not self.static_map or not len(points):
+            return np.ones(len(points), dtype=bool)
+        return np.abs(clearance_field(self.static_map, points)) > self.config.map_static_tolerance_m
 
     def _match(self, centroid: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(smoothed, reported) velocity (2,) m/s of the cluster at ``centroid``.

@@ -39,6 +39,7 @@ from agent.config import ControllerConfig
 from agent.controller import ControlOutput, Controller
 from agent.neighbours import NeighbourInfo
 from agent.perception import Obstacles, ObstacleTracker, PoseHistory
+from scenarios.geometry import static_obstacles
 from scenarios.model import Scenario
 from swarmlink import COMMAND, EVENT, STATE, LinkConfig, Received, Session
 from swarmlink.messages import AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
@@ -127,7 +128,8 @@ class Agent:
         if config.lockstep:
             controller_config = dataclasses.replace(controller_config, solve_deadline_s=config.lockstep_solve_deadline_s)
         self.controller = Controller(controller_config, rid, config.scenario)
-        self.tracker = ObstacleTracker(config.controller)
+        self.tracker = ObstacleTracker(config.controller,
+                                       [o for _, o in static_obstacles(config.scenario.world)])
         self.obstacles = Obstacles()
         self._last_scan: tuple[int, int] = (0, -1)  # (publisher incarnation, seq) of the scan used
         self._last_tick = -1

@@ -1,10 +1,14 @@
 """Routes round the known map's static obstacles (world frame, m).
 
 A robot with its own goal walks the straight line to it unless the map's boxes and
-cylinders are in the way (a wall with a door): then ``plan_route`` finds the shortest
-path on a grid whose free cells keep ``clearance_m`` from every static obstacle, and
-shortens it to the few waypoints that still see each other with that clearance. Every
-agent plans from the scenario it loads, so each can also compute the others' routes.
+cylinders are in the way (a wall with a door): then ``plan_route`` finds the cheapest
+path on a grid whose free cells keep ``clearance_m`` from every static obstacle, where a
+step costs more the closer it passes than ``prefer_m``, and shortens it to the few
+waypoints that still see each other without coming closer to the obstacles than the
+path they replace (or ``prefer_m``). So a route goes through the middle of a door, not
+along the edge of what the filter allows, where it would fight the filter all the way
+through. Every agent plans from the scenario it loads, so each can also compute the
+others' routes.
 """
 
 from __future__ import annotations
@@ -22,38 +26,58 @@ Point = tuple[float, float]
 # Grid cell size, m, and the spacing of the samples that check a segment's clearance, m.
 RESOLUTION_M = 0.1
 SAMPLE_M = 0.05
+# A step at clearance c < prefer_m costs (1 + PROXIMITY_WEIGHT * (prefer_m - c) / prefer_m)
+# times its length; a shortcut may come this much closer than the path it replaces (the
+# cells' clearance is sampled, the segment's finer), m.
+PROXIMITY_WEIGHT = 2.0
+SHORTCUT_TOLERANCE_M = 0.02
+
+
+def segment_clearance(obstacles: list[Box | Cylinder], a: Point, b: Point) -> float:
+    """The least clearance (m) of the samples of segment a-b from the obstacles."""
+    n = max(1, math.ceil(math.dist(a, b) / SAMPLE_M))
+    s = np.linspace(0.0, 1.0, n + 1)[:, None]
+    pts = np.asarray(a) + s * (np.asarray(b) - np.asarray(a))
+    return float(np.min(clearance_field(obstacles, pts)))
 
 
 def segment_is_free(obstacles: list[Box | Cylinder], a: Point, b: Point, clearance_m: float) -> bool:
     """Whether every sample of a-b keeps ``clearance_m`` from the obstacles."""
-    n = max(1, math.ceil(math.dist(a, b) / SAMPLE_M))
-    s = np.linspace(0.0, 1.0, n + 1)[:, None]
-    pts = np.asarray(a) + s * (np.asarray(b) - np.asarray(a))
-    return bool(np.all(clearance_field(obstacles, pts) >= clearance_m))
+    return segment_clearance(obstacles, a, b) >= clearance_m
 
 
-def plan_route(world: World, start: Point, goal: Point, clearance_m: float) -> tuple[Point, ...]:
+def plan_route(world: World, start: Point, goal: Point, clearance_m: float,
+               prefer_m: float | None = None) -> tuple[Point, ...]:
     """Waypoints (the goal last, the start not included) from ``start`` to ``goal`` keeping
-    ``clearance_m`` from the static obstacles where the map allows: ``(goal,)`` when the
-    straight line does, or when no such path exists (the filter then does what it can)."""
+    ``clearance_m`` from the static obstacles where the map allows, and up to ``prefer_m``
+    (default ``clearance_m``) where it costs little: ``(goal,)`` when the straight line
+    keeps ``clearance_m``, or when no such path exists (the filter then does what it can)."""
     obstacles = [o for _, o in static_obstacles(world)]
     if not obstacles or segment_is_free(obstacles, start, goal, clearance_m):
         return (tuple(goal),)
-    grid = _Grid(world, obstacles, clearance_m)
+    prefer = max(clearance_m, prefer_m if prefer_m is not None else clearance_m)
+    grid = _Grid(world, obstacles, clearance_m, prefer)
     cells = grid.shortest_path(grid.cell_of(start), grid.cell_of(goal))
     if cells is None:
         return (tuple(goal),)
     path = [tuple(start)] + [grid.centre(c) for c in cells[1:-1]] + [tuple(goal)]
-    return tuple(_shortcut(obstacles, path, clearance_m)[1:])
+    kept = [math.inf] + [float(grid.clearance[c]) for c in cells[1:-1]] + [math.inf]
+    return tuple(_shortcut(obstacles, path, kept, clearance_m, prefer)[1:])
 
 
-def _shortcut(obstacles: list[Box | Cylinder], path: list[Point], clearance_m: float) -> list[Point]:
-    """The path with every run of points that see each other replaced by its ends."""
+def _shortcut(obstacles: list[Box | Cylinder], path: list[Point], kept: list[float], clearance_m: float,
+              prefer_m: float) -> list[Point]:
+    """The path with every run of points that see each other replaced by its ends, where
+    the straight segment keeps ``clearance_m`` and comes no closer to the obstacles than
+    the run's own points (``kept``, m) or ``prefer_m``, whichever is less."""
     out = [path[0]]
     i = 0
     while i < len(path) - 1:
         j = len(path) - 1
-        while j > i + 1 and not segment_is_free(obstacles, path[i], path[j], clearance_m):
+        while j > i + 1:
+            need = max(clearance_m, min(prefer_m, min(kept[i + 1:j])) - SHORTCUT_TOLERANCE_M)
+            if segment_clearance(obstacles, path[i], path[j]) >= need:
+                break
             j -= 1
         out.append(path[j])
         i = j
@@ -63,12 +87,15 @@ def _shortcut(obstacles: list[Box | Cylinder], path: list[Point], clearance_m: f
 class _Grid:
     """Cells of the arena; a cell is free when its centre keeps the clearance."""
 
-    def __init__(self, world: World, obstacles: list[Box | Cylinder], clearance_m: float) -> None:
+    def __init__(self, world: World, obstacles: list[Box | Cylinder], clearance_m: float, prefer_m: float) -> None:
         self.lo = np.asarray(world.origin, dtype=float) - 0.5 * np.asarray(world.size, dtype=float)
         self.shape = tuple(int(math.ceil(s / RESOLUTION_M)) for s in world.size)
         ix, iy = np.meshgrid(np.arange(self.shape[0]), np.arange(self.shape[1]), indexing="ij")
         centres = self.lo + (np.stack([ix, iy], axis=-1) + 0.5) * RESOLUTION_M
-        self.free = clearance_field(obstacles, centres) >= clearance_m
+        self.clearance = clearance_field(obstacles, centres)
+        self.free = self.clearance >= clearance_m
+        # What a unit step into a cell costs: 1 at ``prefer_m`` or more, more when closer.
+        self.step_cost = 1.0 + PROXIMITY_WEIGHT * np.clip(prefer_m - self.clearance, 0.0, None) / prefer_m
 
     def cell_of(self, p: Point) -> tuple[int, int]:
         i = int(np.clip((p[0] - self.lo[0]) // RESOLUTION_M, 0, self.shape[0] - 1))
@@ -101,7 +128,7 @@ class _Grid:
                     continue
                 if nxt != goal and not self.free[nxt]:
                     continue
-                new = cost + step
+                new = cost + step * float(self.step_cost[nxt])
                 if new < best.get(nxt, math.inf):
                     best[nxt], came[nxt] = new, cell
                     heapq.heappush(frontier, (new + math.hypot(goal[0] - nxt[0], goal[1] - nxt[1]), new, nxt))
@@ -124,5 +151,6 @@ def map_routes(scenario, config) -> dict[str, tuple[Point, ...]]:
     for spec in scenario.robots:
         if spec.id in members or spec.goal is None:
             continue
-        routes[spec.id] = plan_route(scenario.world, tuple(spec.start[:2]), tuple(spec.goal), clearance)
+        routes[spec.id] = plan_route(scenario.world, tuple(spec.start[:2]), tuple(spec.goal), clearance,
+                                     config.route_prefer_clearance_m)
     return routes
