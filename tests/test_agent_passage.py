@@ -37,6 +37,24 @@ def test_a_route_through_a_door_keeps_the_clearance_and_an_open_line_stays_strai
     assert plan_route(scenario.world, (-3.0, 0.0), (3.0, 0.0), clearance) == ((3.0, 0.0),)
 
 
+def test_a_route_runs_through_the_middle_of_a_door_not_along_the_edge_the_filter_allows():
+    scenario, cfg = _doorway(width=1.22)
+    clearance = clearances(cfg)[1] + cfg.map_margin_m
+    start, goal = (-3.0, 0.45), (3.0, 0.45)  # off the door's centre line (y = 0)
+
+    def crossing_y(route):
+        legs = [start, *route]
+        for a, b in zip(legs, legs[1:]):
+            if a[0] <= 0.0 <= b[0]:
+                return a[1] + (b[1] - a[1]) * (0.0 - a[0]) / (b[0] - a[0])
+        raise AssertionError("the route does not cross the wall")
+
+    edge = crossing_y(plan_route(scenario.world, start, goal, clearance))  # shortest: hugs the post
+    middle = crossing_y(plan_route(scenario.world, start, goal, clearance, cfg.route_prefer_clearance_m))
+    assert abs(edge) > 0.1 and abs(middle) <= 0.06
+    assert abs(middle) <= 0.61 - clearance  # still within the free band
+
+
 def test_a_doorway_swap_goes_in_two_waves_one_direction_at_a_time():
     scenario, cfg = _doorway(width=1.16, per_side=2)
     routes = map_routes(scenario, cfg)

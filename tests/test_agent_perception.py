@@ -126,3 +126,53 @@ def test_a_scan_placed_at_its_own_pose_finds_the_obstacle_where_it_is():
     placed = scan_to_points(ranges, angles, history.at(0.0, now), 10.0, 3.0)[0]
     assert np.linalg.norm(stale - [2.0, 0.0]) > 0.29
     np.testing.assert_allclose(placed, [2.0, 0.0])
+
+
+# ------------------------------------------------------------ the known map is static
+
+
+def _scan_of_boxes(pose, boxes, range_max=10.0):
+    """Ranges of a 360-beam scan from pose (x, y, yaw) that sees axis-aligned boxes."""
+    ranges = np.full(len(ANGLES), range_max)
+    for k, a in enumerate(ANGLES + pose[2]):
+        d = np.array([math.cos(a), math.sin(a)])
+        for box in boxes:
+            lo = np.asarray(box.centre) - box.half_size - pose[:2]
+            hi = np.asarray(box.centre) + box.half_size - pose[:2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t1, t2 = lo / d, hi / d
+            t_in = np.max(np.minimum(t1, t2))
+            t_out = np.min(np.maximum(t1, t2))
+            if t_in <= t_out and t_in > 0:
+                ranges[k] = min(ranges[k], t_in)
+    return ranges
+
+
+def test_a_door_seen_while_walking_through_it_is_static_on_the_map_and_a_cart_still_moves():
+    from scenarios.registry import load_scenario
+
+    doorway = load_scenario("doorway", {"width": "1.22"})
+    posts = list(doorway.world.boxes)
+    cart_velocity = np.array([0.0, 0.6])
+
+    def walk(tracker):
+        """The robot walks east into the door at 0.45 m/s while a cart (a 0.3 m cylinder)
+        crosses 1.8 m beyond it; every point's reported velocity, per scan."""
+        seen = []
+        for k in range(12):
+            t = 0.1 * k
+            pose = np.array([-1.0 + 0.45 * t, 0.04, 0.0])
+            cart = np.array([1.8, -0.6]) + cart_velocity * t
+            ranges = np.minimum(_scan_of_boxes(pose, posts), _scan_of_circle(pose, cart, 0.3))
+            out = tracker.update(ranges, ANGLES, pose, 10.0, t)
+            on_cart = np.abs(np.linalg.norm(out.points - cart, axis=1) - 0.3) < 0.05
+            seen.append((out.velocities[~on_cart], out.velocities[on_cart]))
+        return seen
+
+    blind = walk(ObstacleTracker(CFG))
+    # Without the map the posts' visible ends slide as the robot walks: phantom motion.
+    assert max(np.linalg.norm(posts_v, axis=1).max() for posts_v, _ in blind) > CFG.static_speed_m_s
+    mapped = walk(ObstacleTracker(CFG, posts))
+    assert all(np.all(posts_v == 0.0) for posts_v, _ in mapped)
+    _, cart_v = mapped[-1]
+    assert len(cart_v) and np.linalg.norm(cart_v.mean(axis=0) - cart_velocity) < 0.15
