@@ -319,6 +319,18 @@ class ControllerConfig:
     filter_weight_omega: float = 0.25
     """Relative weight of omega vs a in the filter's ||u - u_nom||^2 (s^2/rad^2 per s^4/m^2)."""
 
+    # --- the peer baselines (agent.cbf_qp, agent.orca) --------------------------------------
+    cbf_qp_gain: float = 2.0
+    """``cbf-qp``: both gains k1 = k2 of its high-order distance barrier, 1/s."""
+    orca_time_horizon_s: float = 2.0
+    """``orca``: how far ahead ORCA keeps velocities collision-free from other robots, s."""
+    orca_time_horizon_obstacle_s: float = 1.0
+    """``orca``: the same for static scan points, s."""
+    orca_max_neighbours: int = 16
+    """``orca``: the most other agents ORCA considers."""
+    orca_turn_time_s: float = 0.3
+    """``orca``: the yaw rate closes the heading error to ORCA's velocity in this time, s."""
+
     # --- perception ------------------------------------------------------------------------
     neighbour_removal_radius_m: float = 0.45
     """Scan points within this distance of a known neighbour centre are that neighbour, m."""
@@ -410,6 +422,10 @@ class ControllerConfig:
             problems.append("need 0 < sapie_fd_step <= 0.5")
         if self.footprint_margin_m < 0:
             problems.append("footprint_margin_m must be >= 0")
+        for key in ("cbf_qp_gain", "orca_time_horizon_s", "orca_time_horizon_obstacle_s", "orca_turn_time_s",
+                    "orca_max_neighbours"):
+            if not getattr(self, key) > 0:
+                problems.append(f"{key} must be > 0")
         if self.map_static_tolerance_m < 0:
             problems.append("map_static_tolerance_m must be >= 0")
         if self.route_prefer_clearance_m < 0:

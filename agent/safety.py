@@ -163,11 +163,41 @@ def clearances(config: ControllerConfig) -> tuple[float, float]:
     return d_nb, d_ob
 
 
-def _sanitise(u_nom: np.ndarray, state: np.ndarray, config: ControllerConfig) -> np.ndarray:
+def sanitised_input(u_nom: np.ndarray, state: np.ndarray, config: ControllerConfig) -> np.ndarray:
+    """``u_nom`` as a (2,) array, or the braking input if it is not two finite numbers."""
     u = np.asarray(u_nom, dtype=float).reshape(-1)
     if u.shape != (2,) or not np.all(np.isfinite(u)):
         return braking_input(state, config)
     return u
+
+
+@dataclass(frozen=True)
+class FilterInputs:
+    """What a filter starts from: the state (4,), the nominal input made finite (2,), the
+    tick's input box (lo, hi) and the nominal input clipped to it."""
+
+    state: np.ndarray
+    u_in: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    u_box: np.ndarray
+
+
+def filter_inputs(obs: Observation, u_nom: np.ndarray, config: ControllerConfig) -> FilterInputs | None:
+    """The FilterInputs of this tick; None when the state is not four finite numbers (the
+    filter then brakes blind: ``blind_braking``)."""
+    state = np.asarray(obs.state, dtype=float)
+    if state.shape != (4,) or not np.all(np.isfinite(state)):
+        return None
+    u_in = sanitised_input(u_nom, state, config)
+    lo, hi = input_bounds(state, config, obs.yaw_rate_command)
+    return FilterInputs(state, u_in, lo, hi, np.clip(u_in, lo, hi))
+
+
+def blind_braking(config: ControllerConfig, filter_name: str) -> FilterResult:
+    """Full braking, straight: what a filter answers when it cannot read the state."""
+    log.warning("%s filter: non-finite state, braking", filter_name)
+    return FilterResult(u=np.array([config.a_min, 0.0]), h=-1.0, active=True, correction=0.0, braking=True)
 
 
 @dataclass(frozen=True)
@@ -326,7 +356,7 @@ class NominalFilter(SafetyFilter):
         self.config = config
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
-        u_in = _sanitise(u_nom, obs.state, self.config)
+        u_in = sanitised_input(u_nom, obs.state, self.config)
         lo, hi = input_bounds(obs.state, self.config, obs.yaw_rate_command)
         u = np.clip(u_in, lo, hi)
         state = np.asarray(obs.state, dtype=float)
@@ -373,7 +403,7 @@ class AnalyticFilter(SafetyFilter):
             log.warning("analytic filter: non-finite state, braking")
             u = np.array([cfg.a_min, 0.0])
             return FilterResult(u=u, h=-1.0, active=True, correction=0.0, braking=True)
-        u_in = _sanitise(u_nom, state, cfg)
+        u_in = sanitised_input(u_nom, state, cfg)
         lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
         u_box = np.clip(u_in, lo, hi)
         h, others = barrier_now(obs, cfg)

@@ -27,11 +27,11 @@ def _obs(state, neighbours=(), points=(), point_vel=None):
 
 
 def test_make_filter_by_name():
-    assert FILTER_NAMES == ("sapie", "analytic", "nominal")
+    assert FILTER_NAMES == ("sapie", "analytic", "nominal", "orca", "cbf-qp")
     for name in FILTER_NAMES:
         f = make_filter(name, CFG)
         assert isinstance(f, SafetyFilter) and f.name == name
-    with pytest.raises(ValueError, match="valid: sapie, analytic, nominal"):
+    with pytest.raises(ValueError, match="valid: sapie, analytic, nominal, orca, cbf-qp"):
         make_filter("magic", CFG)
 
 
@@ -46,7 +46,7 @@ def test_nominal_filter_passes_through_within_bounds():
     np.testing.assert_allclose(clipped.u, np.clip([10.0, -10.0], lo, hi))
 
 
-@pytest.mark.parametrize("name", ["nominal", "analytic"])
+@pytest.mark.parametrize("name", ["nominal", "analytic", "orca", "cbf-qp"])
 def test_output_is_finite_and_bounded_for_any_input(name):
     f = make_filter(name, CFG)
     rng = np.random.default_rng(5)

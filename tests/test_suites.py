@@ -8,11 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from agent.filters import FILTER_NAMES
 from deploy.suites import (SuiteConfig, SuiteError, expand, load_suite, main, parse_suite_text, summarise,
                            summary_row)
 from scenarios import ROBOT_TYPES
 from scenarios.families import FAMILIES
+
+OURS = ("sapie", "analytic", "nominal")  # the shipped suites' controllers (the peers run on request)
 
 TINY = """version = 1
 name = "tiny"
@@ -32,10 +33,10 @@ def test_shipped_suites_cover_what_they_promise():
     scenarios = [run.ref.load() for run in standard]
     assert {s.name for s in scenarios} == set(FAMILIES)
     assert {r.type for s in scenarios for r in s.robots} == set(ROBOT_TYPES)
-    assert {run.controller for run in standard} == set(FILTER_NAMES)
+    assert {run.controller for run in standard} == set(OURS)
     assert len({(run.ref, run.controller) for run in standard}) == len(standard)  # no run twice
     smoke = expand(load_suite("smoke"))
-    assert 0 < len(smoke) <= 12 and {run.controller for run in smoke} == set(FILTER_NAMES)
+    assert 0 < len(smoke) <= 12 and {run.controller for run in smoke} == set(OURS)
     robustness = expand(load_suite("robustness"))
     steps = sorted(dict(run.entry.overrides).get("sapie_fd_step", 0.01) for run in robustness)
     assert steps[0] <= 0.005 and steps[-1] >= 0.04 and {run.controller for run in robustness} == {"sapie"}
@@ -193,7 +194,7 @@ def test_the_smoke_suite_runs_from_the_command_line(tmp_path):
         assert (out / "runs" / f"{r['cell']}-s{r['seed']}-{r['controller']}.json").is_file()
     families = {r["family"] for r in runs}
     rows = {(s["controller"], s["family"]): s for s in results["summary"]}
-    assert set(rows) == {(c, f) for c in FILTER_NAMES for f in [*families, "all"]}
-    assert rows[("sapie", "all")]["runs"] == len(runs) // len(FILTER_NAMES)
+    assert set(rows) == {(c, f) for c in OURS for f in [*families, "all"]}
+    assert rows[("sapie", "all")]["runs"] == len(runs) // len(OURS)
     assert rows[("sapie", "all")]["safe_rate"] == 1.0  # the learned filter keeps the smoke scenes contact-free
     assert "| sapie | **all** |" in (out / "results.md").read_text()
