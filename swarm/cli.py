@@ -586,7 +586,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     sim.set_defaults(run=_bench_sim)
     control = kinds.add_parser("control", help="the full control step: nominal state + MPC + filter")
     control.add_argument("--controller", choices=FILTER_NAMES, help="filter of the headline figures")
-    control.add_argument("--filters", default="nominal,analytic,sapie", help="filters to time")
+    control.add_argument("--filters", default=",".join(FILTER_NAMES), help="filters to time")
     control.add_argument("--solvers", metavar="A,B", help="MPC solvers to compare (sqp-daqp,sqp-qrqp,sqp-osqp,ipopt)")
     control.add_argument("--duration", type=float, default=20.0, help="simulated s per filter")
     control.add_argument("--json", type=Path, metavar="OUT")
