@@ -490,6 +490,18 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _render(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: headless
+    from deploy.render import RenderConfig, main
+
+    _print_json(main(RenderConfig(recording=args.recording, output=args.output, fps=args.fps, speed=args.speed,
+                                  width=args.width, height=args.height, scenario=args.scenario,
+                                  max_frames=args.max_frames)))
+    return 0
+
+
 def _add_tool_verbs(sub: argparse._SubParsersAction) -> None:
     dash = sub.add_parser("dash", help="console dashboard of a running fleet")
     dash.add_argument("--refresh", type=float, default=5.0, metavar="HZ")
@@ -515,6 +527,17 @@ def _add_tool_verbs(sub: argparse._SubParsersAction) -> None:
     plot.add_argument("-o", "--output", type=Path, required=True, metavar="DIR")
     plot.add_argument("--scenario", metavar="SPEC", help="scenario for obstacles (default: from the file)")
     plot.set_defaults(run=_plot)
+
+    render = sub.add_parser("render", help="an MP4 of a recording, replayed in the MuJoCo world")
+    render.add_argument("recording", type=Path, metavar="RUN.mcap")
+    render.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mp4")
+    render.add_argument("--fps", type=float, default=10.0, help="frames per video second (default 10)")
+    render.add_argument("--speed", type=float, default=1.0, help="simulated seconds per video second (default 1)")
+    render.add_argument("--width", type=int, default=640)
+    render.add_argument("--height", type=int, default=480)
+    render.add_argument("--max-frames", type=int, metavar="N")
+    render.add_argument("--scenario", metavar="SPEC", help="scenario to draw (default: from the file)")
+    render.set_defaults(run=_render)
 
 
 def _train(args: argparse.Namespace) -> int:
