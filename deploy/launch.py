@@ -269,7 +269,8 @@ def restart_counts(restarts: dict[str, ChildRestarts]) -> tuple[dict[str, int], 
 class LaunchConfig:
     """A whole fleet on this machine in real time (or lockstep). ``dashboard``: the live
     console view; otherwise plain status lines every ``report_every_s``. ``record``: an
-    MCAP file of every message; ``plots_dir``: PNGs made from it at the end.
+    MCAP file of every message; ``plots_dir``: PNGs made from it at the end; ``video``: an
+    MP4 of it made at the end (``swarm render``).
     ``fleet_file``: every agent takes its controller and settings from this fleet file.
     ``protective_stop``: the simulated drivers' protective stop on. ``kills``, ``chaos``:
     processes to SIGKILL (see :mod:`deploy.chaos`); ``restart``: how crashed agents are
@@ -283,6 +284,7 @@ class LaunchConfig:
     report_every_s: float = 2.0
     record: Path | None = None
     plots_dir: Path | None = None
+    video: Path | None = None
     log_dir: Path | None = None
     wall_timeout_s: float = 3600.0
     fleet_file: Path | None = None
@@ -361,6 +363,13 @@ def main(config: LaunchConfig, stop=None) -> dict:
             summary["plots"] = [str(p) for p in plots_main(config.record, config.plots_dir)]
         except Exception as exc:  # plots are a convenience: never lose the run's summary for them
             log.warning("plots failed: %s", exc)
+    if config.record is not None and config.video is not None and config.record.exists():
+        try:
+            from deploy.render import RenderConfig, main as render_main
+
+            summary["video"] = render_main(RenderConfig(config.record, config.video))["output"]
+        except Exception as exc:  # the same: the video is a convenience
+            log.warning("video failed: %s", exc)
     return summary
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -322,6 +323,8 @@ def _launch_config(args: argparse.Namespace, scenario, out: Path | None, fleet_f
     from deploy.launch import LaunchConfig
 
     record = args.record if args.record is not None else (out / "run.mcap" if out else None)
+    if args.video and record is None:
+        raise ValueError("--video needs a recording: give --out DIR or --record OUT.mcap")
     return LaunchConfig(
         scenario=scenario,
         controller=args.controller,
@@ -330,6 +333,7 @@ def _launch_config(args: argparse.Namespace, scenario, out: Path | None, fleet_f
         dashboard=not args.headless,
         record=record,
         plots_dir=(out / "plots") if out else None,
+        video=(record.with_suffix(".mp4") if args.video else None),
         log_dir=(out / "logs") if out else None,
         fleet_file=fleet_file,
         **chaos_from(args),
@@ -369,9 +373,16 @@ def _print_summary(summary: dict) -> None:
     Console().print(table)
 
 
+def _headless_rendering(args: argparse.Namespace) -> None:
+    """MuJoCo renders off-screen through EGL unless told otherwise (set before it loads)."""
+    if getattr(args, "video", False):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 def _launch(args: argparse.Namespace) -> int:
     import dataclasses
 
+    _headless_rendering(args)
     from deploy.launch import main
 
     fleet = _fleet_file(args.scenario)
@@ -390,6 +401,7 @@ def _demo(args: argparse.Namespace) -> int:
     from deploy.launch import main
     from scenarios.registry import ScenarioRef
 
+    _headless_rendering(args)
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     summary = main(_launch_config(args, ScenarioRef(args.scenario), out))
     _print_summary(summary)
@@ -403,6 +415,7 @@ def _add_launch_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--headless", action="store_true", help="plain status lines instead of the dashboard")
     parser.add_argument("--record", type=Path, metavar="OUT.mcap", help="record every message to MCAP")
     parser.add_argument("--out", type=Path, metavar="DIR", help="recording, plots and logs go here")
+    parser.add_argument("--video", action="store_true", help="an MP4 of the recording at the end (swarm render)")
     add_chaos_flags(parser)
     add_protective_stop_flag(parser)
 
@@ -491,8 +504,6 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _render(args: argparse.Namespace) -> int:
-    import os
-
     os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco: headless
     from deploy.render import RenderConfig, main
 

@@ -50,3 +50,23 @@ def test_a_missing_recording_is_a_clear_error(tmp_path):
     done = subprocess.run([sys.executable, "-m", "swarm", "render", str(tmp_path / "none.mcap"), "-o",
                            str(tmp_path / "x.mp4")], capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "no such recording" in done.stdout + done.stderr
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_launch_with_video_writes_the_mp4_beside_its_recording(tmp_path):
+    import av
+
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "swarm", "launch", "crossing", "-p", "groups=2", "--lockstep",
+                           "--headless", "--out", str(out), "--video"], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert (out / "run.mcap").is_file()
+    with av.open(str(out / "run.mp4")) as container:
+        assert sum(1 for _ in container.decode(video=0)) > 10
+
+
+def test_video_without_a_recording_is_refused(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "swarm", "launch", "crossing", "--lockstep", "--headless", "--video"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "--video needs a recording" in done.stdout + done.stderr
