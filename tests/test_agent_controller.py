@@ -175,7 +175,9 @@ def test_neighbour_order_does_not_change_the_command_bit_for_bit():
     reordered = {k: neighbours[k] for k in ("d", "b", "c")}
     obstacles = Obstacles(points=np.array([[0.9, 0.9], [1.1, -1.4]]), velocities=np.zeros((2, 2)))
     for filter_name in ("sapie", "analytic"):
-        cfg = config_for_scenario(sc, {"safety_filter": filter_name})
+        # No solve deadline, as in lockstep: on a loaded machine a solve past it would
+        # brake in one order and not the other, which is timing, not order.
+        cfg = config_for_scenario(sc, {"safety_filter": filter_name, "solve_deadline_s": math.inf})
         outputs = []
         for order in (neighbours, reordered):
             ctl = Controller(cfg, "a", sc)
