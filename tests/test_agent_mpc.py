@@ -1,6 +1,7 @@
 """MPC-CLF: bounds, CLF decrease, warm start, braking fallback on bad input or failure."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -9,10 +10,14 @@ from agent import dynamics
 from agent.config import ControllerConfig
 from agent.mpc import MpcClf, braking_plan, clf_value
 
+# The plans, not the wall clock: on a loaded machine a solve can run past the real-time
+# deadline and fall back to braking (the deadline has its own test below).
+NO_DEADLINE = math.inf
+
 
 @pytest.fixture(scope="module")
 def mpc():
-    return MpcClf(ControllerConfig())
+    return MpcClf(ControllerConfig(solve_deadline_s=NO_DEADLINE))
 
 
 def _moving_nominal(cfg, start, t0=0.0, speed=0.4):
@@ -101,7 +106,7 @@ def test_late_solve_gives_braking_fallback():
 
 
 def test_braking_plan_stops_within_bounds():
-    cfg = ControllerConfig()
+    cfg = ControllerConfig(solve_deadline_s=NO_DEADLINE)
     inputs, states = braking_plan(np.array([0.0, 0.0, 0.0, 0.8]), cfg)
     assert states[-1, 3] == pytest.approx(cfg.v_min)
     assert np.all(inputs[:, 0] >= cfg.a_min) and np.all(inputs[:, 1] == 0)
@@ -109,7 +114,7 @@ def test_braking_plan_stops_within_bounds():
 
 @pytest.mark.parametrize("solver", ["sqp-qrqp", "sqp-osqp", "ipopt"])
 def test_alternative_solvers_give_feasible_plans(solver):
-    cfg = ControllerConfig(solver=solver)
+    cfg = ControllerConfig(solver=solver, solve_deadline_s=NO_DEADLINE)
     mpc = MpcClf(cfg)
     res = mpc.solve(np.array([0.0, 0.0, 0.0, 0.2]), _moving_nominal(cfg, (1.0, 0.5)))
     assert not res.fallback, res.status
@@ -126,7 +131,7 @@ def _avoid(points, radius, neighbours=None, n_radius=0.85):
 
 
 def test_avoidance_plans_round_an_obstacle_the_nominal_runs_through():
-    cfg = ControllerConfig()
+    cfg = ControllerConfig(solve_deadline_s=NO_DEADLINE)
     x0 = np.array([0.0, -0.05, 0.0, 0.5])
     xhat = _moving_nominal(cfg, (1.5, 0.0), speed=0.5)
     obstacle = [[0.9, 0.0], [0.9, 0.15], [0.9, -0.15]]  # a small wall across the nominal's line
@@ -143,7 +148,7 @@ def test_avoidance_plans_round_an_obstacle_the_nominal_runs_through():
 
 
 def test_avoidance_keeps_the_plan_off_a_neighbours_predicted_path():
-    cfg = ControllerConfig()
+    cfg = ControllerConfig(solve_deadline_s=NO_DEADLINE)
     x0 = np.array([0.0, 0.0, 0.0, 0.5])
     xhat = _moving_nominal(cfg, (1.0, 0.0), speed=0.5)
     times = cfg.dt * np.arange(cfg.horizon + 1)
