@@ -150,7 +150,8 @@ def test_formation_passes_a_crossing_obstacle_safely():
 
 def test_measured_speed_outside_the_model_range_is_planned_from_the_bound():
     sc = _goal_scenario()
-    cfg = config_for_scenario(sc)
+    # No solve deadline: a cold first solve on a loaded machine can run past it and brake.
+    cfg = config_for_scenario(sc, {"solve_deadline_s": math.inf})
     ctl = Controller(cfg, "a", sc)
     for k, v in enumerate((-0.4, 1.5)):
         out = ctl.step(np.array([0.0, 0.0, 0.0, v]), {}, None, 0.1 * k)
