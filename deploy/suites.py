@@ -334,14 +334,14 @@ def expand(suite: Suite, controllers: tuple[str, ...] | None = None, protective_
 def check_models(runs: list[Run]) -> None:
     """Every SAPIE-CBF model the ``sapie`` runs name exists and fits their settings, before
     any of them starts (SuiteError otherwise, naming the entry)."""
-    seen = set()
+    seen: set[ControllerConfig] = set()
     for run in runs:
         if run.controller != "sapie":
             continue
         config = ControllerConfig.from_overrides(dict((*run.entry.overrides, *run.overrides)))
-        if (config.sapie_model, config) in seen:
+        if config in seen:
             continue
-        seen.add((config.sapie_model, config))
+        seen.add(config)
         try:
             check_model(config)
         except ModelMetadataError as err:
