@@ -179,6 +179,10 @@ class ControllerConfig:
     a passage's hold point), within this distance of its nominal point and farther than
     settle_enter_m, the robot aims at the point instead of holding the formation heading,
     and is not checked for deadlock, m (0: off)."""
+    settle_on_goal: bool = True
+    """While settling at the task's end, the nominal point is the robot's goal (its slot at
+    the formation's last waypoint, known from the task) instead of the point built from
+    its neighbours, whose residuals add up along the topology (agent.settle)."""
     settle_goal_radius_m: float = 1.0
     """Settling only where the nominal point is this close to where the robot ends (its
     goal, or its slot at the formation's last waypoint), m."""
@@ -296,12 +300,26 @@ class ControllerConfig:
     robot stopped at the centre clearance can still turn in place: the footprint's front
     corners (0.28 m from the centre, 0.31 m on the XG Black) plus this plus cbf_margin_m
     stay within obstacle_clearance_m + cbf_margin_m."""
+    neighbour_footprint_barrier: bool = True
+    """The barrier to other robots also keeps ``footprint_clearance`` between the two
+    footprints (this robot's ``footprint_*`` and the neighbour's ``neighbour_footprint_*``,
+    each at its own heading), on top of the centre distance: nose to tail, two XG Black
+    footprints touch at 0.69 m centre distance, inside the centre barrier's 0.70 m plus
+    tracking error. The learned SAPIE-CBF keeps the centre distance it was trained for;
+    this barrier guards it (``sapie_guard``)."""
+    neighbour_footprint_front_m: float = 0.23
+    """A neighbour's footprint ahead of its trunk centre, its body frame, m (set to the
+    envelope of the scenario's robot types by ``config_for_scenario``)."""
+    neighbour_footprint_rear_m: float = 0.40
+    """A neighbour's footprint behind its trunk centre, m."""
+    neighbour_footprint_half_width_m: float = 0.155
+    """A neighbour's footprint to each side of its trunk centre, m."""
     sapie_fd_step: float = 0.01
     """Forward-difference step of the learned filter's input gradient, both inputs
     (m/s^2 and rad/s); see agent.sapie.runtime."""
     sapie_guard: bool = True
-    """After the learned filter, the analytic footprint barrier on obstacle points checks
-    its input and, where it would not hold, changes it as little as it must (the analytic
+    """After the learned filter, the analytic footprint barriers (to obstacle points, and
+    footprint to footprint to other robots) check its input and, where it would not hold, changes it as little as it must (the analytic
     filter's QP, with the learned filter's input as its nominal). The SAPIE-CBF decides;
     the geometric barrier is the recovery and the last word on the robot's own body."""
     cbf_samples: int = 21
@@ -430,7 +448,9 @@ class ControllerConfig:
             problems.append("map_static_tolerance_m must be >= 0")
         if self.route_prefer_clearance_m < 0:
             problems.append("route_prefer_clearance_m must be >= 0")
-        for key in ("footprint_front_m", "footprint_rear_m", "footprint_half_width_m"):
+        for key in ("footprint_front_m", "footprint_rear_m", "footprint_half_width_m",
+                    "neighbour_footprint_front_m", "neighbour_footprint_rear_m",
+                    "neighbour_footprint_half_width_m"):
             if not getattr(self, key) > 0:
                 problems.append(f"{key} must be > 0")
         if self.follower_frame not in ("path", "neighbours"):
@@ -496,8 +516,8 @@ def config_for_scenario(
     """The controller configuration of a run (of robot ``robot_id``'s agent, if given).
 
     Defaults, then the scenario's safety radii (``safety_distance_m``,
-    ``obstacle_clearance_m``) and the robot type's footprint (with no ``robot_id``, the
-    envelope of the scenario's types), then its ``controller`` table, then ``overrides``
+    ``obstacle_clearance_m``), the robot type's footprint (with no ``robot_id``, the
+    envelope of the scenario's types) and the envelope as the neighbours' footprint, then its ``controller`` table, then ``overrides``
     (e.g. command-line flags). Unknown keys raise ``ValueError``.
     """
     merged: dict[str, Any] = {
@@ -505,6 +525,7 @@ def config_for_scenario(
         "obstacle_clearance_m": float(scenario.obstacle_clearance_m),
     }
     merged.update(_footprint_fields(scenario, robot_id))
+    merged.update({f"neighbour_{k}": v for k, v in _footprint_fields(scenario, None).items()})
     merged.update(dict(scenario.controller or {}))
     merged.update(dict(overrides or {}))
     return ControllerConfig.from_overrides(merged)

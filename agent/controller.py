@@ -170,9 +170,9 @@ class Controller:
         hold = xhat is None
         if hold:
             xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
-        formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
         if not hold:
             xhat = self.settler.aim(x, xhat, at_goal_ref, waiting=self._waiting())
+        formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
         clf_now = float(clf_value(x, xhat[0], cfg))
         # Closing the last decimetres is not a jam (agent.settle).
         dl = self.deadlock.update(t, x[3], clf_now, x[:2], settling=self.settler.settling)

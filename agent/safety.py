@@ -203,19 +203,29 @@ def blind_braking(config: ControllerConfig, filter_name: str) -> FilterResult:
 @dataclass(frozen=True)
 class Others:
     """Everything the robot must keep away from: positions (N,2) m, velocities (N,2) m/s,
-    required distance D (N,) m, whether each is a cooperating robot (N,) bool, and whether
-    D is kept from the robot's footprint rather than its centre (N,) bool (obstacle
-    points with ``footprint_barrier``)."""
+    required centre distance D (N,) m (-inf: none), whether each is a cooperating robot
+    (N,) bool, whether ``footprint_clearance`` is also kept from the robot's footprint
+    (N,) bool (obstacle points with ``footprint_barrier``), and whether that is kept from
+    the other's footprint at heading ``theta`` (N,) rad (robots with
+    ``neighbour_footprint_barrier``) rather than from a point."""
 
     pos: np.ndarray
     vel: np.ndarray
     D: np.ndarray
     cooperative: np.ndarray
     body: np.ndarray
+    robot_body: np.ndarray
+    theta: np.ndarray
 
 
-def gather_others(obs: Observation, config: ControllerConfig) -> Others:
-    """Neighbours and obstacle points within the sensing radius (finite entries only)."""
+def gather_others(obs: Observation, config: ControllerConfig, neighbour_centres: bool = True) -> Others:
+    """Neighbours and obstacle points within the sensing radius (finite entries only).
+
+    ``neighbour_centres`` False (the SAPIE guard): robots only by their footprints, and
+    only braking (the footprints stay apart if both stop). The learned filter keeps the
+    centre distance whatever the neighbour does; taken as keeping its velocity too, the
+    footprint barrier brakes robots heading for each other seconds early and the fleet
+    slows down (circle swap 1.19 -> 1.59 x the ideal time in the standard suite)."""
     state = np.asarray(obs.state, dtype=float)
     nb = np.asarray(obs.neighbour_states, dtype=float).reshape(-1, 4)
     nv = np.asarray(obs.neighbour_velocities, dtype=float).reshape(-1, 2)
@@ -225,31 +235,55 @@ def gather_others(obs: Observation, config: ControllerConfig) -> Others:
     n = len(nb)
     # Every neighbour twice with cbf_neighbour_either: once keeping its velocity, once
     # braking (min of both). One concatenation each: numpy's per-call cost dominates.
-    copies = 2 if config.cbf_neighbour_either else 1
+    copies = 2 if config.cbf_neighbour_either and neighbour_centres else 1
+    robots = copies * n
     pos = np.concatenate([nb[:, :2]] * copies + [op])
     vel = np.concatenate([nv] * copies + [ov])
+    theta = np.zeros(len(pos))
+    theta[:robots] = np.tile(nb[:, 2], copies)
     body = np.zeros(len(pos), dtype=bool)
+    robot_body = np.zeros(len(pos), dtype=bool)
     if config.footprint_barrier:
-        body[copies * n :] = True
+        body[robots:] = True
+    if config.neighbour_footprint_barrier:
+        body[:robots] = robot_body[:robots] = np.isfinite(theta[:robots])
     D = np.full(len(pos), d_ob)
-    D[: copies * n] = d_nb
+    D[:robots] = d_nb if neighbour_centres else -np.inf
     coop = np.zeros(len(pos), dtype=bool)
-    if config.cbf_neighbour_either:
+    if not neighbour_centres:
+        coop[:n] = True
+    elif config.cbf_neighbour_either:
         coop[n : 2 * n] = True
     else:
         coop[:n] = config.cbf_neighbour_braking
     vel = np.where(np.isfinite(vel), vel, 0.0)
+    theta = np.where(robot_body, theta, 0.0)
     finite = np.isfinite(pos)
     keep = finite.all(axis=1)
     keep &= np.linalg.norm(np.where(finite, pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
+    if not neighbour_centres:
+        keep[:robots] &= robot_body[:robots]
     if keep.all():
-        return Others(pos, vel, D, coop, body)
-    return Others(pos[keep], vel[keep], D[keep], coop[keep], body[keep])
+        return Others(pos, vel, D, coop, body, robot_body, theta)
+    return Others(pos[keep], vel[keep], D[keep], coop[keep], body[keep], robot_body[keep], theta[keep])
 
 
 def footprint_clearance(config: ControllerConfig) -> float:
-    """Distance the footprint barrier keeps from the robot's footprint to obstacle points, m."""
+    """Distance the footprint barriers keep from the robot's footprint to obstacle points
+    and to other robots' footprints, m."""
     return config.cbf_margin_m + config.footprint_margin_m
+
+
+def rectangle_distance(
+    ahead: np.ndarray, aside: np.ndarray, front: float, rear: float, half_width: float
+) -> np.ndarray:
+    """Signed distance (m, negative inside) from points at (ahead, aside), in a body frame
+    (m), to the rectangle from ``rear`` behind to ``front`` ahead of its origin and
+    ``half_width`` to each side."""
+    qx = np.abs(ahead - 0.5 * (front - rear)) - 0.5 * (front + rear)
+    qy = np.abs(aside) - half_width
+    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
+    return outside + np.minimum(np.maximum(qx, qy), 0.0)
 
 
 def footprint_distance(
@@ -263,13 +297,55 @@ def footprint_distance(
     """
     shape = (-1,) + (1,) * (rel_x.ndim - 1)
     c, s = np.cos(theta).reshape(shape), np.sin(theta).reshape(shape)
-    ahead = rel_x * c + rel_y * s  # body frame x
-    aside = rel_y * c - rel_x * s  # body frame y
-    front, rear = config.footprint_front_m, config.footprint_rear_m
-    qx = np.abs(ahead - 0.5 * (front - rear)) - 0.5 * (front + rear)
-    qy = np.abs(aside) - config.footprint_half_width_m
-    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-    return outside + np.minimum(np.maximum(qx, qy), 0.0)
+    return rectangle_distance(rel_x * c + rel_y * s, rel_y * c - rel_x * s,
+                              config.footprint_front_m, config.footprint_rear_m, config.footprint_half_width_m)
+
+
+def turn_room(config: ControllerConfig) -> float:
+    """How much farther a neighbour's rear corners reach than its rear edge when it turns
+    in place, m. A robot keeps this much more room ahead of its nose to other robots, so
+    one it walked up behind can still turn (without it, a robot stopped at an obstacle
+    with another at its tail is pinned: it never reverses)."""
+    rear, half = config.neighbour_footprint_rear_m, config.neighbour_footprint_half_width_m
+    return math.hypot(rear, half) - rear
+
+
+def _outline(front: float, rear: float, half_width: float) -> np.ndarray:
+    """Corners and centre of a footprint rectangle, body frame (5, 2) m."""
+    return np.array([[front, half_width], [front, -half_width], [-rear, half_width],
+                     [-rear, -half_width], [0.0, 0.0]])
+
+
+def footprints_distance(
+    dx: np.ndarray, dy: np.ndarray, theta: np.ndarray, theta_other: np.ndarray, config: ControllerConfig
+) -> np.ndarray:
+    """Distance (m; <= 0 when they overlap) between the robot's footprint, its front
+    lengthened by ``turn_room``, and other robots' footprints.
+
+    ``dx``, ``dy`` (C, N, K): robot centre minus other centre, world frame, m; ``theta``
+    (C,) the robot's heading, ``theta_other`` (N,) the others', rad. Two disjoint convex
+    polygons are closest at a corner of one, so the smallest distance of either's corners
+    to the other's rectangle is exact; each centre is checked too, so that crossed
+    rectangles (no corner inside) still read as overlapping.
+    """
+    front = config.footprint_front_m + turn_room(config)
+    mine = _outline(front, config.footprint_rear_m, config.footprint_half_width_m)
+    theirs = _outline(config.neighbour_footprint_front_m, config.neighbour_footprint_rear_m,
+                      config.neighbour_footprint_half_width_m)
+    c, s = np.cos(theta)[:, None, None, None], np.sin(theta)[:, None, None, None]  # (C,1,1,1)
+    co, so = np.cos(theta_other)[None, :, None, None], np.sin(theta_other)[None, :, None, None]  # (1,N,1,1)
+    ex, ey = dx[..., None], dy[..., None]  # (C,N,K,1)
+    # Their outline, relative to the robot's centre, in the robot's body frame.
+    tx = -ex + co * theirs[:, 0] - so * theirs[:, 1]
+    ty = -ey + so * theirs[:, 0] + co * theirs[:, 1]
+    to_mine = rectangle_distance(tx * c + ty * s, ty * c - tx * s, front, config.footprint_rear_m,
+                                 config.footprint_half_width_m)
+    # The robot's outline, relative to their centre, in their body frame.
+    mx = ex + c * mine[:, 0] - s * mine[:, 1]
+    my = ey + s * mine[:, 0] + c * mine[:, 1]
+    to_theirs = rectangle_distance(mx * co + my * so, my * co - mx * so, config.neighbour_footprint_front_m,
+                                   config.neighbour_footprint_rear_m, config.neighbour_footprint_half_width_m)
+    return np.minimum(to_mine.min(axis=3), to_theirs.min(axis=3))
 
 
 def _braking_distance(speed: np.ndarray, tau: np.ndarray, decel: float) -> np.ndarray:
@@ -311,18 +387,25 @@ def backup_barrier(
     dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
     dy = me_y[:, None, :] - o_y[None, :, :]
     h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
-    body = others.body
-    if body.any():
-        # The backup manoeuvre brakes straight, so the heading stays theta over tau.
-        rect = np.min(footprint_distance(-dx[:, body], -dy[:, body], theta, config), axis=2)
-        h[:, body] = np.minimum(h[:, body], rect - footprint_clearance(config))
+    # The backup manoeuvre brakes straight, so the headings stay as they are over tau.
+    points = others.body & ~others.robot_body
+    if points.any():
+        rect = np.min(footprint_distance(-dx[:, points], -dy[:, points], theta, config), axis=2)
+        h[:, points] = np.minimum(h[:, points], rect - footprint_clearance(config))
+    robots = others.robot_body
+    if robots.any():
+        rects = np.min(footprints_distance(dx[:, robots], dy[:, robots], theta, others.theta[robots], config), axis=2)
+        h[:, robots] = np.minimum(h[:, robots], rects - footprint_clearance(config))
     return h
 
 
-def barrier_now(obs: Observation, config: ControllerConfig) -> tuple[np.ndarray, Others]:
-    """h (N,) for every neighbour / obstacle point within the sensing radius, and them."""
+def barrier_now(
+    obs: Observation, config: ControllerConfig, neighbour_centres: bool = True
+) -> tuple[np.ndarray, Others]:
+    """h (N,) for every neighbour / obstacle point within the sensing radius, and them
+    (``neighbour_centres``: see ``gather_others``)."""
     state = np.asarray(obs.state, dtype=float)
-    others = gather_others(obs, config)
+    others = gather_others(obs, config, neighbour_centres)
     h = backup_barrier(state[None, :2], state[2:3], state[3:4], others, 0.0, config)[0]
     return h, others
 
@@ -392,8 +475,11 @@ class AnalyticFilter(SafetyFilter):
     name = "analytic"
     _EPS = np.array([[1e-4, 0.0], [0.0, 1e-4]])
 
-    def __init__(self, config: ControllerConfig) -> None:
+    def __init__(self, config: ControllerConfig, neighbour_centres: bool = True) -> None:
+        """``neighbour_centres`` False: other robots only by their footprints (the SAPIE
+        guard, where the learned filter keeps the centre distance)."""
         self.config = config
+        self.neighbour_centres = neighbour_centres
         self._turn = 0.0  # sense (+1 left, -1 right) of the last hard turn of the fallback
 
     def filter(self, obs: Observation, u_nom: np.ndarray) -> FilterResult:
@@ -406,7 +492,7 @@ class AnalyticFilter(SafetyFilter):
         u_in = sanitised_input(u_nom, state, cfg)
         lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
         u_box = np.clip(u_in, lo, hi)
-        h, others = barrier_now(obs, cfg)
+        h, others = barrier_now(obs, cfg, self.neighbour_centres)
         h_min = float(np.min(h)) if h.size else _neutral_h(cfg)
         if h.size == 0:
             return FilterResult(u=u_box, h=h_min, active=False, correction=float(np.linalg.norm(u_box - u_in)), braking=False)

@@ -13,7 +13,11 @@ knows it from the task), or its reference waits at a passage's hold point. Farth
 ``settle_enter_m`` from the point, the nominal heading is replaced by the bearing from
 the robot to the point (which may still creep while the neighbours settle): the robot
 turns towards it, in place if it lies behind, and walks onto it. Within
-``settle_exit_m`` the formation heading is given back and the robot turns to it. A
+``settle_exit_m`` the formation heading is given back and the robot turns to it. At the
+task's end (not at a hold point) the point is the robot's goal itself
+(``settle_on_goal``): a follower's nominal point is built from its neighbours, whose own
+residuals it inherits (tail followers stood 0.3 m off their slots, at the goal
+tolerance), while the slot is known to every agent from the task. A
 settling robot is not a deadlock: turning in place or waiting its turn is what it should
 do, and a rotated nominal state would throw it off the point it is closing on.
 World frame, m and rad.
@@ -41,26 +45,33 @@ class Settler:
         self.settling = False
 
     def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool, waiting: bool = False) -> np.ndarray:
-        """x̂ (N+1, 4) with its heading turned to the bearing of its point from the robot
-        at x (4,) while settling, else x̂ unchanged. ``finished``: the task's reference has
+        """x̂ (N+1, 4) while settling: on the goal at the task's end (``settle_on_goal``),
+        its heading turned to the bearing of its point from the robot at x (4,) while
+        aiming; else x̂ unchanged. ``finished``: the task's reference has
         ended (the leader's, or for followers that do not hear it, the neighbours stand).
         ``waiting``: the reference stands at a passage's hold point: the robot settles on
         the waiting point as on its goal (waiting in turn is not a jam either)."""
         cfg = self.config
-        distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
         # Only at the task's end: a formation also stands still before it sets off.
         at_end = waiting or math.hypot(float(xhat[0, 0]) - self.goal[0],
                                        float(xhat[0, 1]) - self.goal[1]) <= cfg.settle_goal_radius_m
+        ending = (finished or waiting or self.settling) and at_end and 0.0 < cfg.settle_radius_m
+        on_goal = ending and not waiting and cfg.settle_on_goal
+        distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
+        to_goal = math.hypot(self.goal[0] - float(x[0]), self.goal[1] - float(x[1]))
         # Latched: a follower's "finished" flickers while its neighbours settle (they move).
-        self.settling = ((finished or waiting or self.settling) and at_end and 0.0 < cfg.settle_radius_m
-                         and distance <= cfg.settle_radius_m)
+        self.settling = ending and min(distance, to_goal if on_goal else math.inf) <= cfg.settle_radius_m
+        if self.settling and on_goal:
+            distance = to_goal
         if not self.settling or distance < cfg.settle_exit_m:
             self.aiming = False
         elif distance > cfg.settle_enter_m:
             self.aiming = True
-        if not self.aiming:
-            return xhat
         out = np.array(xhat, dtype=float, copy=True)
+        if self.settling and on_goal:
+            out[:, 0], out[:, 1], out[:, 3] = self.goal[0], self.goal[1], 0.0
+        if not self.aiming:
+            return out
         bearing = np.arctan2(out[:, 1] - x[1], out[:, 0] - x[0])
         out[:, 2] = x[2] + dynamics.wrap_angle(bearing - x[2])  # nearest branch
         return out

@@ -84,3 +84,7 @@ def test_the_footprint_follows_the_robot_type_and_a_file_or_flag_overrides_it():
         ROBOT_FOOTPRINTS["xg-black"].front, ROBOT_FOOTPRINTS["xg-black"].rear, ROBOT_FOOTPRINTS["xg-black"].half_width)
     assert config_for_scenario(load_scenario("circle-swap", {"robots": "4"})).footprint_rear_m == ROBOT_FOOTPRINTS["xg"].rear
     assert config_for_scenario(black, {"footprint_rear_m": 0.5}, "r1").footprint_rear_m == 0.5
+    # Neighbours are taken at the envelope of the scenario's types.
+    assert cfg.neighbour_footprint_rear_m == ROBOT_FOOTPRINTS["xg-black"].rear
+    assert config_for_scenario(load_scenario("circle-swap", {"robots": "4"}), robot_id="r1").neighbour_footprint_half_width_m == (
+        ROBOT_FOOTPRINTS["xg"].half_width)

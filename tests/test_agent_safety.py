@@ -1,6 +1,7 @@
 """The safety-filter contract and the analytic (hand-written CBF) and nominal filters."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -152,36 +153,44 @@ def test_filter_contract_is_frozen():
         res.h = 1.0  # type: ignore[misc]
 
 
-def _reference_others(obs, config):
+def _reference_others(obs, config, neighbour_centres=True):
     """gather_others written step by step (more numpy calls): the reference the faster one
     must match bit for bit."""
     state = np.asarray(obs.state, dtype=float)
     nb, nv = obs.neighbour_states.reshape(-1, 4), obs.neighbour_velocities.reshape(-1, 2)
     op, ov = obs.obstacle_points.reshape(-1, 2), obs.obstacle_velocities.reshape(-1, 2)
     d_nb, d_ob = clearances(config)
-    if config.cbf_neighbour_either:
+    if not neighbour_centres:  # the guard: each neighbour once, braking
+        nb_pos, nb_vel, nb_theta = nb[:, :2], nv, nb[:, 2]
+        nb_coop = np.ones(len(nb), dtype=bool)
+    elif config.cbf_neighbour_either:
         nb_pos, nb_vel = np.vstack([nb[:, :2], nb[:, :2]]), np.vstack([nv, nv])
+        nb_theta = np.concatenate([nb[:, 2], nb[:, 2]])
         nb_coop = np.concatenate([np.zeros(len(nb), dtype=bool), np.ones(len(nb), dtype=bool)])
     else:
-        nb_pos, nb_vel = nb[:, :2], nv
+        nb_pos, nb_vel, nb_theta = nb[:, :2], nv, nb[:, 2]
         nb_coop = np.full(len(nb), config.cbf_neighbour_braking)
     pos, vel = np.vstack([nb_pos, op]), np.vstack([nb_vel, ov])
-    D = np.concatenate([np.full(len(nb_pos), d_nb), np.full(len(op), d_ob)])
+    D = np.concatenate([np.full(len(nb_pos), d_nb if neighbour_centres else -np.inf), np.full(len(op), d_ob)])
     coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
-    body = np.concatenate([np.zeros(len(nb_pos), dtype=bool), np.full(len(op), config.footprint_barrier)])
+    nb_body = np.isfinite(nb_theta) & config.neighbour_footprint_barrier
+    body = np.concatenate([nb_body, np.full(len(op), config.footprint_barrier)])
+    robot_body = np.concatenate([nb_body, np.zeros(len(op), dtype=bool)])
+    theta = np.concatenate([np.where(nb_body, nb_theta, 0.0), np.zeros(len(op))])
     vel = np.where(np.isfinite(vel), vel, 0.0)
     keep = np.all(np.isfinite(pos), axis=1)
     keep &= np.linalg.norm(np.where(np.isfinite(pos), pos, 0.0) - state[:2], axis=1) <= config.sensing_radius_m
-    return pos[keep], vel[keep], D[keep], coop[keep], body[keep]
+    if not neighbour_centres:
+        keep &= np.concatenate([nb_body, np.ones(len(op), dtype=bool)])
+    return pos[keep], vel[keep], D[keep], coop[keep], body[keep], robot_body[keep], theta[keep]
 
 
-@pytest.mark.parametrize("footprint", [True, False])
-
-
+@pytest.mark.parametrize("footprint,robots,centres", [(True, True, True), (False, False, True), (True, True, False),
+                                                      (True, False, False)])
 @pytest.mark.parametrize("either,braking", [(True, False), (False, False), (False, True)])
-def test_gather_others_matches_the_reference_bit_for_bit(either, braking, footprint):
+def test_gather_others_matches_the_reference_bit_for_bit(either, braking, footprint, robots, centres):
     cfg = dataclasses.replace(CFG, cbf_neighbour_either=either, cbf_neighbour_braking=braking,
-                              footprint_barrier=footprint)
+                              footprint_barrier=footprint, neighbour_footprint_barrier=robots)
     rng = np.random.default_rng(11)
     for _ in range(200):
         state = np.array([*rng.normal(0, 2, 2), rng.uniform(-3, 3), rng.uniform(0, 0.8)])
@@ -194,6 +203,47 @@ def test_gather_others_matches_the_reference_bit_for_bit(either, braking, footpr
                 a.flat[rng.integers(a.size)] = rng.choice([np.nan, np.inf])
         obs = Observation(state=state, neighbour_states=nb, neighbour_velocities=nv,
                           obstacle_points=op, obstacle_velocities=ov)
-        got = gather_others(obs, cfg)
-        for g, w in zip((got.pos, got.vel, got.D, got.cooperative, got.body), _reference_others(obs, cfg)):
+        got = gather_others(obs, cfg, centres)
+        fields = (got.pos, got.vel, got.D, got.cooperative, got.body, got.robot_body, got.theta)
+        for g, w in zip(fields, _reference_others(obs, cfg, centres)):
             assert g.dtype == w.dtype and np.array_equal(g, w)
+
+
+def _outline_samples(x, y, theta, front, rear, half_width, n=400):
+    """Points densely along a footprint rectangle's boundary (world frame, m)."""
+    t = np.linspace(0.0, 1.0, n)
+    body = np.vstack([np.column_stack([front - t * (front + rear), np.full(n, sign * half_width)]) for sign in (1, -1)]
+                     + [np.column_stack([np.full(n, end), -half_width + 2 * half_width * t]) for end in (front, -rear)])
+    c, s = math.cos(theta), math.sin(theta)
+    return np.column_stack([x + c * body[:, 0] - s * body[:, 1], y + s * body[:, 0] + c * body[:, 1]])
+
+
+def test_footprints_distance_is_the_gap_between_the_two_rectangles():
+    """Against brute force (boundary samples of both rectangles) over random poses of an
+    XG Black next to an XG; nose to tail the gap is centre distance minus front (with the
+    room the other needs to turn) and rear."""
+    from agent.safety import footprints_distance, turn_room
+
+    cfg = dataclasses.replace(CFG, footprint_front_m=0.25, footprint_rear_m=0.435, footprint_half_width_m=0.19,
+                              neighbour_footprint_front_m=0.23, neighbour_footprint_rear_m=0.40,
+                              neighbour_footprint_half_width_m=0.155)
+    room = turn_room(cfg)
+    assert room == pytest.approx(math.hypot(0.40, 0.155) - 0.40)
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(300):
+        me = (0.0, 0.0, rng.uniform(-math.pi, math.pi))
+        other = (*rng.uniform(-1.5, 1.5, 2), rng.uniform(-math.pi, math.pi))
+        got = footprints_distance(np.array([[[-other[0]]]]), np.array([[[-other[1]]]]), np.array([me[2]]),
+                                  np.array([other[2]]), cfg)[0, 0, 0]
+        a = _outline_samples(*me, 0.25 + room, 0.435, 0.19)
+        b = _outline_samples(*other, 0.23, 0.40, 0.155)
+        brute = np.min(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2))
+        if got > 0:
+            assert got == pytest.approx(brute, abs=3e-3)
+            checked += 1
+        else:
+            assert brute < 3e-3  # overlapping rectangles touch at their boundaries
+    assert checked > 100
+    nose_to_tail = footprints_distance(np.array([[[-0.8]]]), np.zeros((1, 1, 1)), np.zeros(1), np.zeros(1), cfg)
+    assert nose_to_tail[0, 0, 0] == pytest.approx(0.8 - 0.25 - room - 0.40)

@@ -56,13 +56,12 @@ def test_settling_latches_while_a_follower_s_finished_flag_flickers():
     assert not settler.settling  # left the radius: the task moves again
 
 
-def _arrived_wedge():
-    """Paper scenario 1's wedge with its leader already at the goal (heading 0) and every
-    follower stopped 0.15-0.3 m past or beside its slot, facing away from it."""
+def _wedge_at_goal(displaced):
+    """Paper scenario 1's wedge with its leader already at the goal (heading 0) and each
+    follower standing ``displaced[id]`` (m) off its slot, heading 0."""
     scenario = load_scenario("paper-scenario-1")
     form = dataclasses.replace(scenario.formation, waypoints=((8.01, 0.0),))
     slots = formation_slots(form, (8.0, 0.0), 0.0)
-    displaced = {"r2": (0.25, 0.1), "r3": (0.2, -0.1), "r4": (0.3, 0.05), "r5": (0.15, -0.25)}
     robots = []
     for spec in scenario.robots:
         if spec.id == form.leader:
@@ -72,6 +71,11 @@ def _arrived_wedge():
             start = (slots[spec.id][0] + dx, slots[spec.id][1] + dy, 0.0)
         robots.append(dataclasses.replace(spec, start=start))
     return dataclasses.replace(scenario, robots=tuple(robots), formation=form), slots
+
+
+def _arrived_wedge():
+    """Every follower stopped 0.15-0.3 m past or beside its slot, facing away from it."""
+    return _wedge_at_goal({"r2": (0.25, 0.1), "r3": (0.2, -0.1), "r4": (0.3, 0.05), "r5": (0.15, -0.25)})
 
 
 def _slot_errors(overrides):
@@ -99,3 +103,33 @@ def test_a_robot_held_at_a_passage_settles_on_its_waiting_point_and_is_no_jam():
     assert settler.settling and settler.aiming and out[0, 2] == math.pi
     settler.aim(x, _standing((1.0, 0.0)), finished=False, waiting=False)  # the door opened: on it goes
     assert not settler.settling
+
+
+def test_at_the_end_followers_settle_on_their_slots_not_on_their_neighbours_residuals():
+    # Every follower 0.35 m to the left: each one's nominal point, built from its
+    # neighbours, inherits their shift.
+    scenario, slots = _wedge_at_goal({rid: (0.0, 0.35) for rid in ("r2", "r3", "r4", "r5")})
+
+    def errors(on_goal):
+        result = simulate(scenario, config_for_scenario(scenario, {"settle_on_goal": on_goal}), 20.0)
+        end = result.final_positions()
+        return {rid: float(np.hypot(*(end[rid] - np.array(slots[rid])))) for rid in ("r4", "r5")}
+
+    assert max(errors(True).values()) < 0.05
+    # On the neighbours' points the tail stands as soon as it is within settle_tolerance_m
+    # of a point that still carries part of the shift.
+    assert min(errors(False).values()) > 0.06
+
+
+def test_settling_at_the_end_aims_at_the_goal_and_at_a_hold_point_at_the_point():
+    settler = Settler(CFG, (0.0, 0.0))
+    x = np.array([0.0, 0.3, 0.0, 0.0])
+    out = settler.aim(x, _standing((0.0, 0.25)), finished=True)  # the neighbours' point, 0.25 m off
+    assert settler.settling
+    np.testing.assert_allclose(out[:, :2], 0.0)
+    np.testing.assert_allclose(out[:, 2], -math.pi / 2)
+    held = Settler(CFG, (20.0, 0.0))
+    out = held.aim(x, _standing((0.0, 0.25)), finished=False, waiting=True)
+    np.testing.assert_allclose(out[:, :2], _standing((0.0, 0.25))[:, :2])
+    off = Settler(CFG.replace(settle_on_goal=False), (0.0, 0.0))
+    np.testing.assert_allclose(off.aim(x, _standing((0.0, 0.25)), finished=True)[:, :2], _standing((0.0, 0.25))[:, :2])

@@ -372,9 +372,57 @@ def test_the_guard_changes_the_learned_input_only_where_the_footprint_barrier_fa
         if np.allclose(on.u, off.u, atol=1e-12):
             continue
         changed += 1
-        points = dataclasses.replace(obs, neighbour_states=np.zeros((0, 4)), neighbour_velocities=np.zeros((0, 2)))
-        h, others = barrier_now(points, GUARDED)
+        h, others = barrier_now(obs, GUARDED, neighbour_centres=False)
         target = np.where(h >= 0.0, (1.0 - GUARDED.cbf_alpha * GUARDED.dt) * h, h)
         assert np.min(barrier_next(obs.state, off.u[None, :], others, GUARDED)[0] - target) < -tol
         assert on.active
     assert changed > 0
+
+
+XG_BLACK_PAIR = GUARDED.replace(
+    footprint_front_m=0.25, footprint_rear_m=0.435, footprint_half_width_m=0.19,
+    neighbour_footprint_front_m=0.25, neighbour_footprint_rear_m=0.435, neighbour_footprint_half_width_m=0.19)
+
+
+@pytest.mark.parametrize("robots", [True, False])
+def test_the_guard_keeps_two_xg_black_footprints_apart_nose_to_tail(robots):
+    """An XG Black walks up behind one standing on its line. The learned barrier keeps the
+    centres 0.70 m apart, but nose to tail the two footprints touch at 0.685 m: the
+    footprint-to-footprint guard stops it ``footprint_clearance`` plus the other's
+    ``turn_room`` short of the other's rear, and the other can still turn."""
+    from agent.safety import footprint_clearance, footprints_distance
+
+    cfg = XG_BLACK_PAIR.replace(neighbour_footprint_barrier=robots)
+    filt = SapieFilter(cfg)
+    ahead = np.array([[0.0, 0.0, 0.0, 0.0]])
+    x = np.array([-1.5, 0.0, 0.0, 0.0])
+    gaps = []
+    for _ in range(100):
+        u_nom = np.array([1.0, -2.0 * x[1] - x[2]])  # straight on along y = 0
+        res = filt.filter(_obs(x, ahead, np.zeros((1, 2))), u_nom)
+        x = _step(x, res.u, cfg.dt)
+        x[3] = min(max(x[3], cfg.v_min), cfg.v_max)
+        dx, dy = x[:2] - ahead[0, :2]
+        gaps.append(footprints_distance(np.full((1, 1, 1), dx), np.full((1, 1, 1), dy), x[2:3], ahead[:, 2], cfg)[0, 0, 0])
+    if not robots:
+        assert min(gaps) < 0.0  # what the guard is for: the learned filter alone lets them touch
+        return
+    assert min(gaps) >= footprint_clearance(cfg) - 0.005
+    # Stopped on the line, so the gap is the centre distance less the two lengths: the
+    # follower leaves the room the one ahead needs to turn in place.
+    assert abs(x[1]) < 0.02 and abs(x[2]) < 0.05
+    nose_to_tail = ahead[0, 0] - x[0] - cfg.footprint_front_m - cfg.neighbour_footprint_rear_m
+    room = math.hypot(cfg.neighbour_footprint_rear_m, cfg.neighbour_footprint_half_width_m) - cfg.neighbour_footprint_rear_m
+    assert nose_to_tail >= footprint_clearance(cfg) + room - 0.005
+    # The one ahead can still turn in place with the follower at its tail (it never
+    # reverses, so without the room it would be pinned in front of an obstacle).
+    lead, follower = ahead[0].copy(), x.copy()
+    lead_filter = SapieFilter(cfg)
+    for _ in range(30):
+        res = lead_filter.filter(_obs(lead, follower[None, :], np.zeros((1, 2))), np.array([0.0, cfg.omega_max]))
+        lead = _step(lead, res.u, cfg.dt)
+        lead[3] = min(max(lead[3], cfg.v_min), cfg.v_max)
+        dx, dy = follower[:2] - lead[:2]
+        assert footprints_distance(np.full((1, 1, 1), dx), np.full((1, 1, 1), dy), follower[2:3], lead[2:3],
+                                   cfg)[0, 0, 0] > 0.0
+    assert lead[2] > math.pi / 2

@@ -235,10 +235,6 @@ class SapieModel:
         self.session.run_with_iobinding(self.batch.binding)
 
 
-_NO_STATES = np.zeros((0, 4))
-_NO_VELOCITIES = np.zeros((0, 2))
-
-
 def _nearest(rel: np.ndarray, n: int) -> np.ndarray:
     """Indices of the n rows of rel (N, 2) nearest the origin (any order)."""
     return np.argpartition((rel * rel).sum(axis=1), n - 1)[:n]
@@ -259,7 +255,7 @@ class SapieFilter(SafetyFilter):
         self.model = SapieModel(config, model_path)
         self._decay = 1.0 - config.cbf_alpha * config.dt
         self._recovery = AnalyticFilter(config)
-        self._guard = AnalyticFilter(config)
+        self._guard = AnalyticFilter(config, neighbour_centres=False)
 
     def _brake(self, state: np.ndarray, u_nom: np.ndarray, h: float) -> FilterResult:
         st = state if np.all(np.isfinite(state)) else np.zeros(4)
@@ -310,12 +306,16 @@ class SapieFilter(SafetyFilter):
         ))
 
     def _guarded(self, obs: Observation, u_in: Sequence[float], learned: FilterResult) -> FilterResult:
-        """The learned filter's input, checked by the analytic footprint barrier on the
-        obstacle points (``sapie_guard``) and changed only where that would not hold."""
-        if not self.config.sapie_guard or len(obs.obstacle_points) == 0:
+        """The learned filter's input, checked by the analytic footprint barriers (to the
+        obstacle points, and footprint to footprint to other robots; ``sapie_guard``) and
+        changed only where they would not hold."""
+        cfg = self.config
+        if not cfg.sapie_guard:
             return learned
-        points_only = dataclasses.replace(obs, neighbour_states=_NO_STATES, neighbour_velocities=_NO_VELOCITIES)
-        out = self._guard.filter(points_only, learned.u)
+        robots = cfg.neighbour_footprint_barrier and len(obs.neighbour_states) > 0
+        if not robots and len(obs.obstacle_points) == 0:
+            return learned
+        out = self._guard.filter(obs, learned.u)
         if not out.active:
             return learned
         return FilterResult(u=out.u, h=learned.h, active=True,
