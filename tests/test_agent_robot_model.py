@@ -17,7 +17,7 @@ from agent.neighbours import NeighbourInfo
 from agent.nominal import nominal_state
 from agent.perception import Obstacles
 from agent.reference import nearest_segment_heading
-from agent.safety import Observation, barrier_now, braking_input, input_bounds
+from agent.safety import Observation, barrier_now, braking_input, footprint_clearance, input_bounds, turn_room
 from scenarios.model import Formation, RobotSpec, Scenario
 from simhost.gait import CommandLimits
 
@@ -146,8 +146,15 @@ def test_barrier_assumes_a_neighbour_ahead_may_brake():
     obs = Observation(state=me, neighbour_states=ahead, neighbour_velocities=dynamics.velocity(ahead),
                       obstacle_points=np.zeros((0, 2)), obstacle_velocities=np.zeros((0, 2)))
     d = CFG.safety_distance_m + CFG.cbf_margin_m + CFG.neighbour_margin_m
-    keep = CFG.replace(cbf_neighbour_either=False, cbf_neighbour_braking=False)
+    centres = CFG.replace(neighbour_footprint_barrier=False)
+    keep = centres.replace(cbf_neighbour_either=False, cbf_neighbour_braking=False)
     h_keep, _ = barrier_now(obs, keep)
-    h_either, _ = barrier_now(obs, CFG)
+    h_either, _ = barrier_now(obs, centres)
     assert np.min(h_keep) == pytest.approx(1.12 - d, abs=0.01)  # sampled in tau
     assert np.min(h_either) == pytest.approx(0.96 - d, abs=0.01)
+    # Nose to tail the footprints (with the turning room of the one ahead) need more than
+    # the centre distance: the smaller barrier counts.
+    reach = CFG.footprint_front_m + turn_room(CFG) + CFG.neighbour_footprint_rear_m + footprint_clearance(CFG)
+    assert reach > d
+    h_body, _ = barrier_now(obs, CFG.replace(cbf_neighbour_either=False))
+    assert np.min(h_body) == pytest.approx(1.12 - reach, abs=0.01)
