@@ -21,6 +21,10 @@ barrier counts, ``cbf_neighbour_either``): "if I brake now I still keep D, whate
 robot ahead does". D for robots adds ``neighbour_margin_m`` for the legs' reach. For a static point
 straight ahead it is d - D - v^2/(2b); moving obstacles enter through their predicted
 path, so a robot stops short of a crossing obstacle's path instead of running along it.
+With ``footprint_barrier`` obstacle points are also kept from the robot's footprint, and
+with ``neighbour_footprint_barrier`` other robots' footprints from it (footprint to
+footprint, ``footprints_distance``), since the legged bodies reach beyond the centre
+distances nose to tail.
 """
 
 from __future__ import annotations
@@ -225,7 +229,8 @@ def gather_others(obs: Observation, config: ControllerConfig, neighbour_centres:
     only braking (the footprints stay apart if both stop). The learned filter keeps the
     centre distance whatever the neighbour does; taken as keeping its velocity too, the
     footprint barrier brakes robots heading for each other seconds early and the fleet
-    slows down (circle swap 1.19 -> 1.59 x the ideal time in the standard suite)."""
+    slows down (circle swaps 1.19 -> 1.59 x the ideal time in a development run of the
+    standard suite)."""
     state = np.asarray(obs.state, dtype=float)
     nb = np.asarray(obs.neighbour_states, dtype=float).reshape(-1, 4)
     nv = np.asarray(obs.neighbour_velocities, dtype=float).reshape(-1, 2)
