@@ -319,8 +319,9 @@ class ControllerConfig:
     (m/s^2 and rad/s); see agent.sapie.runtime."""
     sapie_guard: bool = True
     """After the learned filter, the analytic footprint barriers (to obstacle points, and
-    footprint to footprint to other robots) check its input and, where it would not hold, changes it as little as it must (the analytic
-    filter's QP, with the learned filter's input as its nominal). The SAPIE-CBF decides;
+    footprint to footprint to other robots) check its input and, where they would not
+    hold, change it as little as they must (the analytic filter's QP, with the learned
+    filter's input as its nominal). The SAPIE-CBF decides;
     the geometric barrier is the recovery and the last word on the robot's own body."""
     cbf_samples: int = 21
     """Time samples of the backup barrier over the lookahead."""
@@ -517,8 +518,9 @@ def config_for_scenario(
 
     Defaults, then the scenario's safety radii (``safety_distance_m``,
     ``obstacle_clearance_m``), the robot type's footprint (with no ``robot_id``, the
-    envelope of the scenario's types) and the envelope as the neighbours' footprint, then its ``controller`` table, then ``overrides``
-    (e.g. command-line flags). Unknown keys raise ``ValueError``.
+    envelope of the scenario's types) and the envelope as the neighbours' footprint, then
+    its ``controller`` table, then ``overrides`` (e.g. command-line flags). Unknown keys
+    raise ``ValueError``.
     """
     merged: dict[str, Any] = {
         "safety_distance_m": float(scenario.safety_distance_m),

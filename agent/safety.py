@@ -208,10 +208,10 @@ def blind_braking(config: ControllerConfig, filter_name: str) -> FilterResult:
 class Others:
     """Everything the robot must keep away from: positions (N,2) m, velocities (N,2) m/s,
     required centre distance D (N,) m (-inf: none), whether each is a cooperating robot
-    (N,) bool, whether ``footprint_clearance`` is also kept from the robot's footprint
-    (N,) bool (obstacle points with ``footprint_barrier``), and whether that is kept from
-    the other's footprint at heading ``theta`` (N,) rad (robots with
-    ``neighbour_footprint_barrier``) rather than from a point."""
+    (N,) bool, and whether ``footprint_clearance`` is also kept from the robot's
+    footprint: to the point (``body``, obstacle points with ``footprint_barrier``) or to
+    the other's footprint at heading ``theta`` (N,) rad (``robot_body``, robots with
+    ``neighbour_footprint_barrier``)."""
 
     pos: np.ndarray
     vel: np.ndarray
@@ -251,7 +251,7 @@ def gather_others(obs: Observation, config: ControllerConfig, neighbour_centres:
     if config.footprint_barrier:
         body[robots:] = True
     if config.neighbour_footprint_barrier:
-        body[:robots] = robot_body[:robots] = np.isfinite(theta[:robots])
+        robot_body[:robots] = np.isfinite(theta[:robots])
     D = np.full(len(pos), d_ob)
     D[:robots] = d_nb if neighbour_centres else -np.inf
     coop = np.zeros(len(pos), dtype=bool)
@@ -315,10 +315,13 @@ def turn_room(config: ControllerConfig) -> float:
     return math.hypot(rear, half) - rear
 
 
+@functools.lru_cache(maxsize=16)
 def _outline(front: float, rear: float, half_width: float) -> np.ndarray:
-    """Corners and centre of a footprint rectangle, body frame (5, 2) m."""
-    return np.array([[front, half_width], [front, -half_width], [-rear, half_width],
-                     [-rear, -half_width], [0.0, 0.0]])
+    """Corners and centre of a footprint rectangle, body frame (5, 2) m (read-only)."""
+    out = np.array([[front, half_width], [front, -half_width], [-rear, half_width],
+                    [-rear, -half_width], [0.0, 0.0]])
+    out.flags.writeable = False
+    return out
 
 
 def footprints_distance(
@@ -393,7 +396,7 @@ def backup_barrier(
     dy = me_y[:, None, :] - o_y[None, :, :]
     h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
     # The backup manoeuvre brakes straight, so the headings stay as they are over tau.
-    points = others.body & ~others.robot_body
+    points = others.body
     if points.any():
         rect = np.min(footprint_distance(-dx[:, points], -dy[:, points], theta, config), axis=2)
         h[:, points] = np.minimum(h[:, points], rect - footprint_clearance(config))

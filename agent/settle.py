@@ -47,8 +47,8 @@ class Settler:
     def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool, waiting: bool = False) -> np.ndarray:
         """x̂ (N+1, 4) while settling: on the goal at the task's end (``settle_on_goal``),
         its heading turned to the bearing of its point from the robot at x (4,) while
-        aiming; else x̂ unchanged. ``finished``: the task's reference has
-        ended (the leader's, or for followers that do not hear it, the neighbours stand).
+        aiming; else x̂ unchanged. ``finished``: the task's reference has ended (the
+        leader's, or for followers that do not hear it, the neighbours stand).
         ``waiting``: the reference stands at a passage's hold point: the robot settles on
         the waiting point as on its goal (waiting in turn is not a jam either)."""
         cfg = self.config
@@ -60,15 +60,17 @@ class Settler:
         distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
         to_goal = math.hypot(self.goal[0] - float(x[0]), self.goal[1] - float(x[1]))
         # Latched: a follower's "finished" flickers while its neighbours settle (they move).
-        self.settling = ending and min(distance, to_goal if on_goal else math.inf) <= cfg.settle_radius_m
-        if self.settling and on_goal:
+        near = distance <= cfg.settle_radius_m or (on_goal and to_goal <= cfg.settle_radius_m)
+        self.settling = ending and near
+        anchored = self.settling and on_goal
+        if anchored:
             distance = to_goal
         if not self.settling or distance < cfg.settle_exit_m:
             self.aiming = False
         elif distance > cfg.settle_enter_m:
             self.aiming = True
         out = np.array(xhat, dtype=float, copy=True)
-        if self.settling and on_goal:
+        if anchored:
             out[:, 0], out[:, 1], out[:, 3] = self.goal[0], self.goal[1], 0.0
         if not self.aiming:
             return out

@@ -174,7 +174,7 @@ def _reference_others(obs, config, neighbour_centres=True):
     D = np.concatenate([np.full(len(nb_pos), d_nb if neighbour_centres else -np.inf), np.full(len(op), d_ob)])
     coop = np.concatenate([nb_coop, np.zeros(len(op), dtype=bool)])
     nb_body = np.isfinite(nb_theta) & config.neighbour_footprint_barrier
-    body = np.concatenate([nb_body, np.full(len(op), config.footprint_barrier)])
+    body = np.concatenate([np.zeros(len(nb_theta), dtype=bool), np.full(len(op), config.footprint_barrier)])
     robot_body = np.concatenate([nb_body, np.zeros(len(op), dtype=bool)])
     theta = np.concatenate([np.where(nb_body, nb_theta, 0.0), np.zeros(len(op))])
     vel = np.where(np.isfinite(vel), vel, 0.0)
