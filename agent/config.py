@@ -191,6 +191,23 @@ class ControllerConfig:
     in a formation the neighbours' settling moves the point after the robot has stopped."""
     settle_exit_m: float = 0.02
     """Closer than this to the point, settling gives the formation heading back, m."""
+    yield_to_stuck: bool = True
+    """A robot parked on its goal steps aside for a neighbour that is stuck near it with
+    the parked robot in its straight way to its own goal (agent.yielding)."""
+    yield_stuck_s: float = 3.0
+    """A neighbour counts as stuck after covering less than deadlock_progress_m_s x this
+    over this long, s."""
+    yield_radius_m: float = 1.5
+    """Only neighbours this near the parked robot's goal are yielded to, m."""
+    yield_margin_m: float = 0.25
+    """The yielding robot stands this much beyond the neighbour safety distance from the
+    stuck neighbour's straight way, m."""
+    yield_hysteresis_m: float = 0.1
+    """The yielding robot changes sides of the stuck neighbour's way only once its goal
+    lies this far on the other side, m."""
+    yield_max_s: float = 20.0
+    """One yielding episode lasts at most this long; a jam that outlasts it is not yielded
+    to again for as long, s."""
     plan_max_age_s: float = 0.5
     """A neighbour's published plan older than this is ignored (constant velocity used), s."""
 
@@ -429,6 +446,8 @@ class ControllerConfig:
             problems.append("need 0 < cbf_brake_decel <= -a_min")
         if self.nominal_heading not in ("formation", "mean"):
             problems.append('nominal_heading must be "formation" or "mean"')
+        if self.yield_stuck_s <= 0 or self.yield_max_s <= 0 or self.yield_radius_m < 0 or self.yield_margin_m < 0:
+            problems.append("yield_stuck_s and yield_max_s must be > 0, yield_radius_m and yield_margin_m >= 0")
         if self.settle_tolerance_m <= 0:
             problems.append("settle_tolerance_m must be > 0")
         if self.settle_radius_m > 0 and not 0 < self.settle_exit_m < self.settle_enter_m <= self.settle_radius_m:

@@ -31,6 +31,7 @@ from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
 from agent.settle import Settler
 from agent.slots import FreeSlots
+from agent.yielding import Yielder
 from scenarios.geometry import goal_positions
 from scenarios.model import Scenario
 
@@ -124,6 +125,7 @@ class Controller:
         self.deadlock = DeadlockResolver(config)
         self.settler = Settler(config, goal_positions(scenario).get(robot_id, self.role.waypoints[-1]))
         self.goal_tolerance_m = scenario.goal_tolerance_m
+        self.yielder = Yielder(config, robot_id, goal_positions(scenario), self.goal_tolerance_m, clearances(config)[0])
         # The formation's route (leader start, waypoints), world m: the frame of followers
         # that do not hear the leader (``follower_frame = "path"``).
         self.route = np.array([self.role.start[:2], *self.role.waypoints], dtype=float).reshape(-1, 2)
@@ -168,10 +170,15 @@ class Controller:
         futures = _Futures(valid, t, cfg)
         xhat, reference_now, at_goal_ref = self._nominal(x, valid, futures, t)
         hold = xhat is None
+        aside = None
         if hold:
             xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
         if not hold:
-            xhat = self.settler.aim(x, xhat, at_goal_ref, waiting=self._waiting())
+            parked = self.reference is not None and at_goal_ref and self._near_goal(x)
+            aside = self.yielder.update(t, x, valid, parked)
+            if aside is not None:
+                xhat = np.tile(np.array([aside[0], aside[1], x[2], 0.0]), (N + 1, 1))
+            xhat = self.settler.aim(x, xhat, at_goal_ref or aside is not None, waiting=self._waiting(), goal=aside)
         formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
         clf_now = float(clf_value(x, xhat[0], cfg))
         # Closing the last decimetres is not a jam (agent.settle).
@@ -198,7 +205,7 @@ class Controller:
         states = dynamics.rollout(x, inputs, cfg.dt)
         states[:, 3] = np.clip(states[:, 3], cfg.v_min, cfg.v_max)
 
-        at_goal = at_goal_ref and formation_error <= min(self.goal_tolerance_m, cfg.settle_tolerance_m)
+        at_goal = at_goal_ref and aside is None and formation_error <= min(self.goal_tolerance_m, cfg.settle_tolerance_m)
         status = ControlStatus(
             formation_error_m=formation_error,
             j_clf=_finite(plan.effort),
@@ -323,6 +330,11 @@ class Controller:
             if self.free_slots is not None:
                 xhat = self.free_slots.adjust(xhat)
         return xhat, reference_now, finished
+
+    def _near_goal(self, x: np.ndarray) -> bool:
+        """Within the scenario's goal tolerance of this robot's goal (world m)."""
+        gx, gy = self.settler.goal
+        return math.hypot(float(x[0]) - gx, float(x[1]) - gy) <= self.goal_tolerance_m
 
     def _waiting(self) -> bool:
         """The reference stands at a passage's hold point (the gate keeps it there)."""

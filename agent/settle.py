@@ -44,21 +44,23 @@ class Settler:
         self.aiming = False
         self.settling = False
 
-    def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool, waiting: bool = False) -> np.ndarray:
+    def aim(self, x: np.ndarray, xhat: np.ndarray, finished: bool, waiting: bool = False,
+            goal: np.ndarray | None = None) -> np.ndarray:
         """x̂ (N+1, 4) while settling: on the goal at the task's end (``settle_on_goal``),
         its heading turned to the bearing of its point from the robot at x (4,) while
         aiming; else x̂ unchanged. ``finished``: the task's reference has ended (the
         leader's, or for followers that do not hear it, the neighbours stand).
         ``waiting``: the reference stands at a passage's hold point: the robot settles on
-        the waiting point as on its goal (waiting in turn is not a jam either)."""
+        the waiting point as on its goal (waiting in turn is not a jam either).
+        ``goal``: where to end instead of the task's goal (a yielding robot's point, m)."""
         cfg = self.config
+        gx, gy = self.goal if goal is None else (float(goal[0]), float(goal[1]))
         # Only at the task's end: a formation also stands still before it sets off.
-        at_end = waiting or math.hypot(float(xhat[0, 0]) - self.goal[0],
-                                       float(xhat[0, 1]) - self.goal[1]) <= cfg.settle_goal_radius_m
+        at_end = waiting or math.hypot(float(xhat[0, 0]) - gx, float(xhat[0, 1]) - gy) <= cfg.settle_goal_radius_m
         ending = (finished or waiting or self.settling) and at_end and 0.0 < cfg.settle_radius_m
         on_goal = ending and not waiting and cfg.settle_on_goal
         distance = math.hypot(float(xhat[0, 0] - x[0]), float(xhat[0, 1] - x[1]))
-        to_goal = math.hypot(self.goal[0] - float(x[0]), self.goal[1] - float(x[1]))
+        to_goal = math.hypot(gx - float(x[0]), gy - float(x[1]))
         # Latched: a follower's "finished" flickers while its neighbours settle (they move).
         near = distance <= cfg.settle_radius_m or (on_goal and to_goal <= cfg.settle_radius_m)
         self.settling = ending and near
@@ -71,7 +73,7 @@ class Settler:
             self.aiming = True
         out = np.array(xhat, dtype=float, copy=True)
         if anchored:
-            out[:, 0], out[:, 1], out[:, 3] = self.goal[0], self.goal[1], 0.0
+            out[:, 0], out[:, 1], out[:, 3] = gx, gy, 0.0
         if not self.aiming:
             return out
         bearing = np.arctan2(out[:, 1] - x[1], out[:, 0] - x[0])
