@@ -270,7 +270,8 @@ class LaunchConfig:
     """A whole fleet on this machine in real time (or lockstep). ``dashboard``: the live
     console view; otherwise plain status lines every ``report_every_s``. ``record``: an
     MCAP file of every message; ``plots_dir``: PNGs made from it at the end; ``video``: an
-    MP4 of it made at the end (``swarm render``).
+    MP4 of it made at the end (``swarm render``). ``foxglove_port``: a live Foxglove view
+    on this port (deploy.view).
     ``fleet_file``: every agent takes its controller and settings from this fleet file.
     ``protective_stop``: the simulated drivers' protective stop on. ``kills``, ``chaos``:
     processes to SIGKILL (see :mod:`deploy.chaos`); ``restart``: how crashed agents are
@@ -292,6 +293,7 @@ class LaunchConfig:
     kills: tuple[Kill, ...] = ()
     chaos: Chaos | None = None
     restart: RestartPolicy = RestartPolicy()
+    foxglove_port: int | None = None
 
 
 class LatestStatus:
@@ -333,6 +335,7 @@ def main(config: LaunchConfig, stop=None) -> dict:
     import tempfile
 
     from deploy.recorder import recording
+    from deploy.view import viewing
     from swarmlink.messages import AgentStatus
 
     stop = stop or threading.Event()
@@ -351,7 +354,8 @@ def main(config: LaunchConfig, stop=None) -> dict:
         with FleetRun(spec, "launch", config.kills, config.chaos) as run:
             _log_model(run.scenario, config.controller)
             run.session.subscribe(run.session.keys.all_agents("status"), AgentStatus, status.on_agent)
-            with recording(run.session, config.record, run.scenario):
+            with recording(run.session, config.record, run.scenario), \
+                    viewing(run.session, config.foxglove_port, run.scenario):
                 with _view(config, run, status) as on_poll:
                     outcome = run.run(config.wall_timeout_s, stop=stop, on_poll=on_poll)
         results = run.results()

@@ -6,6 +6,11 @@ so the standard ``mcap`` reader and Foxglove open the file without our code. Liv
 changes (who joined or left) are written as ``swarm.Liveliness`` messages on the member's
 ``alive/<role>/<id>`` key.
 
+Beside them, the same file holds the fleet as Foxglove's standard messages
+(:mod:`deploy.scene`: ``/scene``, ``/tf``, ``/<id>/scan`` in protobuf, ``/<id>/status``
+in JSON), so a recording opened in Foxglove with the shipped layout replays in 3D; our
+readers skip those channels.
+
 Times: ``log_time`` is the recorder's wall clock when the sample arrived (ns since the
 Unix epoch); ``publish_time`` is the sender's wall stamp from the envelope (ns);
 ``sequence`` is the publisher's sequence number (low 32 bits). The simulation clock of a
@@ -39,8 +44,9 @@ from mcap.reader import make_reader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
+from deploy.scene import FOXGLOVE_TYPES, STATUS_SCHEMA, STATUS_SCHEMA_NAME, Emitted, SceneStream, schema_of
 from swarmlink import Keys, LinkConfig, Received, Session
-from swarmlink.lifecycle import stopping_on_signals
+from swarmlink.lifecycle import stopping_on_signals, wait_for_stop
 from swarmlink.messages import (
     AgentState, AgentStatus, Command, ContactEvent, Plan, RobotState, Scan, Tick, WorldStatus,
 )
@@ -209,6 +215,8 @@ class Recorder:
         self._writer: Writer | None = None
         self._schema_ids: dict[type, int] = {}
         self._channels: dict[str, int] = {}
+        self._scene = SceneStream(scenario)
+        self.foxglove_counts: Counter[str] = Counter()  # Foxglove messages written, by schema name
         self._lock = threading.Lock()
         try:
             self._start()
@@ -234,6 +242,11 @@ class Recorder:
                 encoding=SchemaEncoding.JSONSchema,
                 data=json.dumps(json_schema(message_type)).encode(),
             )
+        for message_type in FOXGLOVE_TYPES:
+            name, encoding, data = schema_of(message_type)
+            self._schema_ids[message_type] = self._writer.register_schema(name=name, encoding=encoding, data=data)
+        self._schema_ids[dict] = self._writer.register_schema(
+            name=STATUS_SCHEMA_NAME, encoding=SchemaEncoding.JSONSchema, data=json.dumps(STATUS_SCHEMA).encode())
         self._writer.add_metadata(METADATA_NAME, self._metadata_record())
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -338,6 +351,22 @@ class Recorder:
             publish_time=pending.publish_time_ns, sequence=pending.sequence,
         )
         self.counts[pending.message_type.SCHEMA] += 1
+        for emitted in self._scene.feed(pending.message, pending.log_time_ns):
+            self._write_foxglove(emitted)
+
+    def _write_foxglove(self, emitted: Emitted) -> None:
+        """One of deploy.scene's Foxglove messages, beside the raw ones (protobuf, or JSON
+        for the status series)."""
+        kind = type(emitted.message)
+        channel = self._channels.get(emitted.topic)
+        if channel is None:
+            encoding = MessageEncoding.JSON if kind is dict else MessageEncoding.Protobuf
+            channel = self._channels[emitted.topic] = self._writer.register_channel(
+                topic=emitted.topic, message_encoding=encoding, schema_id=self._schema_ids[kind])
+        data = json.dumps(emitted.message).encode() if kind is dict else emitted.message.encode()
+        self._writer.add_message(channel_id=channel, log_time=emitted.time_ns, data=data,
+                                 publish_time=emitted.time_ns)
+        self.foxglove_counts[STATUS_SCHEMA_NAME if kind is dict else kind.get_schema().name] += 1
 
 
 @contextlib.contextmanager
@@ -363,17 +392,9 @@ def main(
     until ``stop_event`` is set, Ctrl-C or SIGTERM). Returns 0; the file is finished
     (summary and index written) in every one of those cases."""
     stop_event = stop_event or threading.Event()
-    end = None if duration_s is None else time.monotonic() + duration_s
     with stopping_on_signals(stop_event, (signal.SIGTERM,)), Session(link_config, name="recorder") as session:
         with Recorder(session, output, scenario=scenario, metadata=metadata):
-            try:
-                while not stop_event.is_set():
-                    remaining = 0.2 if end is None else min(0.2, end - time.monotonic())
-                    if remaining <= 0:
-                        break
-                    stop_event.wait(remaining)
-            except KeyboardInterrupt:  # Ctrl-C is the normal way to stop a recording
-                log.info("stopping the recording")
+            wait_for_stop(stop_event, duration_s, "the recording")
     return 0
 
 

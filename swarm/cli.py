@@ -14,6 +14,8 @@ from typing import Callable, Sequence
 from agent.filters import FILTER_NAMES
 from scenarios.model import ROBOT_TYPES, RobotSpec, default_of
 
+DEFAULT_FOXGLOVE_PORT = 8765  # deploy.view.DEFAULT_PORT, not imported here: the SDK loads slowly
+
 log = logging.getLogger("swarm")
 
 
@@ -338,6 +340,7 @@ def _launch_config(args: argparse.Namespace, scenario, out: Path | None, fleet_f
         fleet_file=fleet_file,
         **chaos_from(args),
         protective_stop=args.protective_stop,
+        foxglove_port=args.foxglove,
     )
 
 
@@ -416,6 +419,8 @@ def _add_launch_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", type=Path, metavar="OUT.mcap", help="record every message to MCAP")
     parser.add_argument("--out", type=Path, metavar="DIR", help="recording, plots and logs go here")
     parser.add_argument("--video", action="store_true", help="an MP4 of the recording at the end (swarm render)")
+    parser.add_argument("--foxglove", nargs="?", type=int, const=DEFAULT_FOXGLOVE_PORT, metavar="PORT",
+                        help=f"a live Foxglove view on ws://127.0.0.1:PORT (default {DEFAULT_FOXGLOVE_PORT})")
     add_chaos_flags(parser)
     add_protective_stop_flag(parser)
 
@@ -513,6 +518,13 @@ def _render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view(args: argparse.Namespace) -> int:
+    from deploy.view import main
+
+    scenario = load_scenario_from(args) if args.scenario else None
+    return main(link_config_from(args), args.port, args.host, scenario, args.duration)
+
+
 def _add_tool_verbs(sub: argparse._SubParsersAction) -> None:
     dash = sub.add_parser("dash", help="console dashboard of a running fleet")
     dash.add_argument("--refresh", type=float, default=5.0, metavar="HZ")
@@ -523,6 +535,16 @@ def _add_tool_verbs(sub: argparse._SubParsersAction) -> None:
     dash.add_argument("--scenario", metavar="SPEC", help="scenario whose map gives obstacle distances")
     add_connection_flags(dash)
     dash.set_defaults(run=_dash)
+
+    view = sub.add_parser("view", help="a live 3D view of a running fleet in Foxglove (WebSocket server)")
+    view.add_argument("--port", type=int, default=DEFAULT_FOXGLOVE_PORT, help="0: any free port")
+    view.add_argument("--host", default="127.0.0.1", help="the address to serve on")
+    view.add_argument("--duration", type=float, metavar="S", help="exit after S seconds")
+    view.add_argument("--scenario", metavar="SPEC", help="draw this scenario's world, goals and safety rings")
+    view.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE")
+    view.add_argument("--seed", type=int)
+    add_connection_flags(view)
+    view.set_defaults(run=_view)
 
     record = sub.add_parser("record", help="record every fleet message to MCAP")
     record.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.mcap")

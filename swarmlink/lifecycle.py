@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import signal
 import threading
+import time
 from typing import Iterator
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -39,3 +41,17 @@ def stopping_on_signals(stop: threading.Event, signals: tuple[int, ...] = STOP_S
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def wait_for_stop(stop: threading.Event, duration_s: float | None = None, what: str = "") -> None:
+    """Block until ``stop`` is set, ``duration_s`` s have passed (None: no limit) or Ctrl-C
+    (the normal way to end a foreground tool: logged as stopping ``what``)."""
+    end = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not stop.is_set():
+            remaining = 0.2 if end is None else min(0.2, end - time.monotonic())
+            if remaining <= 0:
+                return
+            stop.wait(remaining)
+    except KeyboardInterrupt:
+        logging.getLogger(__name__).info("stopping %s", what or "on Ctrl-C")

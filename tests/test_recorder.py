@@ -25,6 +25,8 @@ from link_worker import SAMPLES
 from swarmlink import Keys, loopback
 from swarmlink.messages import MESSAGE_TYPES, AgentState, Command, Plan, RobotState
 
+FOXGLOVE_SCHEMAS = {"foxglove.SceneUpdate", "foxglove.FrameTransforms", "foxglove.LaserScan", "swarm.StatusSeries"}
+
 REPO = Path(__file__).resolve().parents[1]
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -125,10 +127,13 @@ def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
     with open(path, "rb") as stream:
         reader = make_reader(stream)
         summary = reader.get_summary()
-        schemas = {s.name: s for s in summary.schemas.values()}
+        # Beside the raw channels, the Foxglove ones (deploy.scene; tests/test_foxglove.py).
+        foxglove_ids = {i for i, s in summary.schemas.items() if s.name in FOXGLOVE_SCHEMAS}
+        assert {summary.schemas[i].name for i in foxglove_ids} == FOXGLOVE_SCHEMAS
+        schemas = {s.name: s for i, s in summary.schemas.items() if i not in foxglove_ids}
         assert set(schemas) == {t.SCHEMA for t in RECORDED_TYPES}
         assert all(s.encoding == "jsonschema" for s in schemas.values())
-        channels = {c.topic: c for c in summary.channels.values()}
+        channels = {c.topic: c for c in summary.channels.values() if c.schema_id not in foxglove_ids}
         assert all(c.message_encoding == "json" for c in channels.values())
         for robot in ("r1", "r3"):
             for kind, topics in (("robots", ("state", "scan", "cmd")), ("agents", ("state", "plan", "status"))):
@@ -140,10 +145,13 @@ def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
         assert by_schema == {t.SCHEMA for t in RECORDED_TYPES}  # every type was heard and written
 
         counts: Counter[str] = Counter()
-        validators = {sid: jsonschema.Draft202012Validator(json.loads(s.data)) for sid, s in summary.schemas.items()}
+        validators = {sid: jsonschema.Draft202012Validator(json.loads(s.data)) for sid, s in summary.schemas.items()
+                      if sid not in foxglove_ids}
         last_log_time = 0
         liveliness = []
         for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if schema.id in foxglove_ids:
+                continue
             body = json.loads(message.data)
             validators[schema.id].validate(body)
             assert message.log_time >= last_log_time
@@ -153,7 +161,10 @@ def test_recording_of_a_fleet_reads_back(workers, port, fleet, tmp_path):
                 liveliness.append((body["role"], body["member_id"], body["alive"]))
             elif "robot_id" in body:
                 assert f"/{body['robot_id']}/" in channel.topic  # each message on its own robot's key
-        assert sum(counts.values()) == summary.statistics.message_count
+        foxglove_messages = sum(n for cid, n in summary.statistics.channel_message_counts.items()
+                                if summary.channels[cid].schema_id in foxglove_ids)
+        assert foxglove_messages > 0
+        assert sum(counts.values()) + foxglove_messages == summary.statistics.message_count
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert metadata["swarm"]["fleet"] == fleet and metadata["swarm"]["scenario"] == "corridor"
     # 2 s of a 50 Hz stream and 10 Hz streams; generous floors for a loaded machine.
@@ -188,7 +199,7 @@ def test_sigterm_finishes_a_valid_file(port, fleet, tmp_path):
             proc.wait()
     with open(path, "rb") as stream:
         summary = make_reader(stream).get_summary()
-    assert summary is not None and len(summary.schemas) == len(RECORDED_TYPES)
+    assert summary is not None and len(summary.schemas) == len(RECORDED_TYPES) + len(FOXGLOVE_SCHEMAS)
 
 
 def test_stop_event_finishes_a_valid_file(port, fleet, tmp_path):
@@ -202,4 +213,4 @@ def test_stop_event_finishes_a_valid_file(port, fleet, tmp_path):
         timer.cancel()
     with open(path, "rb") as stream:
         summary = make_reader(stream).get_summary()
-    assert {s.name for s in summary.schemas.values()} == {t.SCHEMA for t in RECORDED_TYPES}
+    assert {s.name for s in summary.schemas.values()} == {t.SCHEMA for t in RECORDED_TYPES} | FOXGLOVE_SCHEMAS
