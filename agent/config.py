@@ -275,6 +275,12 @@ class ControllerConfig:
     cbf_lookahead_s: float = 2.0
     """Prediction time of the backup barrier (robot braking, obstacles moving), s;
     at least v_max / cbf_brake_decel so the robot's whole stop is covered."""
+    turn_sweep_accel_rad_s2: float = 2.5
+    """The robot's yaw slew (the locomotion's CommandLimits.accel_wz), rad/s^2: the
+    footprint barriers take the turn a robot still makes while its yaw rate slews to
+    zero during the backup manoeuvre, omega|omega|/(2 x this) (0.45 rad from 1.5 rad/s),
+    with the robot's yaw rate followed by this slew from the commands (0: the heading is
+    held, the robot taken to stop turning at once)."""
     cbf_neighbour_braking: bool = False
     """Backup barrier: assume neighbouring robots brake too (True) or keep their velocity
     (False). Braking neighbours are less conservative head-on but make cyclic jams
@@ -430,6 +436,8 @@ class ControllerConfig:
             problems.append("need a_min < 0 < a_max")
         if self.omega_max <= 0:
             problems.append("omega_max must be > 0")
+        if self.turn_sweep_accel_rad_s2 < 0:
+            problems.append("turn_sweep_accel_rad_s2 must be >= 0")
         if self.yaw_accel_max < 0:
             problems.append("yaw_accel_max must be >= 0")
         if not 0 <= self.speed_feedback_gain <= 1:

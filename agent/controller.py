@@ -136,6 +136,9 @@ class Controller:
         # The last command (forward speed m/s, yaw rate rad/s): what the locomotion tracks.
         self._v_cmd: float | None = None
         self._w_cmd: float | None = None
+        # The robot's yaw rate, followed from the commands at its slew (rad/s; the filter's
+        # turn sweep, agent.safety.turn_sweep).
+        self._w_robot = 0.0
 
     # --- the step ------------------------------------------------------------------------------
     def step(
@@ -201,6 +204,7 @@ class Controller:
         u = np.array([u[0], float(np.clip(u[1], lo[1], hi[1]))])
         forward_speed, yaw_rate = self._command(x, u)
         self._v_cmd, self._w_cmd = forward_speed, yaw_rate
+        self._w_robot = self._slewed_yaw_rate(yaw_rate)
         inputs = np.vstack([u[None, :], plan.inputs[1:]])
         states = dynamics.rollout(x, inputs, cfg.dt)
         states[:, 3] = np.clip(states[:, 3], cfg.v_min, cfg.v_max)
@@ -413,6 +417,7 @@ class Controller:
             obstacle_points=points,
             obstacle_velocities=velocities,
             yaw_rate_command=self._w_cmd,
+            yaw_rate=self._w_robot,
         )
 
     def _command(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
@@ -422,9 +427,18 @@ class Controller:
         w_cmd = float(np.clip(u[1], -cfg.omega_max, cfg.omega_max))
         return _finite(v_cmd), _finite(w_cmd)
 
+    def _slewed_yaw_rate(self, command: float) -> float:
+        """The robot's yaw rate one tick after ``command`` (rad/s), slewing at
+        ``turn_sweep_accel_rad_s2`` (the locomotion's own yaw slew)."""
+        step = self.config.turn_sweep_accel_rad_s2 * self.config.dt
+        if step <= 0:
+            return command
+        return self._w_robot + min(max(command - self._w_robot, -step), step)
+
     def _stop_output(self, reason: str, t0: float) -> ControlOutput:
         log.warning("controller %s: %s; commanding a stop", self.robot_id, reason)
         self._v_cmd, self._w_cmd = 0.0, 0.0
+        self._w_robot = self._slewed_yaw_rate(0.0)
         status = ControlStatus(
             formation_error_m=0.0,
             j_clf=0.0,

@@ -54,6 +54,9 @@ class Observation:
     # The yaw rate commanded last tick, rad/s (None: unknown). The robot slews its yaw
     # rate at ``yaw_accel_max``, so the filter may only pick omega within that of it.
     yaw_rate_command: float | None = None
+    # The robot's yaw rate now, rad/s (the controller follows it from its commands with
+    # the robot's slew, ``turn_sweep_accel_rad_s2``); None: unknown, no turn sweep.
+    yaw_rate: float | None = None
 
 
 @dataclass(frozen=True)
@@ -367,8 +370,20 @@ def _tau(lookahead_s: float, samples: int) -> np.ndarray:
     return np.linspace(0.0, lookahead_s, samples)
 
 
+_SWEEP_FRACTIONS = (0.0, 0.5, 1.0)
+
+
+def turn_sweep(omega: np.ndarray, config: ControllerConfig) -> np.ndarray:
+    """The heading change (rad) a robot turning at ``omega`` (rad/s) still makes while its
+    yaw rate slews to zero at ``turn_sweep_accel_rad_s2``: omega|omega| / (2 alpha)."""
+    alpha = config.turn_sweep_accel_rad_s2
+    omega = np.asarray(omega, dtype=float)
+    return omega * np.abs(omega) / (2.0 * alpha) if alpha > 0 else np.zeros_like(omega)
+
+
 def backup_barrier(
-    p: np.ndarray, theta: np.ndarray, v: np.ndarray, others: Others, elapsed: float, config: ControllerConfig
+    p: np.ndarray, theta: np.ndarray, v: np.ndarray, others: Others, elapsed: float, config: ControllerConfig,
+    omega: np.ndarray | None = None,
 ) -> np.ndarray:
     """h (C, N) for C robot states (p (C,2), theta (C,), v (C,)) against N others.
 
@@ -377,6 +392,10 @@ def backup_barrier(
     heading (its backup manoeuvre); others keep their velocity, except cooperating robots
     when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far
     the others have moved since the observation (0 now, dt for the next step).
+    ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint is then
+    also checked at the headings it sweeps while that rate slews to zero (``turn_sweep``:
+    at the start, half way and the end, at every braking position, which is
+    conservative). None: the heading is held.
     """
     b = config.cbf_brake_decel
     tau = _tau(config.cbf_lookahead_s, config.cbf_samples)  # (K,)
@@ -395,14 +414,21 @@ def backup_barrier(
     dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
     dy = me_y[:, None, :] - o_y[None, :, :]
     h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
-    # The backup manoeuvre brakes straight, so the headings stay as they are over tau.
+    # The backup manoeuvre brakes straight: the heading holds, or turns on by the sweep.
+    headings = [theta]
+    if omega is not None:
+        sweep = turn_sweep(omega, config)
+        if np.any(sweep != 0.0):
+            headings = [theta + f * sweep for f in _SWEEP_FRACTIONS]
     points = others.body
     if points.any():
-        rect = np.min(footprint_distance(-dx[:, points], -dy[:, points], theta, config), axis=2)
+        rect = np.min([np.min(footprint_distance(-dx[:, points], -dy[:, points], th, config), axis=2)
+                       for th in headings], axis=0)
         h[:, points] = np.minimum(h[:, points], rect - footprint_clearance(config))
     robots = others.robot_body
     if robots.any():
-        rects = np.min(footprints_distance(dx[:, robots], dy[:, robots], theta, others.theta[robots], config), axis=2)
+        rects = np.min([np.min(footprints_distance(dx[:, robots], dy[:, robots], th, others.theta[robots], config),
+                               axis=2) for th in headings], axis=0)
         h[:, robots] = np.minimum(h[:, robots], rects - footprint_clearance(config))
     return h
 
@@ -414,20 +440,28 @@ def barrier_now(
     (``neighbour_centres``: see ``gather_others``)."""
     state = np.asarray(obs.state, dtype=float)
     others = gather_others(obs, config, neighbour_centres)
-    h = backup_barrier(state[None, :2], state[2:3], state[3:4], others, 0.0, config)[0]
+    omega = None if obs.yaw_rate is None else np.array([float(obs.yaw_rate)])
+    h = backup_barrier(state[None, :2], state[2:3], state[3:4], others, 0.0, config, omega)[0]
     return h, others
 
 
-def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: ControllerConfig) -> np.ndarray:
+def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: ControllerConfig,
+                 yaw_rate: float | None = None) -> np.ndarray:
     """h after one step dt (C, N) for candidate inputs (C, 2), the robot moving with the
-    planning model (agent.dynamics.step) under the held input."""
+    planning model (agent.dynamics.step) under the held input. ``yaw_rate``: the robot's
+    yaw rate now (rad/s); the backup then starts from the rate the robot reaches towards
+    omega in one step at its slew (``turn_sweep``). None: no sweep."""
     dt = config.dt
     a, w = inputs[:, 0], inputs[:, 1]
+    omega = None
+    if yaw_rate is not None and config.turn_sweep_accel_rad_s2 > 0:
+        step = config.turn_sweep_accel_rad_s2 * dt
+        omega = np.clip(w, yaw_rate - step, yaw_rate + step)
     theta_mid = state[2] + 0.5 * dt * w
     v_next = state[3] + dt * a
     step_len = dt * 0.5 * (state[3] + v_next)
     p_next = np.stack([state[0] + step_len * np.cos(theta_mid), state[1] + step_len * np.sin(theta_mid)], axis=1)
-    return backup_barrier(p_next, state[2] + dt * w, v_next, others, dt, config)
+    return backup_barrier(p_next, state[2] + dt * w, v_next, others, dt, config, omega)
 
 
 def _neutral_h(config: ControllerConfig) -> float:
@@ -512,7 +546,7 @@ class AnalyticFilter(SafetyFilter):
         solved, verified = True, False
         for _ in range(cfg.filter_iterations):
             cand = np.vstack([u, u + self._EPS])
-            hn = barrier_next(state, cand, others, cfg)
+            hn = barrier_next(state, cand, others, cfg, obs.yaw_rate)
             margin = hn[0] - target
             if np.all(margin >= -tol):
                 verified = True
@@ -527,10 +561,10 @@ class AnalyticFilter(SafetyFilter):
                 break
             u = u_new
         if solved and not verified:
-            margin = barrier_next(state, u[None, :], others, cfg)[0] - target
+            margin = barrier_next(state, u[None, :], others, cfg, obs.yaw_rate)[0] - target
         braking = not solved or bool(np.any(margin < -tol))
         if braking:
-            u = self._least_violating_brake(state, u_box, others, target, lo, hi)
+            u = self._least_violating_brake(state, u_box, others, target, lo, hi, obs.yaw_rate)
         changed = float(np.linalg.norm(u - u_box)) > 1e-9
         return FilterResult(
             u=u,
@@ -541,7 +575,8 @@ class AnalyticFilter(SafetyFilter):
         )
 
     def _least_violating_brake(
-        self, state: np.ndarray, u_box: np.ndarray, others: Others, target: np.ndarray, lo: np.ndarray, hi: np.ndarray
+        self, state: np.ndarray, u_box: np.ndarray, others: Others, target: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+        yaw_rate: float | None = None,
     ) -> np.ndarray:
         """Fallback input: strongest allowed deceleration, steering as û asks, straight, or
         hard left/right, whichever keeps the worst barrier margin largest (û's steering,
@@ -557,7 +592,7 @@ class AnalyticFilter(SafetyFilter):
             ]
         )
         cand = np.clip(cand, lo, hi)
-        worst = np.min(barrier_next(state, cand, others, self.config) - target[None, :], axis=1)
+        worst = np.min(barrier_next(state, cand, others, self.config, yaw_rate) - target[None, :], axis=1)
         best = int(np.argmax(worst))
         tie = self.config.filter_tie_m
         if worst[0] >= worst[best] - tie:

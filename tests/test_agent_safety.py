@@ -247,3 +247,41 @@ def test_footprints_distance_is_the_gap_between_the_two_rectangles():
     assert checked > 100
     nose_to_tail = footprints_distance(np.array([[[-0.8]]]), np.zeros((1, 1, 1)), np.zeros(1), np.zeros(1), cfg)
     assert nose_to_tail[0, 0, 0] == pytest.approx(0.8 - 0.25 - room - 0.40)
+
+
+def _turn_past(point, config, steps=40):
+    """A robot standing at the origin (heading 0) asked to turn right at full rate past an
+    obstacle point, its yaw rate slewing at the locomotion's 2.5 rad/s^2 towards each
+    filtered command: the closest its footprint comes to the point (m)."""
+    from agent.safety import AnalyticFilter, footprint_distance
+
+    filt, theta, w_robot, w_cmd, closest = AnalyticFilter(config), 0.0, 0.0, 0.0, np.inf
+    step = 2.5 * config.dt
+    for _ in range(steps):
+        obs = Observation(np.array([0.0, 0.0, theta, 0.0]), np.zeros((0, 4)), np.zeros((0, 2)),
+                          np.array([point]), np.zeros((1, 2)), yaw_rate_command=w_cmd,
+                          yaw_rate=w_robot if config.turn_sweep_accel_rad_s2 > 0 else None)
+        w_cmd = float(filt.filter(obs, np.array([0.0, -config.omega_max])).u[1])
+        w_robot += min(max(w_cmd - w_robot, -step), step)
+        theta += w_robot * config.dt
+        d = footprint_distance(np.array([[[point[0]]]]), np.array([[[point[1]]]]), np.array([theta]), config)
+        closest = min(closest, float(d[0, 0, 0]))
+    return closest
+
+
+def test_the_footprint_barrier_takes_the_turn_the_robot_makes_while_its_yaw_rate_slews_down():
+    # A point 0.5 m to the left: turning right swings the rear into it. The robot cannot
+    # stop turning at once, so a barrier that holds the heading lets it in past the margin.
+    from agent.safety import footprint_clearance
+
+    config = ControllerConfig()
+    assert _turn_past((0.0, 0.5), config) >= footprint_clearance(config) - 1e-6
+    assert _turn_past((0.0, 0.5), config.replace(turn_sweep_accel_rad_s2=0.0)) < footprint_clearance(config) - 0.005
+
+
+def test_the_turn_sweep_is_the_heading_turned_while_slewing_to_zero():
+    from agent.safety import turn_sweep
+
+    config = ControllerConfig()
+    np.testing.assert_allclose(turn_sweep(np.array([1.5, -1.0, 0.0]), config), [0.45, -0.2, 0.0])
+    assert turn_sweep(np.array([1.5]), config.replace(turn_sweep_accel_rad_s2=0.0))[0] == 0.0
