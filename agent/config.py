@@ -275,12 +275,15 @@ class ControllerConfig:
     cbf_lookahead_s: float = 2.0
     """Prediction time of the backup barrier (robot braking, obstacles moving), s;
     at least v_max / cbf_brake_decel so the robot's whole stop is covered."""
-    turn_sweep_accel_rad_s2: float = 2.5
-    """The robot's yaw slew (the locomotion's CommandLimits.accel_wz), rad/s^2: the
-    footprint barriers take the turn a robot still makes while its yaw rate slews to
-    zero during the backup manoeuvre, omega|omega|/(2 x this) (0.45 rad from 1.5 rad/s),
-    with the robot's yaw rate followed by this slew from the commands (0: the heading is
-    held, the robot taken to stop turning at once)."""
+    turn_sweep_accel_rad_s2: float = 0.0
+    """When > 0, the robot's yaw slew (the locomotion's CommandLimits.accel_wz = 2.5),
+    rad/s^2: the footprint barriers take the turn a robot still makes while its yaw rate
+    slews to zero during the backup manoeuvre, omega|omega|/(2 x this) (0.45 rad from
+    1.5 rad/s at 2.5), with the robot's yaw rate followed by this slew from the commands.
+    0 (default): the heading is held, the robot taken to stop turning at once. At 2.5 the
+    standard suite's obstacle fields kept their bodies 0.15 m or more from obstacles
+    (0.04 m without), but the XG Black field at seed 3 jammed with 3 contacts (README,
+    "The controller, as built")."""
     cbf_neighbour_braking: bool = False
     """Backup barrier: assume neighbouring robots brake too (True) or keep their velocity
     (False). Braking neighbours are less conservative head-on but make cyclic jams

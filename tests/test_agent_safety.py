@@ -274,7 +274,7 @@ def test_the_footprint_barrier_takes_the_turn_the_robot_makes_while_its_yaw_rate
     # stop turning at once, so a barrier that holds the heading lets it in past the margin.
     from agent.safety import footprint_clearance
 
-    config = ControllerConfig()
+    config = ControllerConfig(turn_sweep_accel_rad_s2=2.5)  # the locomotion's yaw slew
     assert _turn_past((0.0, 0.5), config) >= footprint_clearance(config) - 1e-6
     assert _turn_past((0.0, 0.5), config.replace(turn_sweep_accel_rad_s2=0.0)) < footprint_clearance(config) - 0.005
 
@@ -282,6 +282,6 @@ def test_the_footprint_barrier_takes_the_turn_the_robot_makes_while_its_yaw_rate
 def test_the_turn_sweep_is_the_heading_turned_while_slewing_to_zero():
     from agent.safety import turn_sweep
 
-    config = ControllerConfig()
+    config = ControllerConfig(turn_sweep_accel_rad_s2=2.5)
     np.testing.assert_allclose(turn_sweep(np.array([1.5, -1.0, 0.0]), config), [0.45, -0.2, 0.0])
     assert turn_sweep(np.array([1.5]), config.replace(turn_sweep_accel_rad_s2=0.0))[0] == 0.0
