@@ -181,7 +181,8 @@ def test_a_live_launch_streams_the_fleet_to_a_foxglove_client(tmp_path):
             assert math.hypot(body.x - x0, body.y - y0) < 10.0 and abs(body.z - 0.15) < 1e-6
         assert any(t.endswith("/scan") for t in topics) or any(t.endswith("/status") for t in topics)
     finally:
-        os.killpg(launch.pid, signal.SIGINT)
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGINT)
         try:
             launch.wait(timeout=60)
         except subprocess.TimeoutExpired:
