@@ -123,9 +123,10 @@ class Controller:
         self.mpc = MpcClf(config)
         self.filter = make_filter(config.safety_filter, config)
         self.deadlock = DeadlockResolver(config)
-        self.settler = Settler(config, goal_positions(scenario).get(robot_id, self.role.waypoints[-1]))
+        goals = goal_positions(scenario)
+        self.settler = Settler(config, goals.get(robot_id, self.role.waypoints[-1]))
         self.goal_tolerance_m = scenario.goal_tolerance_m
-        self.yielder = Yielder(config, robot_id, goal_positions(scenario), self.goal_tolerance_m, clearances(config)[0])
+        self.yielder = Yielder(config, robot_id, goals, self.goal_tolerance_m, clearances(config)[0])
         # The formation's route (leader start, waypoints), world m: the frame of followers
         # that do not hear the leader (``follower_frame = "path"``).
         self.route = np.array([self.role.start[:2], *self.role.waypoints], dtype=float).reshape(-1, 2)
@@ -175,12 +176,12 @@ class Controller:
         hold = xhat is None
         aside = None
         if hold:
-            xhat = np.tile(np.array([x[0], x[1], x[2], 0.0]), (N + 1, 1))
+            xhat = _standing(x[0], x[1], x[2], N)
         if not hold:
             parked = self.reference is not None and at_goal_ref and self._near_goal(x)
             aside = self.yielder.update(t, x, valid, parked)
             if aside is not None:
-                xhat = np.tile(np.array([aside[0], aside[1], x[2], 0.0]), (N + 1, 1))
+                xhat = _standing(aside[0], aside[1], x[2], N)
             xhat = self.settler.aim(x, xhat, at_goal_ref or aside is not None, waiting=self._waiting(), goal=aside)
         formation_error = float(np.linalg.norm(x[:2] - xhat[0, :2]))
         clf_now = float(clf_value(x, xhat[0], cfg))
@@ -504,6 +505,11 @@ def _within(dx: float, dy: float, radius: float) -> bool:
     if abs(dist - radius) <= 1e-9 * radius:
         dist = float(np.linalg.norm(np.array([dx, dy])))
     return dist <= radius
+
+
+def _standing(px: float, py: float, heading: float, horizon: int) -> np.ndarray:
+    """A nominal state standing at (px, py) m with ``heading`` rad, over the horizon (N+1, 4)."""
+    return np.tile(np.array([px, py, heading, 0.0]), (horizon + 1, 1))
 
 
 def _finite(value: float, default: float = 0.0) -> float:

@@ -217,6 +217,7 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._scene = SceneStream(scenario)
         self.foxglove_counts: Counter[str] = Counter()  # Foxglove messages written, by schema name
+        self._foxglove_names: dict[type, str] = {dict: STATUS_SCHEMA_NAME}
         self._lock = threading.Lock()
         try:
             self._start()
@@ -245,6 +246,7 @@ class Recorder:
         for message_type in FOXGLOVE_TYPES:
             name, encoding, data = schema_of(message_type)
             self._schema_ids[message_type] = self._writer.register_schema(name=name, encoding=encoding, data=data)
+            self._foxglove_names[message_type] = name
         self._schema_ids[dict] = self._writer.register_schema(
             name=STATUS_SCHEMA_NAME, encoding=SchemaEncoding.JSONSchema, data=json.dumps(STATUS_SCHEMA).encode())
         self._writer.add_metadata(METADATA_NAME, self._metadata_record())
@@ -366,7 +368,7 @@ class Recorder:
         data = json.dumps(emitted.message).encode() if kind is dict else emitted.message.encode()
         self._writer.add_message(channel_id=channel, log_time=emitted.time_ns, data=data,
                                  publish_time=emitted.time_ns)
-        self.foxglove_counts[STATUS_SCHEMA_NAME if kind is dict else kind.get_schema().name] += 1
+        self.foxglove_counts[self._foxglove_names[kind]] += 1
 
 
 @contextlib.contextmanager

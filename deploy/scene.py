@@ -20,6 +20,7 @@ recording's raw and Foxglove channels share one timeline.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -85,9 +86,11 @@ def _entity(entity_id: str, time_ns: int, frame: str = WORLD_FRAME, **primitives
     return fm.SceneEntity(timestamp=_timestamp(time_ns), frame_id=frame, id=entity_id, **primitives)
 
 
-def _ring(radius: float, z: float) -> list[fm.Point3]:
-    return [fm.Point3(x=radius * math.cos(a), y=radius * math.sin(a), z=z)
-            for a in (2 * math.pi * k / _RING_SEGMENTS for k in range(_RING_SEGMENTS + 1))]
+@functools.lru_cache(maxsize=4)
+def _ring(radius: float, z: float) -> tuple[fm.Point3, ...]:
+    """A closed circle about the origin (the same for every robot: computed once)."""
+    return tuple(fm.Point3(x=radius * math.cos(a), y=radius * math.sin(a), z=z)
+                 for a in (2 * math.pi * k / _RING_SEGMENTS for k in range(_RING_SEGMENTS + 1)))
 
 
 @dataclass(frozen=True)
@@ -178,7 +181,7 @@ class SceneStream:
         lines = []
         if self.scenario is not None:
             ring = fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, pose=_pose(px, py), thickness=0.02,
-                                    points=_ring(self.scenario.safety_distance_m / 2, 0.02), color=_RING_COLOUR)
+                                    points=list(_ring(self.scenario.safety_distance_m / 2, 0.02)), color=_RING_COLOUR)
             lines.append(ring)
         return _entity(f"robot/{state.robot_id}", time_ns, cubes=[body], texts=[label], lines=lines,
                        metadata=[fm.KeyValuePair(key="mode", value=state.mode)])
