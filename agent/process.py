@@ -7,7 +7,9 @@ Inputs: its robot's ``robots/<id>/state`` and ``/scan``, every other agent's
 Lockstep (evaluation): on ``world/tick`` k it publishes its state for tick k, waits
 (bounded) for the other live agents' tick-k states, computes and answers with the
 command for tick k. Real time: it runs every ``dt`` on its own clock with the newest data.
-When its robot's state is older than ``state_deadline_s`` it commands a stop and says so.
+When its robot's state is older than ``state_deadline_s``, or its driver reports it as
+unreliable (``ERROR_DRIVER``: e.g. a ROS robot's odometry went stale), it commands a stop
+and says so.
 
 Faults it tolerates:
 - A neighbour whose data stops (its agent died, or a partition) is still physically
@@ -42,7 +44,7 @@ from agent.perception import Obstacles, ObstacleTracker, PoseHistory
 from scenarios.geometry import static_obstacles
 from scenarios.model import Scenario
 from swarmlink import COMMAND, EVENT, STATE, LinkConfig, Received, Session
-from swarmlink.messages import AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
+from swarmlink.messages import ERROR_DRIVER, AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
 from swarmlink.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
@@ -214,6 +216,8 @@ class Agent:
     def _own_state(self) -> Received[RobotState] | None:
         received = self.robot_state.latest(self.session.keys.robot(self.robot_id, "state"))
         if received is None or received.age() > self.config.state_deadline_s:
+            return None
+        if received.message.error == ERROR_DRIVER:  # the driver cannot vouch for this pose
             return None
         return received
 

@@ -1,8 +1,9 @@
 """Fleet files (TOML, format version 1): which robot runs where, and how it connects.
 
 A fleet file names the fleet namespace and the scenario, where the simulator runs (if
-any), and for every robot its host, its driver (``simhost`` or a named hardware driver),
-its connection settings and its controller. Settings cascade, most specific first::
+any), and for every robot its host, its driver (``simhost``, the built-in ``ros2`` bridge
+of a ROS 2 robot with its ``ros2 = { namespace, frame_offset }`` settings, or a named
+hardware driver), its connection settings and its controller. Settings cascade, most specific first::
 
     [robots.<id>]  >  [types.<robot type>]  >  [all]  >  built-in defaults
 
@@ -22,6 +23,7 @@ systemd ``EnvironmentFile``. The format is documented in ``docs/deployment.md``.
 
 from __future__ import annotations
 
+import math
 import re
 import shlex
 import tomllib
@@ -50,6 +52,8 @@ __all__ = [
     "Level",
     "SimDeployment",
     "HardwareDriver",
+    "ROS2",
+    "Ros2Settings",
     "Fleet",
     "RobotDeployment",
     "load_fleet",
@@ -61,6 +65,7 @@ __all__ = [
     "driver_command",
     "agent_config",
     "link_config",
+    "driver_link_config",
     "link_env",
     "env_file_text",
     "describe",
@@ -70,6 +75,8 @@ __all__ = [
 
 FLEET_FORMAT_VERSION = 1
 SIMHOST = "simhost"
+ROS2 = "ros2"  # the built-in ROS 2 bridge: swarm driver ros2
+BUILTIN_DRIVERS = (SIMHOST, ROS2)
 CONTROLLERS = FILTER_NAMES
 DEFAULT_HOST = "localhost"
 DEFAULT_CONTROLLER = "analytic"
@@ -119,6 +126,26 @@ class LinkSettings:
 
 
 @dataclass(frozen=True)
+class Ros2Settings:
+    """A ROS 2 robot's settings (``ros2 = { namespace = "/go2", frame_offset = [x, y, yaw] }``)
+    for ``driver = "ros2"``; ``None``: not set at this level. ``namespace``: its topics' ROS
+    namespace; ``frame_offset``: its odom frame's pose in the world frame (m, m, rad)."""
+
+    namespace: str | None = None
+    frame_offset: tuple[float, float, float] | None = None
+
+    def over(self, base: "Ros2Settings") -> "Ros2Settings":
+        return Ros2Settings(self.namespace if self.namespace is not None else base.namespace,
+                            self.frame_offset if self.frame_offset is not None else base.frame_offset)
+
+    def offset(self):
+        """The frame offset as a :class:`ros2bridge.convert.FrameOffset` (None: unset)."""
+        from ros2bridge.convert import FrameOffset
+
+        return FrameOffset(*self.frame_offset) if self.frame_offset is not None else None
+
+
+@dataclass(frozen=True)
 class Level:
     """One cascade level (``[all]``, ``[types.X]`` or ``[robots.ID]``); ``None``: unset."""
 
@@ -128,6 +155,7 @@ class Level:
     deadlock_resolution: bool | None = None
     link: LinkSettings = field(default_factory=LinkSettings)
     controller_overrides: Mapping[str, Any] = field(default_factory=dict)
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
     line: int | None = None  # where the level's table starts in the file
 
 
@@ -192,6 +220,7 @@ class RobotDeployment:
     profile: str | None
     config_file: Path | None
     controller_overrides: Mapping[str, Any]
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
 
     @property
     def simulated(self) -> bool:
@@ -280,6 +309,21 @@ def _read_overrides(t: Table) -> dict[str, Any]:
     return dict(t.data)
 
 
+def _read_ros2(t: Table) -> Ros2Settings:
+    namespace = t.string("namespace") if t.has("namespace") else None
+    if namespace is not None and not re.match(r"^/?[A-Za-z0-9_/]*$", namespace):
+        raise ScenarioError(f"bad ROS namespace {namespace!r} (letters, digits, _ and /)", path=t.path + ("namespace",))
+    offset = None
+    if t.has("frame_offset"):
+        value = t._raw("frame_offset", None)
+        if not (isinstance(value, list) and len(value) == 3 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+            raise ScenarioError("expected [x, y, yaw] (m, m, rad)", path=t.path + ("frame_offset",))
+        offset = tuple(float(v) for v in value)
+    t.finish()
+    return Ros2Settings(namespace, offset)
+
+
 def _read_level(t: Table, base_dir: Path, locator: Locator) -> Level:
     host = t.string("host") if t.has("host") else None
     driver = t.string("driver") if t.has("driver") else None
@@ -287,12 +331,13 @@ def _read_level(t: Table, base_dir: Path, locator: Locator) -> Level:
     deadlock = t.boolean("deadlock_resolution") if t.has("deadlock_resolution") else None
     link = _read_link(t.table("link", {}), base_dir)
     overrides = _read_overrides(t.table("controller_overrides", {}))
+    ros2 = _read_ros2(t.table("ros2", {}))
     t.seen.update(("host", "driver", "controller", "deadlock_resolution"))
     t.finish()
     if driver is not None and driver != SIMHOST and not _DRIVER_NAME.match(driver):
         raise ScenarioError(f"bad driver name {driver!r} (use 1-32 of a-z, 0-9, _ and -)", path=t.path + ("driver",))
     return Level(host=host, driver=driver, controller=controller, deadlock_resolution=deadlock,
-                 link=link, controller_overrides=overrides, line=locator.line_of(t.path))
+                 link=link, controller_overrides=overrides, ros2=ros2, line=locator.line_of(t.path))
 
 
 def _read_levels(t: Table, base_dir: Path, locator: Locator) -> dict[str, Level]:
@@ -306,8 +351,9 @@ def _read_drivers(t: Table) -> dict[str, HardwareDriver]:
     drivers = {}
     for name in t.data:
         d = t.table(name)
-        if name == SIMHOST or not _DRIVER_NAME.match(name):
-            raise ScenarioError(f"bad driver name {name!r} (use 1-32 of a-z, 0-9, _ and -; not 'simhost')",
+        if name in BUILTIN_DRIVERS or not _DRIVER_NAME.match(name):
+            raise ScenarioError(f"bad driver name {name!r} (use 1-32 of a-z, 0-9, _ and -; not "
+                                f"{' or '.join(repr(b) for b in BUILTIN_DRIVERS)}, built in)",
                                 path=d.path)
         command = d.strings("command")
         if not command:
@@ -399,9 +445,9 @@ def _check_fleet(fleet: Fleet) -> None:
     simulated = []
     for rid in ids:
         where, driver = _driver_source(fleet, rid)
-        if driver != SIMHOST and driver not in fleet.drivers:
+        if driver not in BUILTIN_DRIVERS and driver not in fleet.drivers:
             raise ScenarioError(
-                f"unknown driver {driver!r} (valid: simhost{''.join(', ' + d for d in fleet.drivers)};"
+                f"unknown driver {driver!r} (valid: {', '.join([*BUILTIN_DRIVERS, *fleet.drivers])};"
                 f" declare hardware drivers in [drivers.{driver}])",
                 path=where + ("driver",),
             )
@@ -488,9 +534,11 @@ def resolve(fleet: Fleet, robot_id: str) -> RobotDeployment:
         return next((getattr(l, attr) for l in levels if getattr(l, attr) is not None), default)
 
     link = LinkSettings()
+    ros2 = Ros2Settings()
     overrides: dict[str, Any] = {}
     for level in reversed(levels):  # least specific first, so specific levels write last
         link = level.link.over(link)
+        ros2 = level.ros2.over(ros2)
         overrides.update(level.controller_overrides)
     return RobotDeployment(
         robot_id=robot_id,
@@ -506,6 +554,7 @@ def resolve(fleet: Fleet, robot_id: str) -> RobotDeployment:
         profile=link.profile,
         config_file=_zenoh_file(link),
         controller_overrides=overrides,
+        ros2=ros2,
     )
 
 
@@ -572,6 +621,8 @@ def driver_command(fleet: Fleet, robot_id: str) -> list[str]:
     if d.simulated:
         raise FleetError(f"robot {robot_id!r} is simulated by simhost: it has no driver process",
                          source=str(fleet.source))
+    if d.driver == ROS2:  # it reads its connection, namespace and offset from the file
+        return ["swarm", "driver", "ros2", "--robot", robot_id, "--fleet-file", str(fleet.source)]
     return [part.replace("{robot}", robot_id) for part in fleet.drivers[d.driver].command]
 
 
@@ -579,6 +630,14 @@ def link_config(fleet: Fleet, robot_id: str) -> LinkConfig:
     """The LinkConfig ``robot_id``'s agent (and hardware driver) joins the fleet with."""
     d = resolve(fleet, robot_id)
     return LinkConfig(mode=d.mode, connect=d.connect, listen=d.listen, multicast=d.multicast,
+                      config_file=d.config_file, fleet=fleet.name)
+
+
+def driver_link_config(fleet: Fleet, robot_id: str) -> LinkConfig:
+    """The LinkConfig of ``robot_id``'s ``ros2`` driver: it runs beside the agent, so it
+    listens on nothing and connects to where the agent listens (and where it connects)."""
+    d = resolve(fleet, robot_id)
+    return LinkConfig(mode=d.mode, connect=(*d.listen, *d.connect), listen=(), multicast=d.multicast,
                       config_file=d.config_file, fleet=fleet.name)
 
 

@@ -484,6 +484,53 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     ev.set_defaults(run=_eval)
 
 
+def _driver_ros2(args: argparse.Namespace) -> int:
+    from ros2bridge.convert import FrameOffset
+    from ros2bridge.driver import main, resolve_config
+    from simhost.driver import DriverConfig
+    from simhost.protective_stop import ProtectiveStop
+    from swarmlink.config import LinkConfig
+
+    file_settings: dict = {}
+    base_link = None
+    if args.fleet_file:  # fleet file < environment < flags
+        from deploy.fleet import driver_link_config, load_fleet, resolve
+
+        fleet = load_fleet(args.fleet_file)
+        deployment = resolve(fleet, args.robot)
+        base_link = LinkConfig.from_env(driver_link_config(fleet, args.robot))
+        file_settings = {"file_namespace": deployment.ros2.namespace, "file_frame_offset": deployment.ros2.offset()}
+    config = resolve_config(
+        args.robot, link_config_from(args, base_link), **file_settings,
+        namespace=args.namespace,
+        frame_offset=FrameOffset.parse(args.frame_offset) if args.frame_offset is not None else None,
+        domain_id=args.ros_domain_id,
+        results_path=args.results,
+        driver=DriverConfig(protective_stop=ProtectiveStop(enabled=args.protective_stop)),
+    )
+    main(config)
+    return 0
+
+
+def _add_driver(sub: argparse._SubParsersAction) -> None:
+    driver = sub.add_parser("driver", help="a hardware driver: one real robot behind the robot interface")
+    kinds = driver.add_subparsers(dest="driver", required=True, metavar="KIND")
+    ros2 = kinds.add_parser("ros2", help="bridge one ROS 2 robot (cmd_vel, odom, scan); needs the ros2 extra")
+    ros2.add_argument("--robot", required=True, metavar="ID")
+    ros2.add_argument("--namespace", metavar="NS",
+                      help="the robot's ROS namespace (env SWARM_ROS2_NAMESPACE; default /ID; '/' for bare topics)")
+    ros2.add_argument("--frame-offset", metavar="X,Y,YAW",
+                      help="the robot's odom frame in the fleet's world frame, m, m, rad "
+                           "(env SWARM_ROS2_FRAME_OFFSET; default 0,0,0)")
+    ros2.add_argument("--fleet-file", type=Path, metavar="FLEET.toml",
+                      help="take connection, namespace and frame offset from a fleet file")
+    ros2.add_argument("--ros-domain-id", type=int, metavar="N", help="ROS domain (default: env ROS_DOMAIN_ID)")
+    ros2.add_argument("--results", type=Path, metavar="OUT", help="write the driver's counts as JSON at exit")
+    ros2.add_argument("--protective-stop", action="store_true", help="the driver's own scan-based protective stop on")
+    add_connection_flags(ros2)
+    ros2.set_defaults(run=_driver_ros2)
+
+
 def _dash(args: argparse.Namespace) -> int:
     from deploy.dashboard import DashOptions, main
 
@@ -675,7 +722,7 @@ def _add_router(sub: argparse._SubParsersAction) -> None:
     router.set_defaults(run=_router)
 
 
-VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_tool_verbs, _add_train, _add_bench, _add_router, _add_acl]
+VERB_BUILDERS: list[Callable[[argparse._SubParsersAction], None]] = [_add_run_verbs, _add_driver, _add_tool_verbs, _add_train, _add_bench, _add_router, _add_acl]
 
 
 def build_parser() -> argparse.ArgumentParser:
