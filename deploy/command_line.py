@@ -117,6 +117,16 @@ def agent_options(options: AgentOptions, lockstep: bool) -> list[str]:
     return args + set_args(options.overrides)
 
 
+def ros2_driver_argv(robot_id: str, frame_offset: str, *, results: Path | None = None,
+                     link: Sequence[str] = ()) -> list[str]:
+    """``driver ros2 --robot ID --frame-offset X,Y,YAW [--results OUT] [link flags]``."""
+    # One word: an offset starting with '-' would otherwise read as a flag.
+    args = ["driver", "ros2", "--robot", robot_id, f"--frame-offset={frame_offset}"]
+    if results is not None:
+        args += ["--results", str(results)]
+    return args + list(link)
+
+
 def agent_argv(scenario: ScenarioRef, robot_id: str, options: AgentOptions = AgentOptions(), *,
                lockstep: bool = False, link: Sequence[str] = ()) -> list[str]:
     """``agent SCENARIO... --robot ID [options] [link flags]``: the arguments after the
@@ -126,16 +136,19 @@ def agent_argv(scenario: ScenarioRef, robot_id: str, options: AgentOptions = Age
 
 def sim_argv(scenario: ScenarioRef, *, lockstep: bool = False, duration_s: float | None = None,
              results: Path | None = None, protective_stop: bool = False, start_with_fleet: bool = False,
-             link: Sequence[str] = ()) -> list[str]:
-    """``sim SCENARIO... [--lockstep] [--start-with-fleet] [--duration S] [--results OUT]
+             ros2: bool = False, link: Sequence[str] = ()) -> list[str]:
+    """``sim SCENARIO... [--lockstep] [--start-with-fleet] [--ros2] [--duration S] [--results OUT]
     [--protective-stop] [link flags]``. ``duration_s``: simulated seconds (None: the
     scenario's time limit). ``protective_stop``: every robot driver's own protective stop
-    on. ``start_with_fleet``: in real time, the clock starts once every agent is up."""
+    on. ``start_with_fleet``: in real time, the clock starts once every agent is up.
+    ``ros2``: the robots are ROS 2 robots (real time)."""
     args = ["sim", *scenario.args()]
     if lockstep:
         args.append("--lockstep")
     elif start_with_fleet:
         args.append("--start-with-fleet")
+    if ros2:
+        args.append("--ros2")
     if protective_stop:
         args.append("--protective-stop")
     if duration_s is not None:

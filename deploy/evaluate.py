@@ -1,6 +1,10 @@
 """``swarm eval``: one scenario, headless, in lockstep, with real agent processes over
 Zenoh on loopback; writes the contract JSON (see README, "Evaluation").
 
+``via="ros2"`` (``--via ros2``): the robots go through ROS 2 (the simulator's ROS 2 robots,
+one ``swarm driver ros2`` each, see :mod:`deploy.launch`), in real time instead of
+lockstep; the JSON is the same, scored on the simulator's ground truth, plus ``via``.
+
 The agents are supervised (a crashed one is restarted, see :mod:`deploy.launch`) and may
 be killed on purpose (``kills``, ``chaos``: :mod:`deploy.chaos`). A run the simulator did
 not finish (it died, Ctrl-C, the wall-clock limit) still gives its report, from the
@@ -49,7 +53,8 @@ class EvalConfig:
     ``wall_timeout_s``: wall time for the whole run before it is cut off (s).
     ``protective_stop``: every robot driver's own protective stop on (default off: the
     controller's own safety is what the benchmarks report). ``kills``, ``chaos``:
-    processes to SIGKILL at simulated times; ``restart``: how crashed agents are restarted."""
+    processes to SIGKILL at simulated times; ``restart``: how crashed agents are restarted.
+    ``via``: None (lockstep, the simulator's own drivers) or ``"ros2"`` (real time through ROS 2)."""
 
     scenario: ScenarioRef
     controller: str | None = None
@@ -63,6 +68,7 @@ class EvalConfig:
     kills: tuple[Kill, ...] = ()
     chaos: Chaos | None = None
     restart: RestartPolicy = RestartPolicy()
+    via: str | None = None
 
 
 class StatusCollector:
@@ -107,8 +113,9 @@ def main(config: EvalConfig) -> dict:
     agents = AgentOptions(controller=controller_config.safety_filter,
                           deadlock_resolution=config.deadlock_resolution, overrides=config.overrides)
     with tempfile.TemporaryDirectory(prefix="swarm-eval-") as tmp:
-        spec = LocalFleetSpec(scenario=config.scenario, lockstep=True, agents=agents, sim_results=Path(tmp) / "sim.json",
-                              log_dir=config.log_dir, protective_stop=config.protective_stop, restart=config.restart)
+        spec = LocalFleetSpec(scenario=config.scenario, lockstep=config.via is None, agents=agents,
+                              sim_results=Path(tmp) / "sim.json", log_dir=config.log_dir,
+                              protective_stop=config.protective_stop, restart=config.restart, via=config.via)
         collector = StatusCollector()
         started = time.monotonic()
         with FleetRun(spec, "eval", config.kills, config.chaos) as run:
@@ -121,6 +128,8 @@ def main(config: EvalConfig) -> dict:
         raise EvalError(f"the simulator never reported ({outcome.reason})" + _see_logs(config))
     report = build_report(scenario, controller_config, sim, collector, wall, config, outcome)
     report.update(_supervision(run, outcome))
+    if config.via is not None:  # only then: the lockstep report stays as it always was
+        report["via"] = config.via
     if config.json_out is not None:
         Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(config.json_out).write_text(json.dumps(report, indent=2) + "\n")

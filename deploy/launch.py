@@ -4,6 +4,12 @@ over real Zenoh on loopback, each process with its own listen port and multicast
 The processes are a :class:`deploy.processes.ProcessGroup`: they die with their parent
 and are always reaped on close, so Ctrl-C or a crash leaves no orphans.
 
+``via="ros2"``: the simulator presents its robots as ROS 2 robots (``swarm sim --ros2``)
+and one ``swarm driver ros2`` per robot bridges each to the fleet, with the robot's start
+pose as its frame offset; real time only. These processes stay on this machine's ROS 2
+discovery (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set); give concurrent runs
+their own ``ROS_DOMAIN_ID``.
+
 Supervision: every agent is started with the fleet's :class:`RestartPolicy` (systemd's
 ``Restart=on-failure`` with a start limit, as the shipped unit): a crashed agent is
 restarted after ``delay_s`` wall seconds while the rest of the fleet carries on (in
@@ -30,7 +36,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from deploy.chaos import SIM_TARGET, Chaos, Kill, KillSwitch, kill_plan
-from deploy.command_line import PYTHON_SWARM, AgentOptions, agent_argv, link_args, sim_argv
+from deploy.command_line import PYTHON_SWARM, AgentOptions, agent_argv, link_args, ros2_driver_argv, sim_argv
 from deploy.processes import (POLL_S, ChildRestarts, ProcessFailed, ProcessGroup, ProcessTimeout, RestartPolicy,
                               SupervisionEvent, describe_exit)
 from deploy.truth import ReceivedTruth
@@ -40,6 +46,10 @@ from swarmlink import LinkConfig, Session
 log = logging.getLogger(__name__)
 
 SIM = "sim"  # the simulator's process name
+VIA_ROS2 = "ros2"
+VIAS = (VIA_ROS2,)
+# A local fleet's ROS 2 processes find each other on this machine only.
+_LOCAL_ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
 
 
 def free_ports(count: int) -> list[int]:
@@ -66,6 +76,11 @@ def agent_name(robot_id: str) -> str:
     return f"agent-{robot_id}"
 
 
+def driver_name(robot_id: str) -> str:
+    """The process name of ``robot_id``'s ROS 2 driver (``via="ros2"``)."""
+    return f"driver-{robot_id}"
+
+
 @dataclass(frozen=True)
 class LocalFleetSpec:
     """What to start. ``scenario``: every process loads it, so all see the identical
@@ -73,7 +88,8 @@ class LocalFleetSpec:
     simulator writes its results; ``sim_duration_s``: simulated seconds (None: the
     scenario's time limit). ``log_dir``: one log per process (None: discarded).
     ``protective_stop``: the simulated drivers' protective stop on. ``restart``: how
-    crashed agents are restarted (None: not at all, a crash is an error)."""
+    crashed agents are restarted (None: not at all, a crash is an error). ``via``: None,
+    or ``"ros2"``: the robots go through ROS 2 (real time, not lockstep)."""
 
     scenario: ScenarioRef
     lockstep: bool = True
@@ -84,6 +100,15 @@ class LocalFleetSpec:
     fleet: str = field(default_factory=lambda: "run" + uuid.uuid4().hex[:8])
     log_dir: Path | None = None
     restart: RestartPolicy | None = RestartPolicy()
+    via: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.via is not None and self.via not in VIAS:
+            raise ValueError(f"unknown --via {self.via!r} (valid: {', '.join(VIAS)})")
+        if self.via == VIA_ROS2 and self.lockstep:
+            raise ValueError("--via ros2 runs in real time, not in lockstep")
+        if self.via == VIA_ROS2 and self.protective_stop:
+            raise ValueError("--via ros2 with --protective-stop is not supported: the stop is each driver's")
 
 
 class LocalFleet:
@@ -98,16 +123,19 @@ class LocalFleet:
         self.spec = spec
         self.scenario = spec.scenario.load()
         ids = self.scenario.robot_ids
-        ports = free_ports(len(ids) + 2)
-        self.sim_port, self.tool_port, agent_ports = ports[0], ports[1], ports[2:]
+        drivers = len(ids) if spec.via == VIA_ROS2 else 0
+        ports = free_ports(len(ids) + 2 + drivers)
+        self.sim_port, self.tool_port = ports[0], ports[1]
+        agent_ports, driver_ports = ports[2:2 + len(ids)], ports[2 + len(ids):]
         self.agent_ports = dict(zip(ids, agent_ports))
+        self.driver_ports = dict(zip(ids, driver_ports))  # robot id -> its ROS 2 driver's port
         self.supervision: list[dict] = []
         self._sim_clock: Callable[[], float | None] = lambda: None
         self.processes = ProcessGroup(on_event=self._note)
         self.link_for_tools = LinkConfig(
             mode="peer",
             listen=(endpoint(self.tool_port),),
-            connect=tuple(endpoint(p) for p in [self.sim_port, *agent_ports]),
+            connect=tuple(endpoint(p) for p in [self.sim_port, *agent_ports, *driver_ports]),
             multicast=False,
             fleet=spec.fleet,
         )
@@ -116,9 +144,17 @@ class LocalFleet:
         return link_args(connect=[endpoint(p) for p in connect], listen=[endpoint(port)], multicast=False,
                          fleet=self.spec.fleet)
 
-    def _start(self, name: str, argv: list[str], restart: RestartPolicy | None = None) -> subprocess.Popen:
+    def _start(self, name: str, argv: list[str], restart: RestartPolicy | None = None,
+               env: dict[str, str] | None = None) -> subprocess.Popen:
         log_file = self.spec.log_dir / f"{name}.log" if self.spec.log_dir is not None else None
-        return self.processes.start(name, [*PYTHON_SWARM, *argv], log_file=log_file, restart=restart)
+        return self.processes.start(name, [*PYTHON_SWARM, *argv], log_file=log_file, restart=restart, env=env)
+
+    def _ros_env(self) -> dict[str, str] | None:
+        import os
+
+        if self.spec.via != VIA_ROS2:
+            return None
+        return {k: v for k, v in _LOCAL_ROS_ENV.items() if k not in os.environ}
 
     def _note(self, event: SupervisionEvent) -> None:
         self.supervision.append({"process": event.name, "event": event.kind, "returncode": event.returncode,
@@ -129,15 +165,26 @@ class LocalFleet:
         # A launched fleet starts together: the world's clock waits for every agent.
         return self._start(SIM, sim_argv(spec.scenario, lockstep=spec.lockstep, duration_s=spec.sim_duration_s,
                                          results=spec.sim_results, protective_stop=spec.protective_stop,
-                                         start_with_fleet=True,
-                                         link=self._link(self.sim_port, [self.tool_port])))
+                                         start_with_fleet=True, ros2=spec.via == VIA_ROS2,
+                                         link=self._link(self.sim_port, [self.tool_port])), env=self._ros_env())
+
+    def start_driver(self, robot_id: str) -> subprocess.Popen:
+        """Start ``robot_id``'s ROS 2 driver (``via="ros2"``): its odometry starts at the
+        robot's start pose, so that is its frame offset. Its agent connects to it."""
+        from ros2bridge.convert import start_offset
+
+        link = self._link(self.driver_ports[robot_id], [self.tool_port])
+        return self._start(driver_name(robot_id),
+                           ros2_driver_argv(robot_id, start_offset(self.scenario, robot_id).text(), link=link),
+                           env=self._ros_env())
 
     def start_agent(self, robot_id: str) -> subprocess.Popen:
         """Start ``robot_id``'s agent; it connects to the simulator, the tools and every
         earlier agent (so the agents form a full mesh without multicast)."""
         ids = list(self.agent_ports)
         earlier = [self.agent_ports[j] for j in ids[: ids.index(robot_id)]]
-        link = self._link(self.agent_ports[robot_id], [self.sim_port, self.tool_port, *earlier])
+        own_driver = [self.driver_ports[robot_id]] if robot_id in self.driver_ports else []
+        link = self._link(self.agent_ports[robot_id], [self.sim_port, self.tool_port, *own_driver, *earlier])
         return self._start(agent_name(robot_id), agent_argv(self.spec.scenario, robot_id, self.spec.agents,
                                                             lockstep=self.spec.lockstep, link=link),
                            restart=self.spec.restart)
@@ -148,6 +195,8 @@ class LocalFleet:
         if sim_clock is not None:
             self._sim_clock = sim_clock
         self.start_sim()
+        for rid in self.driver_ports:
+            self.start_driver(rid)
         for rid in self.agent_ports:
             self.start_agent(rid)
         return self
@@ -275,7 +324,8 @@ class LaunchConfig:
     ``fleet_file``: every agent takes its controller and settings from this fleet file.
     ``protective_stop``: the simulated drivers' protective stop on. ``kills``, ``chaos``:
     processes to SIGKILL (see :mod:`deploy.chaos`); ``restart``: how crashed agents are
-    restarted. ``wall_timeout_s``: wall time before the run is cut off (s)."""
+    restarted. ``wall_timeout_s``: wall time before the run is cut off (s). ``via``: see
+    :class:`LocalFleetSpec`."""
 
     scenario: ScenarioRef
     controller: str | None = None
@@ -294,6 +344,7 @@ class LaunchConfig:
     chaos: Chaos | None = None
     restart: RestartPolicy = RestartPolicy()
     foxglove_port: int | None = None
+    via: str | None = None
 
 
 class LatestStatus:
@@ -350,6 +401,7 @@ def main(config: LaunchConfig, stop=None) -> dict:
             log_dir=config.log_dir,
             protective_stop=config.protective_stop,
             restart=config.restart,
+            via=config.via,
         )
         with FleetRun(spec, "launch", config.kills, config.chaos) as run:
             _log_model(run.scenario, config.controller)

@@ -87,6 +87,13 @@ class FrameOffset:
         return c * dx + s * dy, -s * dx + c * dy, wrap_angle(yaw - self.yaw)
 
 
+def start_offset(scenario, robot_id: str) -> FrameOffset:
+    """The frame offset of a simulated robot's odometry (``swarm sim --ros2``): the robot's
+    start pose in ``scenario`` (m, m, rad), where its odom frame begins."""
+    x, y, yaw = scenario.robot(robot_id).start
+    return FrameOffset(float(x), float(y), float(yaw))
+
+
 # ------------------------------------------------------------------ quaternions
 
 

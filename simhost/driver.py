@@ -73,12 +73,17 @@ class AppliedCommand:
     source: tuple[str, int] = ("", 0)  # (publisher name, incarnation) of the command stream
 
 
+def clamp_velocity(vx: float, vy: float, wz: float, limits: CommandLimits) -> tuple[float, float, float, bool]:
+    """(vx, vy, wz, was_clamped) within ``limits``; the inputs must be finite."""
+    cvx = min(max(vx, limits.vx_min), limits.vx_max)
+    cvy = min(max(vy, -limits.vy_max), limits.vy_max)
+    cwz = min(max(wz, -limits.wz_max), limits.wz_max)
+    return cvx, cvy, cwz, (cvx, cvy, cwz) != (vx, vy, wz)
+
+
 def clamp_command(cmd: Command, limits: CommandLimits) -> tuple[float, float, float, bool]:
     """(vx, vy, wz, was_clamped) within ``limits``. Inputs are finite (the codec checks)."""
-    vx = min(max(cmd.vx, limits.vx_min), limits.vx_max)
-    vy = min(max(cmd.vy, -limits.vy_max), limits.vy_max)
-    wz = min(max(cmd.wz, -limits.wz_max), limits.wz_max)
-    return vx, vy, wz, (vx, vy, wz) != (cmd.vx, cmd.vy, cmd.wz)
+    return clamp_velocity(cmd.vx, cmd.vy, cmd.wz, limits)
 
 
 class RobotDriver(ABC):

@@ -16,6 +16,10 @@ its results written.
 
 Ground truth goes out as ``WorldStatus`` on ``world/status`` and, once per contact episode
 when it begins, as a ``ContactEvent`` on ``world/events``.
+
+ROS 2 mode (``ros2``, real time only): the robots are ROS 2 robots (``ros2bridge.sim``:
+``/<id>/cmd_vel``, ``/<id>/odom``, ``/<id>/scan``) instead of drivers on the fleet's
+robot topics; ``swarm driver ros2`` bridges each to the fleet. Ground truth is unchanged.
 """
 
 from __future__ import annotations
@@ -68,6 +72,14 @@ class SimConfig:
     results_path: Path | None = None
     world: WorldConfig = field(default_factory=WorldConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
+    ros2: bool = False
+
+    def __post_init__(self) -> None:
+        if self.ros2 and self.lockstep:
+            raise ValueError("ROS 2 mode runs in real time: --ros2 and --lockstep do not go together")
+        if self.ros2 and self.driver.protective_stop.enabled:
+            raise ValueError("in ROS 2 mode the protective stop is the driver's: give swarm driver ros2 "
+                             "--protective-stop, not the simulator")
 
 
 class VelocityEstimator:
@@ -102,15 +114,16 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-class SimRobotDriver(RobotDriver):
-    """One simulated robot behind the driver interface."""
+class SimRobotReader:
+    """One simulated robot's state and scan as our messages (world frame, sim time), the
+    way its driver publishes them: what both the Zenoh driver and the ROS 2 robot read."""
 
-    def __init__(self, session: Session, world: World, robot_id: str, config: DriverConfig) -> None:
+    def __init__(self, world: World, robot_id: str) -> None:
         self._world = world
+        self.robot_id = robot_id
         self._velocity = VelocityEstimator()
-        super().__init__(session, robot_id, lambda: world.time, config, footprint=world.footprint(robot_id))
 
-    def read_state(self) -> RobotState:
+    def state(self) -> RobotState:
         s = self._world.robot_state(self.robot_id)
         estimate = self._velocity.update(s.sim_time, s.position[0], s.position[1], s.rpy[2])
         body_velocity, yaw_rate = s.velocity, s.yaw_rate
@@ -133,11 +146,26 @@ class SimRobotDriver(RobotDriver):
             battery=float(s.battery.soc) if hasattr(s.battery, "soc") else 1.0,
         )
 
-    def read_scan(self) -> Scan:
+    def scan(self) -> Scan:
         scan = self._world.scan(self.robot_id)
         increment = float(scan.angles[1] - scan.angles[0]) if len(scan.angles) > 1 else 2 * math.pi
         ranges = tuple(float(min(max(r, 0.0), scan.range_max)) for r in scan.ranges)
         return Scan(self.robot_id, scan.sim_time, float(scan.angles[0]), increment, float(scan.range_max), ranges)
+
+
+class SimRobotDriver(RobotDriver):
+    """One simulated robot behind the driver interface."""
+
+    def __init__(self, session: Session, world: World, robot_id: str, config: DriverConfig) -> None:
+        self._world = world
+        self._reader = SimRobotReader(world, robot_id)
+        super().__init__(session, robot_id, lambda: world.time, config, footprint=world.footprint(robot_id))
+
+    def read_state(self) -> RobotState:
+        return self._reader.state()
+
+    def read_scan(self) -> Scan:
+        return self._reader.scan()
 
     def send_velocity(self, mode: str, vx: float, vy: float, wz: float) -> None:
         self._world.set_command(self.robot_id, mode, vx, vy, wz)
@@ -152,7 +180,14 @@ class SimHost:
         self.world = World(config.scenario, config.world)
         self.session = Session(config.link, "simhost")
         keys = self.session.keys
-        self.drivers = {rid: SimRobotDriver(self.session, self.world, rid, config.driver) for rid in self.world.robot_ids}
+        self._ros = None
+        if config.ros2:  # imported here: ROS 2 is an extra
+            from ros2bridge.sim import ros_robots
+
+            self._ros, self.drivers = ros_robots(self.world, config.scenario)
+        else:
+            self.drivers = {rid: SimRobotDriver(self.session, self.world, rid, config.driver)
+                            for rid in self.world.robot_ids}
         self.agents = self.session.membership("agent")
         self._tick_pub = self.session.publisher(keys.world("tick"), Tick, EVENT)
         self._status_pub = self.session.publisher(keys.world("status"), WorldStatus)
@@ -174,6 +209,8 @@ class SimHost:
         self.close()
 
     def close(self) -> None:
+        if self._ros is not None:
+            self._ros.close()
         self.session.close()
         self.world.close()
 

@@ -51,6 +51,12 @@ def add_protective_stop_flag(parser: argparse.ArgumentParser) -> None:
                         help="every simulated robot driver's own scan-based protective stop on (default off)")
 
 
+def add_via_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--via", choices=("ros2",),
+                        help="robots through ROS 2: swarm sim --ros2 plus one swarm driver ros2 per robot "
+                             "(real time; needs the ros2 extra)")
+
+
 def add_scenario_args(parser: argparse.ArgumentParser, optional: bool = False) -> None:
     parser.add_argument("scenario", metavar="SCENARIO", nargs="?" if optional else None,
                         help="a TOML file, a shipped scenario or a family name")
@@ -189,6 +195,7 @@ def _sim(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         results_path=args.results,
         driver=DriverConfig(protective_stop=ProtectiveStop(enabled=args.protective_stop)),
+        ros2=args.ros2,
     )
     results = main(config)
     gt = results["ground_truth"]
@@ -259,6 +266,7 @@ def _eval(args: argparse.Namespace) -> int:
         record=args.record,
         **chaos_from(args),
         protective_stop=args.protective_stop,
+        via=args.via,
     ))
     _print_json({k: v for k, v in report.items() if k not in ("formation_series", "final_poses")})
     return _run_exit_code(report["partial"], report["partial_reason"])
@@ -282,7 +290,7 @@ def _eval_suite(args: argparse.Namespace) -> int:
                   ("--controller", args.controller), ("--json", args.json),
                   ("--logs", args.logs), ("--record", args.record), ("--matrix", args.matrix),
                   ("--repeat", args.repeat), ("--plots", args.plots), ("--kill", args.kill), ("--chaos", args.chaos),
-                  ("--no-deadlock-resolution", args.no_deadlock_resolution))
+                  ("--no-deadlock-resolution", args.no_deadlock_resolution), ("--via", args.via))
     for flag, given in single_run:
         if given:
             raise ValueError(f"{flag} does not apply to a suite: the suite file names its runs")
@@ -304,7 +312,7 @@ def _eval_matrix(args: argparse.Namespace) -> int:
     if args.param:
         raise ValueError("in matrix mode give parameters per scenario as SPEC:key=value,key=value")
     for flag, given in (("--json", args.json), ("--logs", args.logs), ("--record", args.record),
-                        ("--kill", args.kill), ("--chaos", args.chaos),
+                        ("--kill", args.kill), ("--chaos", args.chaos), ("--via", args.via),
                         ("--no-deadlock-resolution", args.no_deadlock_resolution)):
         if given:
             raise ValueError(f"{flag} is for one run; in matrix mode use --out "
@@ -341,6 +349,7 @@ def _launch_config(args: argparse.Namespace, scenario, out: Path | None, fleet_f
         **chaos_from(args),
         protective_stop=args.protective_stop,
         foxglove_port=args.foxglove,
+        via=args.via,
     )
 
 
@@ -423,6 +432,7 @@ def _add_launch_flags(parser: argparse.ArgumentParser) -> None:
                         help=f"a live Foxglove view on ws://127.0.0.1:PORT (default {DEFAULT_FOXGLOVE_PORT})")
     add_chaos_flags(parser)
     add_protective_stop_flag(parser)
+    add_via_flag(parser)
 
 
 def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
@@ -433,6 +443,9 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
                      help="real time: hold the clock at 0 until every agent of the scenario is up")
     sim.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's time limit)")
     sim.add_argument("--results", type=Path, metavar="OUT", help="write ground truth and scores as JSON")
+    sim.add_argument("--ros2", action="store_true",
+                     help="present every robot as a ROS 2 robot (/ID/cmd_vel, /ID/odom, /ID/scan; real time; "
+                          "needs the ros2 extra); bridge each with swarm driver ros2")
     add_protective_stop_flag(sim)
     add_connection_flags(sim)
     sim.set_defaults(run=_sim)
@@ -471,6 +484,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--record", type=Path, metavar="OUT.mcap", help="record the run to MCAP")
     add_chaos_flags(ev)
     add_protective_stop_flag(ev)
+    add_via_flag(ev)
     matrix = ev.add_argument_group("matrix mode (controllers x scenarios x seeds)")
     matrix.add_argument("--matrix", action="store_true", help="matrix mode even for one scenario")
     matrix.add_argument("--controllers", metavar="A,B", help="comma-separated controllers")
