@@ -70,8 +70,11 @@ def test_shipped_fleets_load_and_describe_every_process():
     for path in sorted(FLEETS.glob("*.toml")):
         fleet = load_fleet(path)
         lines = describe(fleet)
-        assert len(lines) == 1 + len(fleet.scenario.robots), path
-        assert all(f"--fleet {fleet.name}" in line for line in lines)
+        hardware = [d for d in resolve_all(fleet).values() if not d.simulated]
+        # a simulated fleet: the simulator and the agents; a hardware one: a driver beside each agent
+        assert len(lines) == (len(hardware) if hardware else 1) + len(fleet.scenario.robots), path
+        # every process joins the fleet: by its flags, or (the ros2 driver) from the file
+        assert all(f"--fleet {fleet.name}" in line or f"--fleet-file {path}" in line for line in lines)
 
 
 def test_lab_example_cascade_robot_over_type_over_all():
