@@ -10,7 +10,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
+import subprocess
 import sys
 import time
 import uuid
@@ -176,3 +178,72 @@ def test_stale_odometry_is_a_robot_error_and_the_robot_is_stopped(rig):
     assert late and all(cmd == [0.0, 0.0, 0.0] for cmd in late)
     results = r.stop_driver()
     assert results["stale_odometry"] >= 1
+
+
+def test_eval_via_ros2_runs_the_fleet_through_ros2_with_the_same_contract(tmp_path):
+    """A crossing through real ROS 2 processes (the simulator's ROS 2 robots, one driver per
+    robot) is scored like any eval: every contract key, all at goal, no contact."""
+    from test_eval import CONTRACT_KEYS
+
+    out = tmp_path / "eval.json"
+    env = {**os.environ, **ros_env(99)}
+    done = subprocess.run([*SWARM, "eval", "crossing", "-p", "groups=2", "-p", "arm_length=3", "--via", "ros2",
+                           "--json", str(out), "--logs", str(tmp_path / "logs")],
+                          env=env, capture_output=True, text=True, timeout=240)
+    logs = "\n".join(p.read_text()[-2000:] for p in sorted((tmp_path / "logs").glob("*.log")))
+    assert done.returncode == 0, done.stderr[-3000:] + logs
+    report = json.loads(out.read_text())
+    assert CONTRACT_KEYS <= set(report)
+    assert report["via"] == "ros2" and not report["partial"]
+    assert (report["success"], report["reached"], report["collisions"]) == (True, 2, 0)
+    assert report["ticks_without_agent"] is None  # real time, not lockstep
+    # the robots really went through the drivers: each driver took odometry and scans
+    for rid in ("r1", "r2"):
+        taken = re.search(r"'odom': (\d+)", (tmp_path / "logs" / f"driver-{rid}.log").read_text())
+        assert taken and int(taken.group(1)) > 100
+
+
+def test_a_users_own_ros2_node_drives_a_simulated_robot(tmp_path, monkeypatch):
+    """``swarm sim --ros2``: a plain rclpy node (as a user's teleop would be) drives r1 with
+    Twist on /r1/cmd_vel and sees it walk in /r1/odom, whose frame starts at the start
+    pose; /r1/scan is a LaserScan with REP-117 +inf for no return."""
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import LaserScan
+
+    from ros2bridge.node import RosNode, command_qos, sensor_qos
+
+    env = ros_env(123)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    scenario = tmp_path / "one.toml"
+    scenario.write_text(SCENARIO.format(limit=60.0, goal_y=7.0))
+    odoms: list = []
+    scans: list = []
+    with ProcessGroup() as procs, RosNode("test_teleop") as ros:
+        procs.start("sim", [*SWARM, "sim", str(scenario), "--ros2", "--duration", "40", "--no-multicast",
+                            "--fleet", "ros2" + uuid.uuid4().hex[:8]], env=env, log_file=tmp_path / "sim.log")
+        ros.node.create_subscription(Odometry, "/r1/odom", odoms.append, sensor_qos())
+        ros.node.create_subscription(LaserScan, "/r1/scan", scans.append, sensor_qos())
+        teleop = ros.node.create_publisher(Twist, "/r1/cmd_vel", command_qos())
+        deadline = time.monotonic() + 60.0
+        while not (odoms and scans) and time.monotonic() < deadline:
+            assert procs.is_running("sim"), (tmp_path / "sim.log").read_text()[-3000:]
+            time.sleep(0.2)
+        assert odoms and scans, "no odometry or scan from the simulator"
+        first = odoms[-1].pose.pose.position
+        assert math.hypot(first.x, first.y) < 0.1  # the odom frame starts at the start pose
+        twist = Twist()
+        twist.linear.x = 0.5
+        walk_until = time.monotonic() + 4.0
+        while time.monotonic() < walk_until:
+            teleop.publish(twist)
+            time.sleep(0.05)
+        moved = odoms[-1].pose.pose.position
+        assert moved.x > 0.8 and abs(moved.y) < 0.3  # forward along its own odom x
+        scan = scans[-1]
+        assert len(scan.ranges) == 180 and scan.angle_min == pytest.approx(-math.pi)
+        assert any(math.isinf(r) and r > 0 for r in scan.ranges)  # no return: +inf
+        assert any(math.isfinite(r) for r in scan.ranges)  # the walls
+        time.sleep(1.5)  # no cmd_vel for longer than its timeout: it stands
+        assert abs(odoms[-1].twist.twist.linear.x) < 0.15
