@@ -109,6 +109,15 @@ def resolve_config(robot_id: str, link: LinkConfig, *, file_namespace: str | Non
                             **rest)
 
 
+def parse_footprint(text: str) -> Footprint:
+    """``"front,rear,half_width"`` (m about the scan origin) as a Footprint; ValueError otherwise."""
+    try:
+        front, rear, half_width = (float(p) for p in text.split(","))
+    except ValueError:
+        raise ValueError(f"footprint expects FRONT,REAR,HALF_WIDTH in m, got {text!r}") from None
+    return Footprint(front, rear, half_width)
+
+
 def odometry_fields(msg: Any) -> OdometryFields:
     """The fields we use of a ``nav_msgs/Odometry``."""
     p, q = msg.pose.pose.position, msg.pose.pose.orientation

@@ -500,7 +500,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
 
 def _driver_ros2(args: argparse.Namespace) -> int:
     from ros2bridge.convert import FrameOffset
-    from ros2bridge.driver import main, resolve_config
+    from ros2bridge.driver import main, parse_footprint, resolve_config
     from simhost.driver import DriverConfig
     from simhost.protective_stop import ProtectiveStop
     from swarmlink.config import LinkConfig
@@ -521,6 +521,7 @@ def _driver_ros2(args: argparse.Namespace) -> int:
         domain_id=args.ros_domain_id,
         results_path=args.results,
         driver=DriverConfig(protective_stop=ProtectiveStop(enabled=args.protective_stop)),
+        footprint=parse_footprint(args.footprint) if args.footprint else None,
     )
     main(config)
     return 0
@@ -540,7 +541,10 @@ def _add_driver(sub: argparse._SubParsersAction) -> None:
                       help="take connection, namespace and frame offset from a fleet file")
     ros2.add_argument("--ros-domain-id", type=int, metavar="N", help="ROS domain (default: env ROS_DOMAIN_ID)")
     ros2.add_argument("--results", type=Path, metavar="OUT", help="write the driver's counts as JSON at exit")
-    ros2.add_argument("--protective-stop", action="store_true", help="the driver's own scan-based protective stop on")
+    ros2.add_argument("--protective-stop", action="store_true",
+                      help="the driver's own scan-based protective stop on (needs --footprint)")
+    ros2.add_argument("--footprint", metavar="FRONT,REAR,HALF_WIDTH",
+                      help="the robot's plan-view extent about the scan origin, m, legs included")
     add_connection_flags(ros2)
     ros2.set_defaults(run=_driver_ros2)
 
