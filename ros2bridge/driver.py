@@ -132,8 +132,9 @@ def laserscan_fields(msg: Any) -> LaserScanFields:
 
 
 class Ros2RobotDriver(RobotDriver):
-    """The driver of one ROS 2 robot; ``ros`` its node, ``session`` the fleet's. Call
-    :meth:`step` once per cycle; :meth:`close` sends the robot a last zero twist."""
+    """The driver of one ROS 2 robot; ``ros`` its node, ``session`` the fleet's; a context
+    manager. Call :meth:`step` once per cycle; :meth:`close` sends the robot a last zero
+    twist and removes the driver's ROS publisher and subscriptions from the node."""
 
     def __init__(self, session: Session, ros: RosNode, config: Ros2DriverConfig) -> None:
         from geometry_msgs.msg import Twist
@@ -260,9 +261,22 @@ class Ros2RobotDriver(RobotDriver):
                 next_t = time.monotonic()
             stop.wait(max(0.0, delay))
 
+    def __enter__(self) -> "Ros2RobotDriver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
-        """A last zero twist, so a robot without its own cmd_vel timeout stops."""
+        """A last zero twist, so a robot without its own cmd_vel timeout stops (idempotent)."""
+        if self._subs is None:
+            return
         self.send_velocity("stand", 0.0, 0.0, 0.0)
+        node = self._ros.node
+        for sub in self._subs:
+            node.destroy_subscription(sub)
+        node.destroy_publisher(self._twist_pub)
+        self._subs = None
 
     def results(self) -> dict:
         with self._input_lock:
@@ -295,11 +309,8 @@ def main(config: Ros2DriverConfig, stop: threading.Event | None = None) -> dict:
     except Exception as err:  # rclpy's invalid-namespace errors and the like
         raise ValueError(f"cannot start the ROS 2 node (namespace {config.ros_namespace!r}): {err}") from None
     with ros, Session(config.link, f"ros2-driver-{config.robot_id}") as session:
-        driver = Ros2RobotDriver(session, ros, config)
-        try:
+        with Ros2RobotDriver(session, ros, config) as driver:
             driver.run(stop)
-        finally:
-            driver.close()
         results = driver.results()
     log.info("%s: driver done: %s", config.robot_id, results)
     if config.results_path is not None:

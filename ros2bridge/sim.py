@@ -28,7 +28,8 @@ from ros2bridge.convert import FrameOffset, laserscan_from_scan, odometry_from_s
 from ros2bridge.driver import default_namespace
 from ros2bridge.node import RosNode, command_qos, sensor_qos
 from simhost.driver import CommandLimits, clamp_velocity
-from simhost.host import SimRobotReader
+from simhost.host import SimConfig, SimRobotReader
+from simhost.host import main as sim_main
 from simhost.scan import ScanConfig
 from simhost.world import World
 
@@ -144,3 +145,13 @@ def ros_robots(world: World, scenario, config: SimRosConfig = SimRosConfig()) ->
         raise
     log.info("ROS 2: %d robots on /<id>/{cmd_vel,odom,scan}", len(robots))
     return ros, robots
+
+
+def main(config: SimConfig, stop: threading.Event | None = None, ros: SimRosConfig = SimRosConfig()) -> dict:
+    """``swarm sim --ros2``: :func:`simhost.host.main` with ROS 2 robots; real time only."""
+    if config.lockstep:
+        raise ValueError("ROS 2 mode runs in real time: --ros2 and --lockstep do not go together")
+    if config.driver.protective_stop.enabled:
+        raise ValueError("in ROS 2 mode the protective stop is the driver's: give swarm driver ros2 "
+                         "--protective-stop, not the simulator")
+    return sim_main(config, stop, robots=lambda world: ros_robots(world, config.scenario, ros))

@@ -17,9 +17,9 @@ its results written.
 Ground truth goes out as ``WorldStatus`` on ``world/status`` and, once per contact episode
 when it begins, as a ``ContactEvent`` on ``world/events``.
 
-ROS 2 mode (``ros2``, real time only): the robots are ROS 2 robots (``ros2bridge.sim``:
-``/<id>/cmd_vel``, ``/<id>/odom``, ``/<id>/scan``) instead of drivers on the fleet's
-robot topics; ``swarm driver ros2`` bridges each to the fleet. Ground truth is unchanged.
+The robots are presented by drivers on the fleet's robot topics (:class:`SimRobotDriver`)
+unless ``robots`` builds another presentation: ``ros2bridge.sim`` (``swarm sim --ros2``)
+makes them ROS 2 robots. Ground truth is the same either way.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 from scenarios.model import Scenario
 from scenarios.scoring import Scorer
@@ -72,14 +73,6 @@ class SimConfig:
     results_path: Path | None = None
     world: WorldConfig = field(default_factory=WorldConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
-    ros2: bool = False
-
-    def __post_init__(self) -> None:
-        if self.ros2 and self.lockstep:
-            raise ValueError("ROS 2 mode runs in real time: --ros2 and --lockstep do not go together")
-        if self.ros2 and self.driver.protective_stop.enabled:
-            raise ValueError("in ROS 2 mode the protective stop is the driver's: give swarm driver ros2 "
-                             "--protective-stop, not the simulator")
 
 
 class VelocityEstimator:
@@ -171,20 +164,25 @@ class SimRobotDriver(RobotDriver):
         self._world.set_command(self.robot_id, mode, vx, vy, wz)
 
 
-class SimHost:
-    """The world, its drivers and the clock loop; a context manager."""
+# Builds the robots of a world another way than SimRobotDriver: (what to close with the
+# host, or None; robot id -> an object with SimRobotDriver's service/publish/count members).
+RobotsFactory = Callable[[World], tuple[Any, dict[str, Any]]]
 
-    def __init__(self, config: SimConfig, stop: threading.Event | None = None) -> None:
+
+class SimHost:
+    """The world, its drivers and the clock loop; a context manager. ``robots``: present
+    the robots another way (see :data:`RobotsFactory`; None: :class:`SimRobotDriver`)."""
+
+    def __init__(self, config: SimConfig, stop: threading.Event | None = None,
+                 robots: RobotsFactory | None = None) -> None:
         self.config = config
         self.stop = stop or threading.Event()
         self.world = World(config.scenario, config.world)
         self.session = Session(config.link, "simhost")
         keys = self.session.keys
-        self._ros = None
-        if config.ros2:  # imported here: ROS 2 is an extra
-            from ros2bridge.sim import ros_robots
-
-            self._ros, self.drivers = ros_robots(self.world, config.scenario)
+        self._robots_resource = None
+        if robots is not None:
+            self._robots_resource, self.drivers = robots(self.world)
         else:
             self.drivers = {rid: SimRobotDriver(self.session, self.world, rid, config.driver)
                             for rid in self.world.robot_ids}
@@ -209,8 +207,8 @@ class SimHost:
         self.close()
 
     def close(self) -> None:
-        if self._ros is not None:
-            self._ros.close()
+        if self._robots_resource is not None:
+            self._robots_resource.close()
         self.session.close()
         self.world.close()
 
@@ -411,12 +409,12 @@ class SimHost:
         return dict(total)
 
 
-def main(config: SimConfig, stop: threading.Event | None = None) -> dict:
+def main(config: SimConfig, stop: threading.Event | None = None, robots: RobotsFactory | None = None) -> dict:
     """Run the simulator until the duration, done, ``stop`` or SIGTERM/SIGINT (in the main
-    thread); returns (and writes) the results."""
+    thread); returns (and writes) the results. ``robots``: see :class:`SimHost`."""
     stop = stop or threading.Event()
     stop_on_signals(stop)  # a launcher stops its children with SIGTERM
-    with SimHost(config, stop) as host:
+    with SimHost(config, stop, robots) as host:
         if config.lockstep:
             host.run_lockstep()
         else:

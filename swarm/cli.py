@@ -195,8 +195,9 @@ def _sim(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         results_path=args.results,
         driver=DriverConfig(protective_stop=ProtectiveStop(enabled=args.protective_stop)),
-        ros2=args.ros2,
     )
+    if args.ros2:  # ROS 2 is an extra: imported only when asked for
+        from ros2bridge.sim import main
     results = main(config)
     gt = results["ground_truth"]
     log.info("sim done: %.1f s, %d collisions, %d falls, %d/%d at goal, %d protective stops", results["sim_time_s"],

@@ -162,6 +162,7 @@ def test_watchdog_zeroes_the_twist_within_half_a_second_of_the_agents_sigkill(ri
     after = [(t, cmd) for t, cmd in commands(read_log(r.log)) if t > killed_at]
     zero = [t for t, cmd in after if cmd == [0.0, 0.0, 0.0]]
     assert zero, "no zero twist after the agent died"
+    print(f"zero twist {zero[0] - killed_at:.3f} s after the agent's SIGKILL")
     assert zero[0] - killed_at <= 0.5 + 0.1  # the watchdog (0.5 s) plus a driver cycle and delivery
     assert all(cmd == [0.0, 0.0, 0.0] for t, cmd in after if t >= zero[0])  # and it stays at zero
     assert len(after) > 20  # still commanded (50 Hz), not just silent
@@ -176,7 +177,9 @@ def test_stale_odometry_is_a_robot_error_and_the_robot_is_stopped(rig):
     time.sleep(3.0)
     late = [cmd for t, cmd in commands(read_log(r.log)) if t > moving_at + 1.0 + 1.0]
     assert late and all(cmd == [0.0, 0.0, 0.0] for cmd in late)
+    stopped = time.monotonic()
     results = r.stop_driver()
+    assert time.monotonic() - stopped < 3.0  # SIGTERM: it closes its ROS node and session quickly
     assert results["stale_odometry"] >= 1
 
 

@@ -170,3 +170,13 @@ def test_laserscan_round_trip_of_the_simulator_scan():
     assert ros.ranges[0] == math.inf and ros.ranges[100] == 2.0
     back, discarded = scan_from_laserscan(ros, layout, "r1", 1.0)
     assert discarded == 0 and back.ranges == pytest.approx(ranges)
+
+
+def test_a_clockwise_scan_lands_on_the_right_beams():
+    """A scanner counting clockwise (negative increment) is read at its true angles."""
+    layout = ScanLayout(beams=4, range_max=8.0)  # -π, -π/2, 0, π/2
+    ranges = [math.inf] * 8
+    ranges[2] = 1.0  # angle_min π/2... minus 2 * π/4: straight ahead
+    fields = LaserScanFields(math.pi / 2, math.pi / 2 - 7 * math.pi / 4, -math.pi / 4, 0.1, 10.0, ranges)
+    scan, _ = scan_from_laserscan(fields, layout, "r1", 0.0)
+    assert scan.ranges == (8.0, 8.0, 1.0, 8.0)
