@@ -78,8 +78,9 @@ class Rig:
         scenario = tmp / "one.toml"
         scenario.write_text(SCENARIO.format(limit=120.0, goal_y=goal_y))
         env = ros_env(index)
-        fleet = "ros2" + uuid.uuid4().hex[:8]
+        self.fleet = fleet = "ros2" + uuid.uuid4().hex[:8]
         driver_port, agent_port = free_ports(2)
+        self.driver_port = driver_port
         self.procs = ProcessGroup()
         self.procs.start("robot", [sys.executable, str(ROBOT), "--namespace", "/r1", "--log", str(self.log),
                                    *robot_args], env=env, log_file=tmp / "robot.log")
@@ -171,12 +172,28 @@ def test_watchdog_zeroes_the_twist_within_half_a_second_of_the_agents_sigkill(ri
 def test_stale_odometry_is_a_robot_error_and_the_robot_is_stopped(rig):
     """The robot's odometry stops 1 s after it starts walking: the driver reports the error
     instead of republishing the last pose as fresh, so the agent commands a stop."""
+    from swarmlink import LinkConfig, Session
+    from swarmlink.messages import ERROR_DRIVER, ERROR_NONE, RobotState
+
     r = rig(7.0, "--odom-stops-after-moving", "1.0")
-    cmds = r.wait_for(lambda entries: [c for c in commands(entries) if c[1][0] > 0.2], 60.0, "the robot never walked")
-    moving_at = cmds[0][0]
-    time.sleep(3.0)
+    r.wait_for(commands, 60.0, "the driver never commanded the robot")  # it is up: connect to it
+    link = LinkConfig(connect=(endpoint(r.driver_port),), multicast=False, fleet=r.fleet)
+    with Session(link, "test-observer") as session:
+        states: list[RobotState] = []
+        session.subscribe(session.keys.robot("r1", "state"), RobotState, lambda rx: states.append(rx.message))
+        cmds = r.wait_for(lambda entries: [c for c in commands(entries) if c[1][0] > 0.2], 60.0,
+                          "the robot never walked")
+        moving_at = cmds[0][0]
+        time.sleep(3.0)
     late = [cmd for t, cmd in commands(read_log(r.log)) if t > moving_at + 1.0 + 1.0]
     assert late and all(cmd == [0.0, 0.0, 0.0] for cmd in late)
+    assert states and states[0].error == ERROR_NONE
+    errors = [st for st in states if st.error == ERROR_DRIVER]
+    assert len(errors) >= 10  # at 10 Hz for the last ~2 s
+    # the error states repeat the last odometry's time and pose: nothing passes for fresh
+    assert len({st.sim_time_s for st in errors}) == 1 and len({st.position for st in errors}) == 1
+    assert all(st.body_velocity == (0.0, 0.0, 0.0) for st in errors)
+    assert states[-1].error == ERROR_DRIVER
     stopped = time.monotonic()
     results = r.stop_driver()
     assert time.monotonic() - stopped < 3.0  # SIGTERM: it closes its ROS node and session quickly
