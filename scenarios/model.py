@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 SCENARIO_FORMAT_VERSION = 1
-ROBOT_TYPES = ("xg", "xg-black")
+ROBOT_TYPES = ("xg", "xg-black", "go2")
 MOVING_SHAPES = ("cylinder", "box")
 FIELD_SHAPES = ("cylinder", "box")
 ROBOT_ID_PATTERN = re.compile(r"^[a-z0-9_-]{1,32}$")

@@ -18,6 +18,11 @@ trunks (their own trunk excluded) but not other legs; trunks touch everything.
 Actuators are torque sources with a servo PD computed by the physics at every step
 (like a Go1-class motor driver): force = kp·(ctrl − q) − kd·q̇, clipped to the torque
 limit. The gait controller folds its feed-forward torque and velocity target into ctrl.
+
+Robot types with a packaged model (the Go2) are not written here: ``scenario_model``
+attaches them to this XML's world with ``simhost.menagerie`` under the same names, their
+actuators the model's own torque motors. A world of our types only is compiled from the
+XML alone, exactly as before.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from xml.sax.saxutils import quoteattr
+
+import mujoco
 
 from scenarios.model import Box, Cylinder, MovingObstacle, Scenario
 from simhost.robots import JOINT_NAMES, LEG_FRONT, LEG_NAMES, LEG_SIDE, RobotType, robot_type
@@ -63,7 +70,7 @@ def _f(*values: float) -> str:
     return " ".join(f"{v:.6g}" for v in values)
 
 
-def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     """Quaternion (w, x, y, z) of a rotation by ``yaw`` rad about world z."""
     return (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
 
@@ -107,7 +114,7 @@ def robot_xml(rid: str, rt: RobotType, start: tuple[float, float, float]) -> str
     legs = "".join(_leg_xml(rid, rt, leg) for leg in range(4))
     colour = "0.85 0.85 0.9 1" if rt.name == "xg" else "0.12 0.12 0.14 1"
     return f"""
-    <body name="{rid}/trunk" pos="{_f(x, y, rt.stand_height)}" quat="{_f(*_yaw_quat(yaw))}">
+    <body name="{rid}/trunk" pos="{_f(x, y, rt.stand_height)}" quat="{_f(*yaw_quat(yaw))}">
       <freejoint name="{rid}/root"/>
       <geom name="{rid}/trunk" type="box" size="{_f(sx / 2, sy / 2, sz / 2)}"
             mass="{rt.trunk_mass}" contype="{BIT_TRUNK}"
@@ -145,7 +152,7 @@ def _box_xml(name: str, box: Box) -> str:
     cx, cy = box.centre
     return (
         f'<geom name="{name}" type="box" pos="{_f(cx, cy, box.height / 2)}" '
-        f'size="{_f(hx, hy, box.height / 2)}" quat="{_f(*_yaw_quat(box.yaw))}" '
+        f'size="{_f(hx, hy, box.height / 2)}" quat="{_f(*yaw_quat(box.yaw))}" '
         f'class="obstacle"/>'
     )
 
@@ -203,9 +210,10 @@ def scenario_xml(scenario: Scenario, physics: PhysicsConfig | None = None) -> st
     statics += [_box_xml(f"box/{i}", b) for i, b in enumerate(w.boxes)]
     statics += [_cylinder_xml(f"cylinder/{i}", c) for i, c in enumerate(w.cylinders)]
     moving = [_moving_xml(f"moving/{i}", mob) for i, mob in enumerate(w.moving)]
-    robots = [robot_xml(s.id, robot_type(s.type), s.start) for s in scenario.robots]
-    excludes = [_robot_excludes(s.id) for s in scenario.robots]
-    actuators = [_robot_actuators(s.id, robot_type(s.type)) for s in scenario.robots]
+    ours = [s for s in scenario.robots if robot_type(s.type).model is None]
+    robots = [robot_xml(s.id, robot_type(s.type), s.start) for s in ours]
+    excludes = [_robot_excludes(s.id) for s in ours]
+    actuators = [_robot_actuators(s.id, robot_type(s.type)) for s in ours]
     nl = "\n    "
     return f"""<mujoco model={quoteattr("swarm-" + scenario.name)}>
   <compiler angle="radian" autolimits="true"/>
@@ -243,3 +251,23 @@ def scenario_xml(scenario: Scenario, physics: PhysicsConfig | None = None) -> st
 </mujoco>
 """
 
+
+
+def scenario_model(scenario: Scenario, physics: PhysicsConfig | None = None) -> mujoco.MjModel:
+    """The compiled world of ``scenario``: ``scenario_xml``, plus every robot whose type has a
+    packaged model attached in scenario order (spawned at its type's standing height)."""
+    physics = physics or PhysicsConfig()
+    xml = scenario_xml(scenario, physics)
+    packaged = [s for s in scenario.robots if robot_type(s.type).model is not None]
+    if not packaged:
+        return mujoco.MjModel.from_xml_string(xml)
+    from simhost import menagerie  # it imports this module's groups and collision bits
+
+    spec = mujoco.MjSpec.from_string(xml)
+    loaded: dict[str, mujoco.MjSpec] = {}
+    for s in packaged:
+        rt = robot_type(s.type)
+        if rt.name not in loaded:
+            loaded[rt.name] = menagerie.robot_spec(rt.model)
+        menagerie.attach_robot(spec, loaded[rt.name], s.id, s.start, rt.stand_height)
+    return spec.compile()

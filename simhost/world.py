@@ -19,9 +19,9 @@ import numpy as np
 
 from scenarios.model import MovingObstacle, Scenario
 from simhost.battery import BatteryBank, BatteryConfig, BatteryState
-from simhost.gait import BodyObservation, GaitConfig, GaitController, roll_pitch_yaw
+from simhost.gait import BodyObservation, GaitConfig, GaitController, ServoCommand, roll_pitch_yaw
 from simhost.ground_truth import GroundTruth, GroundTruthConfig, GroundTruthSummary
-from simhost.mjcf import PhysicsConfig, scenario_xml
+from simhost.mjcf import PhysicsConfig, scenario_model
 from simhost.protective_stop import Footprint
 from simhost.robots import JOINT_NAMES, LEG_NAMES, robot_type
 from simhost.scan import Scan, ScanConfig, Scanner
@@ -137,10 +137,16 @@ class World:
         self.robot_ids: tuple[str, ...] = scenario.robot_ids
         self._index = {rid: i for i, rid in enumerate(self.robot_ids)}
         self.types = [robot_type(s.type) for s in scenario.robots]
-        self.xml = scenario_xml(scenario, self.cfg.physics)
-        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        self.model = scenario_model(scenario, self.cfg.physics)
         self.data = mujoco.MjData(self.model)
         self._resolve_indices()
+        torque = np.array([t.actuation == "torque" for t in self.types], dtype=bool)
+        self._servo_rows = np.flatnonzero(~torque)
+        self._torque_rows = np.flatnonzero(torque)
+        self._torque_pd: tuple[np.ndarray, ...] | None = None  # set at every control tick
+        self._torque_act = self._act[self._torque_rows].ravel()
+        self._torque_qpos = self._joint_qpos[self._torque_rows].ravel()
+        self._torque_dof = self._joint_dof[self._torque_rows].ravel()
         self.gait = GaitController(self.types, self.cfg.gait)
         self.battery = BatteryBank(len(self.robot_ids), self.cfg.battery)
         self.dt = float(self.model.opt.timestep)
@@ -276,6 +282,8 @@ class World:
                 self._control_tick()
             if has_moving:
                 self._move_obstacles((self._steps + 1) * self.dt)
+            if self._torque_pd is not None:
+                self._apply_torque_pd()
             mujoco.mj_step(m, d)
             self._steps += 1
             self.ground_truth.on_physics_step(self.time, d)
@@ -349,17 +357,43 @@ class World:
             d.actuator_force[self._act], d.qvel[self._joint_dof], tick_dt if self._steps else 0.0
         )
         cmd = self.gait.update(self.time, tick_dt, obs)
-        kp = cmd.kp.reshape(-1, 12)
-        kd = cmd.kd.reshape(-1, 12)
-        act = self._act
+        if self._servo_rows.size:
+            self._command_servos(cmd, self._servo_rows)
+        if self._torque_rows.size:
+            self._command_torque_pd(cmd, self._torque_rows)
+        self.ground_truth.on_tick(self.time, obs.pos, self.gait.fallen, self._moving_positions(), d)
+
+    def _command_servos(self, cmd: ServoCommand, rows: np.ndarray):
+        """Servo actuators (our MJCF) of robots ``rows``: the physics runs the PD from gains
+        and a set-point written here."""
+        m, d = self.model, self.data
+        kp = cmd.kp.reshape(-1, 12)[rows]
+        kd = cmd.kd.reshape(-1, 12)[rows]
+        act = self._act[rows]
         m.actuator_gainprm[act, 0] = kp
         m.actuator_biasprm[act, 1] = -kp
         m.actuator_biasprm[act, 2] = -kd
         # force = kp·(ctrl − q) − kd·q̇  ⇒  fold the velocity target and feed-forward into ctrl.
-        extra = (cmd.tau + cmd.kd * cmd.dq).reshape(-1, 12)
-        ctrl = cmd.q.reshape(-1, 12) + np.divide(extra, kp, out=np.zeros_like(extra), where=kp > 0)
+        extra = (cmd.tau + cmd.kd * cmd.dq).reshape(-1, 12)[rows]
+        ctrl = cmd.q.reshape(-1, 12)[rows] + np.divide(extra, kp, out=np.zeros_like(extra), where=kp > 0)
         d.ctrl[act] = np.where(kp > 0, ctrl, 0.0)
-        self.ground_truth.on_tick(self.time, obs.pos, self.gait.fallen, self._moving_positions(), d)
+
+    def _command_torque_pd(self, cmd: ServoCommand, rows: np.ndarray):
+        """Torque motors of robots ``rows``: hold this tick's set-points and gains for the PD
+        that ``_apply_torque_pd`` computes every physics step."""
+        flat = [a.reshape(-1, 12)[rows].ravel() for a in (cmd.q, cmd.dq, cmd.tau, cmd.kp, cmd.kd)]
+        self._torque_pd = tuple(flat)
+
+    def _apply_torque_pd(self):
+        """τ = kp·(q* − q) + kd·(q̇* − q̇) + τ_ff (N·m) on every torque motor, from the joint
+        state of this physics step: the same law the servo actuators run, at the same rate
+        (a PD held for a whole 10 ms control tick would be too slow for these gains). The
+        motors' ctrlrange clips τ to the torque limits."""
+        q_des, dq_des, tau, kp, kd = self._torque_pd
+        d = self.data
+        q = d.qpos[self._torque_qpos]
+        dq = d.qvel[self._torque_dof]
+        d.ctrl[self._torque_act] = kp * (q_des - q) + kd * (dq_des - dq) + tau
 
     def _move_obstacles(self, t: float):
         for k, mob in enumerate(self.scenario.world.moving):

@@ -632,7 +632,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     link.set_defaults(run=_bench_link)
     sim = kinds.add_parser("sim", help="MuJoCo world: real-time factor and velocity tracking error")
     sim.add_argument("--robots", type=int, default=20)
-    sim.add_argument("--type", choices=ROBOT_TYPES, default=default_of(RobotSpec, "type"))
+    sim.add_argument("--robot-type", "--type", dest="type", choices=ROBOT_TYPES,
+                     default=default_of(RobotSpec, "type"), help="robot type of every robot")
     sim.add_argument("--duration", type=float, default=120.0, help="simulated s")
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--physics-dt", type=float, default=0.002, metavar="S")
