@@ -89,11 +89,11 @@ class Poser:
     def __init__(self, scenario: Scenario, width: int, height: int) -> None:
         import mujoco
 
-        from simhost.mjcf import scenario_xml
+        from simhost.mjcf import scenario_model
         from simhost.robots import JOINT_NAMES, LEG_NAMES
 
         self.scenario = scenario
-        self.model = mujoco.MjModel.from_xml_string(scenario_xml(scenario))
+        self.model = scenario_model(scenario)
         self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, width)
         self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, height)
         self.data = mujoco.MjData(self.model)

@@ -3,7 +3,7 @@
 ``tomllib`` reports no positions for the values it returns, so :class:`Locator` scans the
 text itself and maps each key path (``("robots", 2, "type")``) to the line where it is
 written; errors then read
-``scenario.toml:14: robots[2].type: unknown robot type 'xg-blu' (valid: xg, xg-black)``.
+``scenario.toml:14: robots[2].type: unknown robot type 'xg-blu' (valid: xg, xg-black, go2)``.
 """
 
 from __future__ import annotations

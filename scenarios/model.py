@@ -52,6 +52,8 @@ class Footprint:
 ROBOT_FOOTPRINTS = {
     "xg": Footprint(front=0.23, rear=0.40, half_width=0.155),
     "xg-black": Footprint(front=0.25, rear=0.435, half_width=0.19),
+    # The Go2's head (a cylinder and a sphere ahead of the trunk box) reaches furthest forward.
+    "go2": Footprint(front=0.345, rear=0.39, half_width=0.2),
 }
 
 

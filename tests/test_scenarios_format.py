@@ -172,7 +172,7 @@ BAD_CASES = [
     # (modified text, text on the line the error must name [, which occurrence], field,
     #  words in the reason)
     (_replace(GOALS, 'type = "xg-black"', 'type = "xg-blu"'), 'type = "xg-blu"', "robots[1].type",
-     "unknown robot type 'xg-blu' (valid: xg, xg-black)"),
+     "unknown robot type 'xg-blu' (valid: xg, xg-black, go2)"),
     (_replace(GOALS, 'yaw_deg = 180.0', 'yaw = 180.0'), "yaw = 180.0", "robots[1].yaw",
      "did you mean 'yaw_deg'"),
     (_replace(GOALS, "start = [3.0, 1.0]", "start = [3.0, 1.0, 0.5]"), "start = [3.0, 1.0, 0.5]",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import needs_go2
 from scenarios.model import RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost import kinematics
@@ -61,7 +62,8 @@ def _mean_velocity(w: World, rid: str, seconds: float, step: float = 0.05) -> tu
 
 @pytest.mark.parametrize(
     "rtype,cmd",
-    [("xg", (0.8, 0.0, 0.0)), ("xg", (0.3, 0.2, 0.8)), ("xg", (-0.3, -0.1, -0.6)), ("xg-black", (0.6, 0.1, 0.5))],
+    [("xg", (0.8, 0.0, 0.0)), ("xg", (0.3, 0.2, 0.8)), ("xg", (-0.3, -0.1, -0.6)), ("xg-black", (0.6, 0.1, 0.5)),
+     pytest.param("go2", (0.8, 0.0, 0.0), marks=needs_go2), pytest.param("go2", (-0.3, 0.2, -0.8), marks=needs_go2)],
 )
 def test_walk_tracks_command_from_displacement(rtype, cmd):
     with _world(RobotSpec("a", rtype)) as w:

@@ -13,7 +13,7 @@ def test_every_scenario_robot_type_has_exactly_one_model():
 
 
 def test_an_unknown_type_lists_the_known_ones():
-    with pytest.raises(KeyError, match="known: xg, xg-black"):
+    with pytest.raises(KeyError, match="known: xg, xg-black, go2"):
         robot_type("xg-blue")
 
 

@@ -8,10 +8,11 @@ import mujoco
 import numpy as np
 import pytest
 
+from conftest import needs_go2
 from scenarios.model import Box, Cylinder, MovingObstacle, RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost.mjcf import scenario_xml
-from simhost.robots import XG, XG_BLACK
+from simhost.robots import XG, XG_BLACK, robot_type
 from simhost.world import World, WorldConfig, moving_obstacle_xy
 
 
@@ -38,12 +39,12 @@ def test_robot_masses_match_their_class():
     assert XG_BLACK.trunk_size[1] > XG.trunk_size[1] and XG_BLACK.stand_height < XG.stand_height
 
 
-@pytest.mark.parametrize("rtype", ["xg", "xg-black"])
+@pytest.mark.parametrize("rtype", ["xg", "xg-black", pytest.param("go2", marks=needs_go2)])
 def test_robot_stands_at_its_height(rtype):
     with World(_scenario(RobotSpec("a", rtype, (1.0, 2.0, 0.5)), walls=False)) as w:
         w.step(2.0)
         s = w.robot_state("a")
-    height = XG.stand_height if rtype == "xg" else XG_BLACK.stand_height
+    height = robot_type(rtype).stand_height
     assert s.mode == "stand" and s.error == "none"
     assert abs(s.position[2] - height) < 0.015
     assert abs(s.rpy[0]) < 0.05 and abs(s.rpy[1]) < 0.05

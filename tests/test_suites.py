@@ -12,6 +12,7 @@ from deploy.suites import (SuiteConfig, SuiteError, expand, load_suite, main, pa
                            summary_row)
 from scenarios import ROBOT_TYPES
 from scenarios.families import FAMILIES
+from simhost.robots import robot_type
 
 OURS = ("sapie", "analytic", "nominal")  # the shipped suites' controllers (the peers run on request)
 
@@ -32,7 +33,10 @@ def test_shipped_suites_cover_what_they_promise():
     assert len(standard) >= 60
     scenarios = [run.ref.load() for run in standard]
     assert {s.name for s in scenarios} == set(FAMILIES)
-    assert {r.type for s in scenarios for r in s.robots} == set(ROBOT_TYPES)
+    # Every robot type whose model ships with swarm; the Go2's comes from an optional
+    # package (pyproject.toml), so the shipped suites must run without it.
+    shipped_types = {t for t in ROBOT_TYPES if robot_type(t).model is None}
+    assert {r.type for s in scenarios for r in s.robots} == shipped_types == {"xg", "xg-black"}
     assert {run.controller for run in standard} == set(OURS)
     assert len({(run.ref, run.controller) for run in standard}) == len(standard)  # no run twice
     smoke = expand(load_suite("smoke"))
