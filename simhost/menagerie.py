@@ -30,7 +30,7 @@ import logging
 
 import mujoco
 
-from simhost.mjcf import BIT_LEG, BIT_TRUNK, BIT_WORLD, GROUP_LEG, GROUP_TRUNK, yaw_quat
+from simhost.mjcf import BIT_LEG, BIT_TRUNK, BIT_WORLD, GROUP_LEG, GROUP_TRUNK, own_leg_pairs, yaw_quat
 from simhost.robots import JOINT_NAMES, LEG_NAMES, PackagedModel
 
 logger = logging.getLogger(__name__)
@@ -56,7 +56,9 @@ def _set_collision(geom: mujoco.MjsGeom, group: int, contype: int, conaffinity: 
 def robot_spec(model: PackagedModel) -> mujoco.MjSpec:
     """The model as a spec in our naming and collision scheme, without meshes (see the
     module docstring); trunk at the frame origin, ready to ``attach_robot``."""
-    spec = mujoco.MjSpec.from_file(str(model.path()))
+    path = model.path()
+    spec = mujoco.MjSpec.from_file(str(path))
+    logger.debug("robot model %s (from %s)", path, model.distribution)
     for geom in [g for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]:
         spec.delete(geom)
     for mesh in list(spec.meshes):
@@ -68,7 +70,10 @@ def robot_spec(model: PackagedModel) -> mujoco.MjSpec:
         raise ValueError(f"{model.xml}: no trunk body 'base' (not a Menagerie Unitree layout)")
     _rename(spec, trunk, "trunk")
     trunk.pos = [0.0, 0.0, 0.0]
-    trunk.first_joint().name = "root"
+    root = trunk.first_joint()
+    if root is None or root.type != mujoco.mjtJoint.mjJNT_FREE:
+        raise ValueError(f"{model.xml}: the trunk body 'base' has no free joint")
+    root.name = "root"
     for geom in trunk.geoms:
         _set_collision(geom, GROUP_TRUNK, BIT_TRUNK, BIT_WORLD | BIT_TRUNK | BIT_LEG)
     for leg in LEG_NAMES:
@@ -97,6 +102,5 @@ def attach_robot(world: mujoco.MjSpec, robot: mujoco.MjSpec, rid: str,
     child.option.impratio = world.option.impratio
     frame = world.worldbody.add_frame(pos=[start[0], start[1], height], quat=list(yaw_quat(start[2])))
     world.attach(child, prefix=f"{rid}/", frame=frame)
-    for leg in LEG_NAMES:
-        for part in ("thigh", "calf"):
-            world.add_exclude(bodyname1=f"{rid}/trunk", bodyname2=f"{rid}/{leg}_{part}")
+    for trunk, leg in own_leg_pairs(rid):
+        world.add_exclude(bodyname1=trunk, bodyname2=leg)

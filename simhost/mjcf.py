@@ -124,12 +124,15 @@ def robot_xml(rid: str, rt: RobotType, start: tuple[float, float, float]) -> str
     </body>"""
 
 
+def own_leg_pairs(rid: str) -> list[tuple[str, str]]:
+    """Body pairs (trunk, thigh or calf) of robot ``rid`` that must never collide: a leg
+    and its own trunk (MuJoCo filters only parent-child pairs by itself)."""
+    return [(f"{rid}/trunk", f"{rid}/{name}_{part}") for name in LEG_NAMES for part in ("thigh", "calf")]
+
+
 def _robot_excludes(rid: str) -> str:
-    """A leg never collides with its own trunk (only parent-child pairs are auto-filtered)."""
-    rows = []
-    for name in LEG_NAMES:
-        for part in ("thigh", "calf"):
-            rows.append(f'<exclude body1="{rid}/trunk" body2="{rid}/{name}_{part}"/>')
+    """``own_leg_pairs`` as MJCF excludes."""
+    rows = [f'<exclude body1="{a}" body2="{b}"/>' for a, b in own_leg_pairs(rid)]
     return "\n    ".join(rows)
 
 
