@@ -350,7 +350,7 @@ class World:
         )
 
     def _control_tick(self):
-        m, d = self.model, self.data
+        d = self.data
         tick_dt = self.steps_per_tick * self.dt
         obs = self._observe()
         self.battery.update(

@@ -10,7 +10,7 @@ from scenarios.model import RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost import kinematics
 from simhost.bench import BenchConfig, main as bench_main
-from simhost.robots import XG, XG_BLACK
+from simhost.robots import GO2, XG, XG_BLACK, robot_type
 from simhost.world import World
 
 
@@ -18,15 +18,15 @@ def _world(*robots: RobotSpec) -> World:
     return World(Scenario(name="gait", robots=tuple(robots), world=Arena(walls=False, size=(80, 80))))
 
 
-def test_leg_ik_inverts_fk_for_both_types():
+def test_leg_ik_inverts_fk_for_every_type():
     rng = np.random.default_rng(3)
-    geom = kinematics.LegGeometry.from_types([XG, XG_BLACK])
+    geom = kinematics.LegGeometry.from_types([XG, XG_BLACK, GO2])
     q = np.stack(
-        (rng.uniform(-0.5, 0.5, (2, 4)), rng.uniform(0.2, 1.5, (2, 4)), rng.uniform(-2.5, -1.0, (2, 4))),
+        (rng.uniform(-0.5, 0.5, (3, 4)), rng.uniform(0.2, 1.5, (3, 4)), rng.uniform(-2.5, -1.0, (3, 4))),
         axis=-1,
     )
     assert np.allclose(kinematics.inverse(kinematics.forward(q, geom), geom), q, atol=1e-9)
-    far = np.full((2, 4, 3), 5.0)  # unreachable: clamped, never NaN
+    far = np.full((3, 4, 3), 5.0)  # unreachable: clamped, never NaN
     assert np.all(np.isfinite(kinematics.inverse(far, geom)))
 
 
@@ -97,8 +97,10 @@ def test_shove_is_detected_as_one_fall():
     assert summary.fall_events[0].robot == "a" and 1.0 < summary.fall_events[0].time < 1.5
 
 
-def test_recovery_stands_a_robot_up_from_its_belly():
-    with _world(RobotSpec("a")) as w:
+@pytest.mark.parametrize("rtype", ["xg", pytest.param("go2", marks=needs_go2)])
+def test_recovery_stands_a_robot_up_from_its_belly(rtype):
+    height = robot_type(rtype).stand_height
+    with _world(RobotSpec("a", rtype)) as w:
         w.set_command("a", "damp")
         w.step(1.5)
         w.set_command("a", "recovery")
@@ -107,7 +109,7 @@ def test_recovery_stands_a_robot_up_from_its_belly():
         w.step(3.5)
         s = w.robot_state("a")
         assert s.mode == "stand" and s.error == "none"
-        assert abs(s.position[2] - XG.stand_height) < 0.02
+        assert abs(s.position[2] - height) < 0.02
 
 
 def test_robot_on_its_back_reports_not_upright():
@@ -121,23 +123,26 @@ def test_robot_on_its_back_reports_not_upright():
     assert s.mode == "recovery" and s.error == "not-upright"
 
 
-def test_damp_collapses_and_stand_up_recovers():
-    with _world(RobotSpec("a")) as w:
+@pytest.mark.parametrize("rtype", ["xg", pytest.param("go2", marks=needs_go2)])
+def test_damp_collapses_and_stand_up_recovers(rtype):
+    height = robot_type(rtype).stand_height
+    with _world(RobotSpec("a", rtype)) as w:
         w.set_command("a", "damp")
         w.step(2.0)
-        assert w.robot_state("a").position[2] < 0.6 * XG.stand_height
+        assert w.robot_state("a").position[2] < 0.6 * height
         w.set_command("a", "walk", 0.5, 0.0, 0.0)  # refused while lying
         w.step(0.2)
         assert w.robot_state("a").mode == "damp"
         w.set_command("a", "stand-up")
         w.step(3.0)
         s = w.robot_state("a")
-        assert s.mode == "stand" and abs(s.position[2] - XG.stand_height) < 0.02
+        assert s.mode == "stand" and abs(s.position[2] - height) < 0.02
         assert w.ground_truth_summary().falls == 0  # a commanded collapse is not a fall
 
 
-def test_stand_down_lowers_and_stays_down():
-    with _world(RobotSpec("a")) as w:
+@pytest.mark.parametrize("rtype", ["xg", pytest.param("go2", marks=needs_go2)])
+def test_stand_down_lowers_and_stays_down(rtype):
+    with _world(RobotSpec("a", rtype)) as w:
         w.set_command("a", "stand-down")
         w.step(2.5)
         s = w.robot_state("a")
@@ -145,8 +150,9 @@ def test_stand_down_lowers_and_stays_down():
         assert abs(s.rpy[0]) < 0.1 and abs(s.rpy[1]) < 0.1
 
 
-def test_stand_after_walk_stops_stepping_and_holds_still():
-    with _world(RobotSpec("a")) as w:
+@pytest.mark.parametrize("rtype", ["xg", pytest.param("go2", marks=needs_go2)])
+def test_stand_after_walk_stops_stepping_and_holds_still(rtype):
+    with _world(RobotSpec("a", rtype)) as w:
         w.set_command("a", "walk", 0.6, 0.0, 0.3)
         w.step(2.0)
         w.set_command("a", "stand")
