@@ -40,7 +40,7 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """``robots`` count; ``robot_type`` "xg" or "xg-black"; ``duration_s`` simulated time;
+    """``robots`` count; ``robot_type`` one of ``scenarios.ROBOT_TYPES``; ``duration_s`` simulated time;
     ``segment_s`` how long each random command is held; ``settle_s`` excluded start of each
     segment; ``sample_s`` displacement sampling step; ``dynamic_window_s`` window
     of the dynamic tracking error; ``spacing_m`` grid spacing of start

@@ -255,7 +255,6 @@ def scenario_xml(scenario: Scenario, physics: PhysicsConfig | None = None) -> st
 """
 
 
-
 def scenario_model(scenario: Scenario, physics: PhysicsConfig | None = None) -> mujoco.MjModel:
     """The compiled world of ``scenario``: ``scenario_xml``, plus every robot whose type has a
     packaged model attached in scenario order (spawned at its type's standing height)."""

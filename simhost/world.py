@@ -386,9 +386,9 @@ class World:
 
     def _apply_torque_pd(self):
         """τ = kp·(q* − q) + kd·(q̇* − q̇) + τ_ff (N·m) on every torque motor, from the joint
-        state of this physics step: the same law the servo actuators run, at the same rate
-        (a PD held for a whole 10 ms control tick would be too slow for these gains). The
-        motors' ctrlrange clips τ to the torque limits."""
+        state of this physics step: the law the servo actuators run, at their rate (as a
+        motor driver's own loop would), so the two actuations differ only in who computes
+        it. The motors' ctrlrange clips τ to the torque limits."""
         q_des, dq_des, tau, kp, kd = self._torque_pd
         d = self.data
         q = d.qpos[self._torque_qpos]
