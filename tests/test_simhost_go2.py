@@ -80,7 +80,8 @@ def test_go2_stands_on_its_torque_motors_within_their_limits():
     with _world(RobotSpec("g", "go2")) as w:
         w.step(2.0)
         s = w.robot_state("g")
-        torque = w.data.actuator_force[w._act[0]]
+        acts = [w.model.actuator(f"g/{leg}_{joint}").id for leg in LEG_NAMES for joint in JOINT_NAMES]
+        torque = w.data.actuator_force[acts]
         limit = np.tile(GO2.torque_limit, 4)
     assert s.error == "none" and all(s.foot_contacts)
     assert abs(s.position[2] - GO2.stand_height) < 0.015
