@@ -30,8 +30,9 @@ LEG_FRONT = (1.0, 1.0, -1.0, -1.0)
 ACTUATIONS = ("servo", "torque")
 
 
-class ModelPackageMissing(RuntimeError):
-    """The package that ships a robot type's model files is not installed."""
+class ModelPackageMissing(FileNotFoundError):
+    """A robot type's model file is missing: the package that ships it is not installed
+    (a FileNotFoundError, so the command line reports it as a configuration error)."""
 
 
 @dataclass(frozen=True)
