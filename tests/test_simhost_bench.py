@@ -25,3 +25,12 @@ def test_bench_robots_start_far_apart():
     xy = [r.start[:2] for r in sc.robots]
     gaps = [((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2) ** 0.5 for i, a in enumerate(xy) for b in xy[i + 1:]]
     assert len(sc.robots) == 20 and min(gaps) >= 40.0
+
+
+def test_bench_sim_takes_the_robot_type_as_robot_type_or_type():
+    from swarm.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["bench", "sim", "--robot-type", "go2"]).type == "go2"
+    assert parser.parse_args(["bench", "sim", "--type", "xg-black"]).type == "xg-black"
+    assert parser.parse_args(["bench", "sim"]).type == "xg"
