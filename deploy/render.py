@@ -93,7 +93,7 @@ class Poser:
         from simhost.robots import JOINT_NAMES, LEG_NAMES
 
         self.scenario = scenario
-        self.model = scenario_model(scenario)
+        self.model = scenario_model(scenario, visual=True)
         self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, width)
         self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, height)
         self.data = mujoco.MjData(self.model)

@@ -14,7 +14,9 @@ Adapting one robot to the scheme of ``simhost.mjcf`` (names ``<id>/trunk``, ``<i
 
 * visual mesh geoms and the meshes are dropped (bodies carry explicit inertials, so mass
   and inertia do not change; the physics never needs the meshes and compiling them costs
-  about 1.8 s per robot);
+  about 1.8 s per robot). For pictures (``visual=True``, ``swarm render``) the mesh geoms
+  stay, the collision geoms are made invisible, and every robot's geoms share one copy of
+  each mesh in the world (``share_meshes``, ``link_meshes``);
 * collision geoms get our groups and bits (trunk: group 1, bits of a trunk; hip, thigh and
   calf: group 2, bits of a leg) and names ``<id>/<body>`` (``_1``, ``_2`` for a body's
   further geoms), the feet ``<id>/<leg>_foot``;
@@ -42,6 +44,8 @@ def _rename(spec: mujoco.MjSpec, body: mujoco.MjsBody, name: str) -> None:
     body.name = name
     k = 0
     for geom in body.geoms:
+        if _is_mesh(geom):
+            continue
         if geom.name in LEG_NAMES:
             geom.name = f"{geom.name}_foot"
             continue
@@ -53,16 +57,25 @@ def _set_collision(geom: mujoco.MjsGeom, group: int, contype: int, conaffinity: 
     geom.group, geom.contype, geom.conaffinity = group, contype, conaffinity
 
 
-def robot_spec(model: PackagedModel) -> mujoco.MjSpec:
-    """The model as a spec in our naming and collision scheme, without meshes (see the
-    module docstring); trunk at the frame origin, ready to ``attach_robot``."""
+def _is_mesh(geom: mujoco.MjsGeom) -> bool:
+    return geom.type == mujoco.mjtGeom.mjGEOM_MESH
+
+
+def robot_spec(model: PackagedModel, visual: bool = False) -> mujoco.MjSpec:
+    """The model as a spec in our naming and collision scheme, without meshes, or with its
+    visual meshes instead of visible collision geoms (``visual``; then ``share_meshes``
+    before attaching); trunk at the frame origin, ready to ``attach_robot``."""
     path = model.path()
     spec = mujoco.MjSpec.from_file(str(path))
     logger.debug("robot model %s (from %s)", path, model.distribution)
-    for geom in [g for g in spec.geoms if g.type == mujoco.mjtGeom.mjGEOM_MESH]:
-        spec.delete(geom)
-    for mesh in list(spec.meshes):
-        spec.delete(mesh)
+    for geom in list(spec.geoms):
+        if _is_mesh(geom) and not visual:
+            spec.delete(geom)
+        elif not _is_mesh(geom) and visual:
+            geom.rgba = [0.0, 0.0, 0.0, 0.0]  # MuJoCo draws no geom of alpha 0
+    if not visual:
+        for mesh in list(spec.meshes):
+            spec.delete(mesh)
     for key in list(spec.keys):  # a robot's keyframe is not the world's (sizes differ)
         spec.delete(key)
     trunk = spec.body("base")
@@ -75,7 +88,8 @@ def robot_spec(model: PackagedModel) -> mujoco.MjSpec:
         raise ValueError(f"{model.xml}: the trunk body 'base' has no free joint")
     root.name = "root"
     for geom in trunk.geoms:
-        _set_collision(geom, GROUP_TRUNK, BIT_TRUNK, BIT_WORLD | BIT_TRUNK | BIT_LEG)
+        if not _is_mesh(geom):
+            _set_collision(geom, GROUP_TRUNK, BIT_TRUNK, BIT_WORLD | BIT_TRUNK | BIT_LEG)
     for leg in LEG_NAMES:
         for part in JOINT_NAMES:
             body = spec.body(f"{leg}_{part}")
@@ -85,7 +99,8 @@ def robot_spec(model: PackagedModel) -> mujoco.MjSpec:
             _rename(spec, body, f"{leg}_{part}")
             joint.name = f"{leg}_{part}"
             for geom in body.geoms:
-                _set_collision(geom, GROUP_LEG, BIT_LEG, BIT_WORLD)
+                if not _is_mesh(geom):
+                    _set_collision(geom, GROUP_LEG, BIT_LEG, BIT_WORLD)
     for act in spec.actuators:  # a spec refers by name: follow the joints' new names
         act.target = act.target.removesuffix("_joint")
     return spec
@@ -104,3 +119,22 @@ def attach_robot(world: mujoco.MjSpec, robot: mujoco.MjSpec, rid: str,
     world.attach(child, prefix=f"{rid}/", frame=frame)
     for trunk, leg in own_leg_pairs(rid):
         world.add_exclude(bodyname1=trunk, bodyname2=leg)
+
+
+def share_meshes(world: mujoco.MjSpec, robot: mujoco.MjSpec, model: PackagedModel, key: str) -> None:
+    """Move the meshes of a ``visual`` robot spec into ``world`` once, named
+    ``mesh:<key>/<name>`` (their files by absolute path); ``link_meshes`` points each
+    attached robot at them, so N robots compile each mesh once, not N times."""
+    folder = model.path().parent / (robot.meshdir or "")
+    for mesh in list(robot.meshes):
+        world.add_mesh(name=f"mesh:{key}/{mesh.name}", file=str(folder / mesh.file))
+        robot.delete(mesh)
+
+
+def link_meshes(world: mujoco.MjSpec, rid: str, key: str) -> None:
+    """Point robot ``rid``'s mesh geoms (``<rid>/<mesh>`` after attaching) at the shared
+    ``mesh:<key>/<mesh>``."""
+    own = f"{rid}/"
+    for geom in world.geoms:
+        if _is_mesh(geom) and geom.meshname.startswith(own):
+            geom.meshname = f"mesh:{key}/{geom.meshname[len(own):]}"

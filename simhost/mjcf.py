@@ -255,9 +255,12 @@ def scenario_xml(scenario: Scenario, physics: PhysicsConfig | None = None) -> st
 """
 
 
-def scenario_model(scenario: Scenario, physics: PhysicsConfig | None = None) -> mujoco.MjModel:
+def scenario_model(scenario: Scenario, physics: PhysicsConfig | None = None,
+                   visual: bool = False) -> mujoco.MjModel:
     """The compiled world of ``scenario``: ``scenario_xml``, plus every robot whose type has a
-    packaged model attached in scenario order (spawned at its type's standing height)."""
+    packaged model attached in scenario order (spawned at its type's standing height).
+    ``visual``: those robots drawn with their meshes (for pictures; the physics is the same,
+    building it takes longer)."""
     physics = physics or PhysicsConfig()
     xml = scenario_xml(scenario, physics)
     packaged = [s for s in scenario.robots if robot_type(s.type).model is not None]
@@ -270,6 +273,10 @@ def scenario_model(scenario: Scenario, physics: PhysicsConfig | None = None) -> 
     for s in packaged:
         rt = robot_type(s.type)
         if rt.name not in loaded:
-            loaded[rt.name] = menagerie.robot_spec(rt.model)
+            loaded[rt.name] = menagerie.robot_spec(rt.model, visual)
+            if visual:
+                menagerie.share_meshes(spec, loaded[rt.name], rt.model, rt.name)
         menagerie.attach_robot(spec, loaded[rt.name], s.id, s.start, rt.stand_height)
+        if visual:
+            menagerie.link_meshes(spec, s.id, rt.name)
     return spec.compile()

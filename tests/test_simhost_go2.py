@@ -16,6 +16,7 @@ from scenarios.checks import check_scenario
 from scenarios.model import ROBOT_FOOTPRINTS, RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost.bench import BenchConfig, main as bench_main
+from simhost.mjcf import scenario_model
 from simhost.robots import GO2, JOINT_NAMES, LEG_FRONT, LEG_NAMES, LEG_SIDE, ModelPackageMissing, PackagedModel
 from simhost.world import World
 
@@ -133,3 +134,18 @@ def test_a_go2_family_runs_in_the_real_world():
         states = [w.robot_state(rid) for rid in w.robot_ids]
     assert summary.falls == 0 and summary.collisions == 0
     assert all(s.error == "none" and s.velocity[0] > 0.1 for s in states)
+
+
+@needs_go2
+def test_pictures_draw_the_meshes_once_per_type_with_the_same_physics():
+    scenario = Scenario(name="go2", robots=(RobotSpec("a", "go2"), RobotSpec("b", "go2", (2.0, 0.0, 0.0))),
+                        world=Arena(walls=False))
+    physics, picture = scenario_model(scenario), scenario_model(scenario, visual=True)
+    assert physics.nmesh == 0 and 0 < picture.nmesh < 20  # Menagerie's 16 meshes, shared by both robots
+    assert (picture.nbody, picture.njnt, picture.nu) == (physics.nbody, physics.njnt, physics.nu)
+    assert mujoco.mj_getTotalmass(picture) == pytest.approx(mujoco.mj_getTotalmass(physics))
+    mesh = picture.geom_type == mujoco.mjtGeom.mjGEOM_MESH
+    collides = (picture.geom_contype | picture.geom_conaffinity) != 0
+    assert mesh.any() and not (mesh & collides).any()  # the meshes only draw
+    robot = picture.body_rootid[picture.geom_bodyid] != 0
+    assert np.all(picture.geom_rgba[robot & collides, 3] == 0.0)  # the collision shapes only collide
