@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 SCENARIO_FORMAT_VERSION = 1
-ROBOT_TYPES = ("xg", "xg-black")
+ROBOT_TYPES = ("xg", "xg-black", "go2")
 MOVING_SHAPES = ("cylinder", "box")
 FIELD_SHAPES = ("cylinder", "box")
 ROBOT_ID_PATTERN = re.compile(r"^[a-z0-9_-]{1,32}$")
@@ -52,6 +52,8 @@ class Footprint:
 ROBOT_FOOTPRINTS = {
     "xg": Footprint(front=0.23, rear=0.40, half_width=0.155),
     "xg-black": Footprint(front=0.25, rear=0.435, half_width=0.19),
+    # The Go2's head (a cylinder and a sphere ahead of the trunk box) reaches furthest forward.
+    "go2": Footprint(front=0.345, rear=0.39, half_width=0.2),
 }
 
 
