@@ -277,13 +277,14 @@ class ControllerConfig:
     at least v_max / cbf_brake_decel so the robot's whole stop is covered."""
     turn_sweep_accel_rad_s2: float = 0.0
     """When > 0, the robot's yaw slew (the locomotion's CommandLimits.accel_wz = 2.5),
-    rad/s^2: the footprint barriers take the turn a robot still makes while its yaw rate
-    slews to zero during the backup manoeuvre, omega|omega|/(2 x this) (0.45 rad from
-    1.5 rad/s at 2.5), with the robot's yaw rate followed by this slew from the commands.
-    0 (default): the heading is held, the robot taken to stop turning at once. At 2.5 the
-    standard suite's obstacle fields kept their bodies 0.15 m or more from obstacles
-    (0.04 m without), but the XG Black field at seed 3 jammed with 3 contacts (README,
-    "The controller, as built")."""
+    rad/s^2: a robot told to stop turning at omega still turns by omega|omega|/(2 x this)
+    (0.45 rad from 1.5 rad/s at 2.5), so the footprint barriers to obstacle points follow
+    its heading through that turn during the backup manoeuvre (agent.safety.turn_profile),
+    from the rate it reaches towards the candidate omega in one step; the controller
+    follows its robot's yaw rate from its commands at this slew. 0 (default): the heading
+    is held, the robot taken to stop turning at once. At 2.5 (with
+    ``fallback_keeps_bodies``) the standard suite had no contact with any of the three
+    models, but jams cost success (README, "The controller, as built")."""
     cbf_neighbour_braking: bool = False
     """Backup barrier: assume neighbouring robots brake too (True) or keep their velocity
     (False). Braking neighbours are less conservative head-on but make cyclic jams
@@ -357,6 +358,12 @@ class ControllerConfig:
     filter_tie_m: float = 1.0e-3
     """In the filter's fallback, braking is preferred unless another candidate keeps a
     larger margin by more than this, m."""
+    fallback_keeps_bodies: bool = False
+    """In the analytic filter's fallback (no input meets every barrier), only candidates
+    that keep every footprint barrier at zero or above (or no lower than now, one already
+    below) compete on the worst margin: a violated centre spacing is never traded for a
+    body clearance. False (default): the worst margin over all barriers decides
+    (measurements in the README, "The controller, as built")."""
     filter_max_constraints: int = 12
     """Most binding CBF constraints kept in the filter QP (nearest first)."""
     filter_iterations: int = 3

@@ -300,11 +300,15 @@ def footprint_distance(
     """Signed distance (m, negative inside) from points to the robot's footprint rectangle.
 
     ``rel_x``, ``rel_y``: point minus trunk centre, world frame, m (any shape whose leading
-    axis matches ``theta`` (C,), heading rad). The rectangle spans ``footprint_rear_m``
-    behind to ``footprint_front_m`` ahead and ``footprint_half_width_m`` to each side.
+    axis matches ``theta`` (C,), heading rad; or ``theta`` already broadcastable to them,
+    e.g. (C, 1, K) for a heading per time sample). The rectangle spans
+    ``footprint_rear_m`` behind to ``footprint_front_m`` ahead and
+    ``footprint_half_width_m`` to each side.
     """
-    shape = (-1,) + (1,) * (rel_x.ndim - 1)
-    c, s = np.cos(theta).reshape(shape), np.sin(theta).reshape(shape)
+    theta = np.asarray(theta)
+    if theta.ndim == 1:
+        theta = theta.reshape((-1,) + (1,) * (rel_x.ndim - 1))
+    c, s = np.cos(theta), np.sin(theta)
     return rectangle_distance(rel_x * c + rel_y * s, rel_y * c - rel_x * s,
                               config.footprint_front_m, config.footprint_rear_m, config.footprint_half_width_m)
 
@@ -334,7 +338,8 @@ def footprints_distance(
     lengthened by ``turn_room``, and other robots' footprints.
 
     ``dx``, ``dy`` (C, N, K): robot centre minus other centre, world frame, m; ``theta``
-    (C,) the robot's heading, ``theta_other`` (N,) the others', rad. Two disjoint convex
+    (C,) the robot's heading, or (C, K) one per time sample, ``theta_other`` (N,) the
+    others', rad. Two disjoint convex
     polygons are closest at a corner of one, so the smallest distance of either's corners
     to the other's rectangle is exact; each centre is checked too, so that crossed
     rectangles (no corner inside) still read as overlapping.
@@ -343,7 +348,9 @@ def footprints_distance(
     mine = _outline(front, config.footprint_rear_m, config.footprint_half_width_m)
     theirs = _outline(config.neighbour_footprint_front_m, config.neighbour_footprint_rear_m,
                       config.neighbour_footprint_half_width_m)
-    c, s = np.cos(theta)[:, None, None, None], np.sin(theta)[:, None, None, None]  # (C,1,1,1)
+    theta = np.asarray(theta)
+    theta = theta[:, None, None, None] if theta.ndim == 1 else theta[:, None, :, None]  # (C,1,1|K,1)
+    c, s = np.cos(theta), np.sin(theta)
     co, so = np.cos(theta_other)[None, :, None, None], np.sin(theta_other)[None, :, None, None]  # (1,N,1,1)
     ex, ey = dx[..., None], dy[..., None]  # (C,N,K,1)
     # Their outline, relative to the robot's centre, in the robot's body frame.
@@ -370,9 +377,6 @@ def _tau(lookahead_s: float, samples: int) -> np.ndarray:
     return np.linspace(0.0, lookahead_s, samples)
 
 
-_SWEEP_FRACTIONS = (0.0, 0.5, 1.0)
-
-
 def turn_sweep(omega: np.ndarray, config: ControllerConfig) -> np.ndarray:
     """The heading change (rad) a robot turning at ``omega`` (rad/s) still makes while its
     yaw rate slews to zero at ``turn_sweep_accel_rad_s2``: omega|omega| / (2 alpha)."""
@@ -381,10 +385,20 @@ def turn_sweep(omega: np.ndarray, config: ControllerConfig) -> np.ndarray:
     return omega * np.abs(omega) / (2.0 * alpha) if alpha > 0 else np.zeros_like(omega)
 
 
+def turn_profile(omega: np.ndarray, tau: np.ndarray, config: ControllerConfig) -> np.ndarray:
+    """(C, K) heading change (rad) at times ``tau`` (K,) s of a robot whose yaw rate
+    ``omega`` (C,) rad/s slews to zero at ``turn_sweep_accel_rad_s2`` from tau = 0; it ends
+    at ``turn_sweep``."""
+    alpha = config.turn_sweep_accel_rad_s2
+    omega = np.asarray(omega, dtype=float)
+    t = np.minimum(tau[None, :], (np.abs(omega) / alpha)[:, None])
+    return omega[:, None] * t - np.sign(omega)[:, None] * (0.5 * alpha) * t * t
+
+
 def backup_barrier(
     p: np.ndarray, theta: np.ndarray, v: np.ndarray, others: Others, elapsed: float, config: ControllerConfig,
-    omega: np.ndarray | None = None,
-) -> np.ndarray:
+    omega: np.ndarray | None = None, with_body: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """h (C, N) for C robot states (p (C,2), theta (C,), v (C,)) against N others.
 
     h = min over tau in [0, cbf_lookahead_s] of |p_me(tau) - p_other(tau)| - D: the
@@ -392,10 +406,13 @@ def backup_barrier(
     heading (its backup manoeuvre); others keep their velocity, except cooperating robots
     when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far
     the others have moved since the observation (0 now, dt for the next step).
-    ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint is then
-    also checked at the headings it sweeps while that rate slews to zero (``turn_sweep``:
-    at the start, half way and the end, at every braking position, which is
-    conservative). None: the heading is held.
+    ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint then
+    turns on while that rate slews to zero (``turn_profile``: the heading at each time
+    sample), against obstacle points. Against other robots' footprints the heading is
+    held: both robots keep that barrier, and the sweep there too slowed development
+    runs of the standard suite's swaps and formations. None: the heading is held.
+    ``with_body``: also return the footprint barriers alone (C, N), m (+inf for others
+    without one): the bodies' own clearance, without the centre-distance spacing.
     """
     b = config.cbf_brake_decel
     tau = _tau(config.cbf_lookahead_s, config.cbf_samples)  # (K,)
@@ -414,23 +431,28 @@ def backup_barrier(
     dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
     dy = me_y[:, None, :] - o_y[None, :, :]
     h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
-    # The backup manoeuvre brakes straight: the heading holds, or turns on by the sweep.
-    headings = [theta]
-    if omega is not None:
-        sweep = turn_sweep(omega, config)
-        if np.any(sweep != 0.0):
-            headings = [theta + f * sweep for f in _SWEEP_FRACTIONS]
+    # The backup manoeuvre brakes straight: the heading holds, or turns on while the
+    # robot's yaw rate slews to zero.
+    heading = theta
+    if omega is not None and config.turn_sweep_accel_rad_s2 > 0 and np.any(omega != 0.0):
+        heading = theta[:, None] + turn_profile(omega, tau, config)  # (C,K)
+    body = np.full_like(h, np.inf) if with_body else None
     points = others.body
     if points.any():
-        rect = np.min([np.min(footprint_distance(-dx[:, points], -dy[:, points], th, config), axis=2)
-                       for th in headings], axis=0)
-        h[:, points] = np.minimum(h[:, points], rect - footprint_clearance(config))
+        th = heading if heading.ndim == 1 else heading[:, None, :]
+        rect = np.min(footprint_distance(-dx[:, points], -dy[:, points], th, config), axis=2) \
+            - footprint_clearance(config)
+        h[:, points] = np.minimum(h[:, points], rect)
+        if body is not None:
+            body[:, points] = rect
     robots = others.robot_body
     if robots.any():
-        rects = np.min([np.min(footprints_distance(dx[:, robots], dy[:, robots], th, others.theta[robots], config),
-                               axis=2) for th in headings], axis=0)
-        h[:, robots] = np.minimum(h[:, robots], rects - footprint_clearance(config))
-    return h
+        rects = np.min(footprints_distance(dx[:, robots], dy[:, robots], theta, others.theta[robots], config),
+                       axis=2) - footprint_clearance(config)
+        h[:, robots] = np.minimum(h[:, robots], rects)
+        if body is not None:
+            body[:, robots] = rects
+    return (h, body) if with_body else h
 
 
 def barrier_now(
@@ -446,11 +468,13 @@ def barrier_now(
 
 
 def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: ControllerConfig,
-                 yaw_rate: float | None = None) -> np.ndarray:
+                 yaw_rate: float | None = None, with_body: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """h after one step dt (C, N) for candidate inputs (C, 2), the robot moving with the
     planning model (agent.dynamics.step) under the held input. ``yaw_rate``: the robot's
-    yaw rate now (rad/s); the backup then starts from the rate the robot reaches towards
-    omega in one step at its slew (``turn_sweep``). None: no sweep."""
+    yaw rate now (rad/s); with ``turn_sweep_accel_rad_s2`` the backup starts from the rate
+    the robot reaches towards omega in one step at its slew, clip(omega, yaw_rate -+
+    alpha dt) (``turn_profile``). None: no sweep. ``with_body``: also the footprint
+    barriers alone (``backup_barrier``)."""
     dt = config.dt
     a, w = inputs[:, 0], inputs[:, 1]
     omega = None
@@ -461,7 +485,7 @@ def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: 
     v_next = state[3] + dt * a
     step_len = dt * 0.5 * (state[3] + v_next)
     p_next = np.stack([state[0] + step_len * np.cos(theta_mid), state[1] + step_len * np.sin(theta_mid)], axis=1)
-    return backup_barrier(p_next, state[2] + dt * w, v_next, others, dt, config, omega)
+    return backup_barrier(p_next, state[2] + dt * w, v_next, others, dt, config, omega, with_body)
 
 
 def _neutral_h(config: ControllerConfig) -> float:
@@ -581,7 +605,14 @@ class AnalyticFilter(SafetyFilter):
         """Fallback input: strongest allowed deceleration, steering as û asks, straight, or
         hard left/right, whichever keeps the worst barrier margin largest (û's steering,
         then straight, win ties). Never accelerates: accelerating candidates chatter
-        against braking ones and creep into the boundary."""
+        against braking ones and creep into the boundary.
+
+        With ``fallback_keeps_bodies`` the bodies come first: only candidates that keep
+        every footprint barrier at zero or more (or, one already below, no lower than now)
+        compete on the worst margin, so a violated centre-distance spacing, which no
+        candidate can restore at once, is never traded for a body clearance (a hard turn
+        that swings the rear into an obstacle to gain a centimetre on a neighbour's
+        spacing). If none keeps the bodies, the one that keeps them farthest apart."""
         w_max = self.config.omega_max
         cand = np.array(
             [
@@ -592,7 +623,16 @@ class AnalyticFilter(SafetyFilter):
             ]
         )
         cand = np.clip(cand, lo, hi)
-        worst = np.min(barrier_next(state, cand, others, self.config, yaw_rate) - target[None, :], axis=1)
+        if self.config.fallback_keeps_bodies:
+            h_next, body_next = barrier_next(state, cand, others, self.config, yaw_rate, with_body=True)
+            worst = np.min(h_next - target[None, :], axis=1)
+            body_worst = np.min(body_next - self._body_floor(state, others, yaw_rate)[None, :], axis=1)
+            keeps = body_worst >= 0.0
+            if not keeps.any():
+                return cand[int(np.argmax(body_worst))]
+            worst = np.where(keeps, worst, -np.inf)
+        else:
+            worst = np.min(barrier_next(state, cand, others, self.config, yaw_rate) - target[None, :], axis=1)
         best = int(np.argmax(worst))
         tie = self.config.filter_tie_m
         if worst[0] >= worst[best] - tie:
@@ -606,3 +646,12 @@ class AnalyticFilter(SafetyFilter):
             best = same
         self._turn = 1.0 if best == 2 else -1.0
         return cand[best]
+
+    def _body_floor(self, state: np.ndarray, others: Others, yaw_rate: float | None) -> np.ndarray:
+        """(N,) the lowest each footprint barrier may reach in a fallback, m: zero, or its
+        value now (less the tolerance) where it is already below; others without a body
+        barrier (+inf) always pass."""
+        omega = None if yaw_rate is None else np.array([float(yaw_rate)])
+        _, body_now = backup_barrier(state[None, :2], state[2:3], state[3:4], others, 0.0, self.config, omega,
+                                     with_body=True)
+        return np.minimum(0.0, body_now[0]) - self.config.filter_tolerance_m

@@ -249,19 +249,21 @@ def test_footprints_distance_is_the_gap_between_the_two_rectangles():
     assert nose_to_tail[0, 0, 0] == pytest.approx(0.8 - 0.25 - room - 0.40)
 
 
-def _turn_past(point, config, steps=40):
-    """A robot standing at the origin (heading 0) asked to turn right at full rate past an
-    obstacle point, its yaw rate slewing at the locomotion's 2.5 rad/s^2 towards each
-    filtered command: the closest its footprint comes to the point (m)."""
+def _turn_past(point, config, steps=40, w_start=0.0, nominal=None):
+    """A robot standing at the origin (heading 0), its yaw rate ``w_start`` and slewing at
+    the locomotion's 2.5 rad/s^2 towards each filtered command, asked by ``nominal(k)``
+    (default: turn right at full rate) to turn past an obstacle point: the closest its
+    footprint comes to the point (m)."""
     from agent.safety import AnalyticFilter, footprint_distance
 
-    filt, theta, w_robot, w_cmd, closest = AnalyticFilter(config), 0.0, 0.0, 0.0, np.inf
+    nominal = nominal or (lambda k: -config.omega_max)
+    filt, theta, w_robot, w_cmd, closest = AnalyticFilter(config), 0.0, w_start, w_start, np.inf
     step = 2.5 * config.dt
-    for _ in range(steps):
+    for k in range(steps):
         obs = Observation(np.array([0.0, 0.0, theta, 0.0]), np.zeros((0, 4)), np.zeros((0, 2)),
                           np.array([point]), np.zeros((1, 2)), yaw_rate_command=w_cmd,
                           yaw_rate=w_robot if config.turn_sweep_accel_rad_s2 > 0 else None)
-        w_cmd = float(filt.filter(obs, np.array([0.0, -config.omega_max])).u[1])
+        w_cmd = float(filt.filter(obs, np.array([0.0, nominal(k)])).u[1])
         w_robot += min(max(w_cmd - w_robot, -step), step)
         theta += w_robot * config.dt
         d = footprint_distance(np.array([[[point[0]]]]), np.array([[[point[1]]]]), np.array([theta]), config)
@@ -279,9 +281,57 @@ def test_the_footprint_barrier_takes_the_turn_the_robot_makes_while_its_yaw_rate
     assert _turn_past((0.0, 0.5), config.replace(turn_sweep_accel_rad_s2=0.0)) < footprint_clearance(config) - 0.005
 
 
+def test_barrier_next_takes_the_turn_a_spinning_robot_still_makes_before_it_stops():
+    from agent.safety import Others, barrier_next
+
+    config = ControllerConfig(turn_sweep_accel_rad_s2=2.5)
+    # One obstacle point off the footprint's rear right corner.
+    others = Others(np.array([[-0.45, -0.45]]), np.zeros((1, 2)), np.array([0.0]), np.zeros(1, bool),
+                    np.ones(1, bool), np.zeros(1, bool), np.zeros(1))
+    state = np.array([0.0, 0.0, 0.0, 0.0])
+    turns = np.array([[0.0, -1.5], [0.0, 1.5]])
+    # Spinning left at 1.5 rad/s, even a hard-right command leaves the robot turning left
+    # at 1.25 rad/s after one step, and 0.31 rad more before it stops: the rear swings
+    # towards the point. Held headings do not see it.
+    swept = barrier_next(state, turns, others, config, yaw_rate=1.5)[:, 0]
+    held = barrier_next(state, turns, others, config.replace(turn_sweep_accel_rad_s2=0.0))[:, 0]
+    assert swept[0] < held[0] - 0.08
+    assert swept[1] < held[1] - 0.03
+    # Against another robot's footprint the heading is held (both robots keep that one).
+    robot = Others(np.array([[-0.45, -0.75]]), np.zeros((1, 2)), np.array([-np.inf]), np.ones(1, bool),
+                   np.zeros(1, bool), np.ones(1, bool), np.zeros(1))
+    np.testing.assert_array_equal(barrier_next(state, turns, robot, config, yaw_rate=1.5),
+                                  barrier_next(state, turns, robot, config.replace(turn_sweep_accel_rad_s2=0.0)))
+
+
 def test_the_turn_sweep_is_the_heading_turned_while_slewing_to_zero():
     from agent.safety import turn_sweep
 
     config = ControllerConfig(turn_sweep_accel_rad_s2=2.5)
     np.testing.assert_allclose(turn_sweep(np.array([1.5, -1.0, 0.0]), config), [0.45, -0.2, 0.0])
     assert turn_sweep(np.array([1.5]), config.replace(turn_sweep_accel_rad_s2=0.0))[0] == 0.0
+
+
+def test_the_fallback_never_trades_a_body_clearance_for_the_centre_spacing():
+    # A neighbour beside the robot, its centre 0.58 m away (inside the 0.6 m spacing, which
+    # no input restores in one step), an obstacle point ahead on the left, and a nominal
+    # that turns hard right, towards the neighbour. Braking while turning right would gain
+    # a little on the spacing but swing the nose into the neighbour's footprint; the
+    # fallback brakes without breaking a footprint barrier that holds now.
+    from agent.safety import AnalyticFilter, backup_barrier, barrier_next, gather_others
+
+    config = ControllerConfig(fallback_keeps_bodies=True)
+    state = np.array([0.0, 0.0, 0.0, 0.069])
+    obs = Observation(state, np.array([[-0.025, -0.582, -2.622, 0.0]]), np.zeros((1, 2)),
+                      np.array([[0.316, 0.212]]), np.zeros((1, 2)))
+    others = gather_others(obs, config)
+    _, body_now = backup_barrier(state[None, :2], state[2:3], state[3:4], others, 0.0, config, with_body=True)
+    assert np.min(body_now) > 0.0
+    out = AnalyticFilter(config).filter(obs, np.array([0.0, -config.omega_max]))
+    assert out.braking
+    _, body_next = barrier_next(state, out.u[None, :], others, config, with_body=True)
+    assert np.min(body_next) >= -config.filter_tolerance_m
+    # The worst margin alone (the default) turns right into it.
+    default = AnalyticFilter(config.replace(fallback_keeps_bodies=False)).filter(obs, np.array([0.0, -config.omega_max]))
+    _, body_default = barrier_next(state, default.u[None, :], others, config, with_body=True)
+    assert np.min(body_default) < -0.01
