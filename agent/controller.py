@@ -138,7 +138,7 @@ class Controller:
         self._v_cmd: float | None = None
         self._w_cmd: float | None = None
         # The robot's yaw rate, followed from the commands at its slew (rad/s; the filter's
-        # turn sweep, agent.safety.turn_sweep).
+        # turn sweep, agent.safety.turn_profile).
         self._w_robot = 0.0
 
     # --- the step ------------------------------------------------------------------------------

@@ -377,18 +377,10 @@ def _tau(lookahead_s: float, samples: int) -> np.ndarray:
     return np.linspace(0.0, lookahead_s, samples)
 
 
-def turn_sweep(omega: np.ndarray, config: ControllerConfig) -> np.ndarray:
-    """The heading change (rad) a robot turning at ``omega`` (rad/s) still makes while its
-    yaw rate slews to zero at ``turn_sweep_accel_rad_s2``: omega|omega| / (2 alpha)."""
-    alpha = config.turn_sweep_accel_rad_s2
-    omega = np.asarray(omega, dtype=float)
-    return omega * np.abs(omega) / (2.0 * alpha) if alpha > 0 else np.zeros_like(omega)
-
-
 def turn_profile(omega: np.ndarray, tau: np.ndarray, config: ControllerConfig) -> np.ndarray:
     """(C, K) heading change (rad) at times ``tau`` (K,) s of a robot whose yaw rate
-    ``omega`` (C,) rad/s slews to zero at ``turn_sweep_accel_rad_s2`` from tau = 0; it ends
-    at ``turn_sweep``."""
+    ``omega`` (C,) rad/s slews to zero at ``turn_sweep_accel_rad_s2`` (alpha > 0) from
+    tau = 0; it ends at omega|omega| / (2 alpha)."""
     alpha = config.turn_sweep_accel_rad_s2
     omega = np.asarray(omega, dtype=float)
     t = np.minimum(tau[None, :], (np.abs(omega) / alpha)[:, None])
@@ -409,8 +401,8 @@ def backup_barrier(
     ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint then
     turns on while that rate slews to zero (``turn_profile``: the heading at each time
     sample), against obstacle points. Against other robots' footprints the heading is
-    held: both robots keep that barrier, and the sweep there too slowed development
-    runs of the standard suite's swaps and formations. None: the heading is held.
+    held: both robots keep that barrier, each from its own side. None: the heading is
+    held.
     ``with_body``: also return the footprint barriers alone (C, N), m (+inf for others
     without one): the bodies' own clearance, without the centre-distance spacing.
     """

@@ -24,6 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
+from scenarios.geometry import wrap_angle
 from swarmlink.messages import ERROR_NONE, ROBOT_MODES, RobotState, Scan
 
 MAX_SCAN_BEAMS = 100_000  # more than any planar LiDAR sends: a corrupt message
@@ -36,11 +37,6 @@ class MalformedMessage(ValueError):
     def __init__(self, reason: str, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
-
-
-def wrap_angle(angle: float) -> float:
-    """``angle`` in [-π, π) rad."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 # ------------------------------------------------------------------ frame offset

@@ -12,6 +12,11 @@ from scenarios.errors import KeyPath
 # ------------------------------------------------------------------- geometry
 
 
+def wrap_angle(angle):
+    """``angle`` (rad, a float or an array) wrapped to [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
 def bounding_radius(obstacle: Box | Cylinder) -> float:
     if isinstance(obstacle, Cylinder):
         return obstacle.radius

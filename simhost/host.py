@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from scenarios.geometry import wrap_angle
 from scenarios.model import Scenario
 from scenarios.scoring import Scorer
 from simhost.driver import DriverConfig, RobotDriver
@@ -98,13 +99,9 @@ class VelocityEstimator:
         if span < 1e-6:
             return None
         vx_w, vy_w = (x - x0) / span, (y - y0) / span
-        heading = yaw0 + 0.5 * _wrap(yaw - yaw0)  # mid-window heading
+        heading = yaw0 + 0.5 * wrap_angle(yaw - yaw0)  # mid-window heading
         c, s = math.cos(heading), math.sin(heading)
-        return c * vx_w + s * vy_w, -s * vx_w + c * vy_w, _wrap(yaw - yaw0) / span
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
+        return c * vx_w + s * vy_w, -s * vx_w + c * vy_w, wrap_angle(yaw - yaw0) / span
 
 
 class SimRobotReader:

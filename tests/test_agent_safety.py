@@ -305,11 +305,17 @@ def test_barrier_next_takes_the_turn_a_spinning_robot_still_makes_before_it_stop
 
 
 def test_the_turn_sweep_is_the_heading_turned_while_slewing_to_zero():
-    from agent.safety import turn_sweep
+    from agent.safety import Others, backup_barrier, turn_profile
 
     config = ControllerConfig(turn_sweep_accel_rad_s2=2.5)
-    np.testing.assert_allclose(turn_sweep(np.array([1.5, -1.0, 0.0]), config), [0.45, -0.2, 0.0])
-    assert turn_sweep(np.array([1.5]), config.replace(turn_sweep_accel_rad_s2=0.0))[0] == 0.0
+    tau = np.linspace(0.0, 2.0, 21)
+    np.testing.assert_allclose(turn_profile(np.array([1.5, -1.0, 0.0]), tau, config)[:, -1], [0.45, -0.2, 0.0])
+    # 0: the heading is held whatever the yaw rate.
+    held = config.replace(turn_sweep_accel_rad_s2=0.0)
+    point = Others(np.array([[-0.45, -0.45]]), np.zeros((1, 2)), np.array([0.0]), np.zeros(1, bool),
+                   np.ones(1, bool), np.zeros(1, bool), np.zeros(1))
+    args = (np.zeros((1, 2)), np.zeros(1), np.zeros(1), point, 0.0, held)
+    assert backup_barrier(*args, np.array([1.5]))[0, 0] == backup_barrier(*args)[0, 0]
 
 
 def test_the_fallback_never_trades_a_body_clearance_for_the_centre_spacing():
