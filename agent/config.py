@@ -364,6 +364,13 @@ class ControllerConfig:
     below) compete on the worst margin: a violated centre spacing is never traded for a
     body clearance. False (default): the worst margin over all barriers decides
     (measurements in the README, "The controller, as built")."""
+    reverse_speed_m_s: float = 0.0
+    """Speed, m/s, at which the analytic filter's fallback may back the robot away (a
+    straight reverse, one more fallback candidate, chosen only where it keeps the worst
+    margin clearly larger than braking). The planner and the learned filter still never
+    reverse (v >= v_min). 0 (default): the fallback only brakes, so a robot that cannot
+    turn without its body coming nearer something stays pinned (README, "The controller,
+    as built")."""
     filter_max_constraints: int = 12
     """Most binding CBF constraints kept in the filter QP (nearest first)."""
     filter_iterations: int = 3
@@ -440,6 +447,8 @@ class ControllerConfig:
             problems.append("dt must be > 0")
         if self.horizon < 2:
             problems.append("horizon must be >= 2")
+        if not (math.isfinite(self.reverse_speed_m_s) and self.reverse_speed_m_s >= 0.0):
+            problems.append("reverse_speed_m_s must be finite and >= 0")
         if not self.v_min <= self.v_max:
             problems.append("v_min must be <= v_max")
         if not self.a_min < 0 < self.a_max:

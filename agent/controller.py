@@ -424,7 +424,9 @@ class Controller:
     def _command(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
         """Velocity command from the first input: v_cmd = v + a*dt (bounded), omega."""
         cfg = self.config
-        v_cmd = float(np.clip(x[3] + u[0] * cfg.dt, cfg.v_min, cfg.v_max))
+        # Below v_min only where the filter's fallback backs the robot away.
+        v_lo = min(cfg.v_min, -cfg.reverse_speed_m_s)
+        v_cmd = float(np.clip(x[3] + u[0] * cfg.dt, v_lo, cfg.v_max))
         w_cmd = float(np.clip(u[1], -cfg.omega_max, cfg.omega_max))
         return _finite(v_cmd), _finite(w_cmd)
 

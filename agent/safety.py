@@ -595,8 +595,8 @@ class AnalyticFilter(SafetyFilter):
         yaw_rate: float | None = None,
     ) -> np.ndarray:
         """Fallback input: strongest allowed deceleration, steering as û asks, straight, or
-        hard left/right, whichever keeps the worst barrier margin largest (û's steering,
-        then straight, win ties). Never accelerates: accelerating candidates chatter
+        hard left/right, or (``reverse_speed_m_s`` > 0) a straight reverse, whichever keeps
+        the worst barrier margin largest (û's steering, then straight, win ties). Never accelerates: accelerating candidates chatter
         against braking ones and creep into the boundary.
 
         With ``fallback_keeps_bodies`` the bodies come first: only candidates that keep
@@ -615,6 +615,8 @@ class AnalyticFilter(SafetyFilter):
             ]
         )
         cand = np.clip(cand, lo, hi)
+        if self.config.reverse_speed_m_s > 0.0:
+            cand = np.vstack([cand, self._reverse_input(state)])
         if self.config.fallback_keeps_bodies:
             h_next, body_next = barrier_next(state, cand, others, self.config, yaw_rate, with_body=True)
             worst = np.min(h_next - target[None, :], axis=1)
@@ -636,8 +638,16 @@ class AnalyticFilter(SafetyFilter):
         same = 2 if self._turn >= 0 else 3
         if self._turn != 0 and worst[same] >= worst[best] - tie:
             best = same
-        self._turn = 1.0 if best == 2 else -1.0
+        if best in (2, 3):
+            self._turn = 1.0 if best == 2 else -1.0
         return cand[best]
+
+    def _reverse_input(self, state: np.ndarray) -> np.ndarray:
+        """(a, 0): the fallback's straight reverse towards -``reverse_speed_m_s`` (m/s) at
+        the strongest allowed deceleration, m/s^2."""
+        cfg = self.config
+        a = (-cfg.reverse_speed_m_s - float(state[3])) / cfg.dt
+        return np.array([min(max(a, cfg.a_min), cfg.a_max), 0.0])
 
     def _body_floor(self, state: np.ndarray, others: Others, yaw_rate: float | None) -> np.ndarray:
         """(N,) the lowest each footprint barrier may reach in a fallback, m: zero, or its
