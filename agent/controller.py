@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 import numpy as np
@@ -26,7 +26,7 @@ from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
 from agent.passage import PassageGate, passage_gate
 from agent.rotary import rotary_waypoints
-from agent.routes import map_routes
+from agent.routes import formation_route, map_routes
 from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
 from agent.settle import Settler
@@ -106,6 +106,9 @@ class Controller:
         self.robot_id = robot_id
         self.scenario = scenario
         self.role: Role = role_from_scenario(scenario, robot_id, config)
+        path = formation_route(scenario, config) if self.role.formation else None
+        if path is not None:
+            self.role = replace(self.role, waypoints=path)
         self.reference: Reference | None = None
         self.gate: PassageGate | None = None
         if self.role.is_leader:

@@ -135,6 +135,26 @@ class _Grid:
         return None
 
 
+def formation_route(scenario, config) -> tuple[Point, ...] | None:
+    """The formation leader's waypoints round the map's static obstacles
+    (``config.formation_routes``; a scenarios.model.Scenario and an
+    agent.config.ControllerConfig): every leg of the formation's path planned as
+    ``plan_route`` plans a robot's own route, at the leader's own clearance. None without a
+    formation, the option, or a static obstacle; every agent computes the same route."""
+    from agent.safety import clearances  # here: agent.safety imports the config only
+
+    formation = scenario.formation
+    if formation is None or not config.formation_routes or not scenario.world.boxes and not scenario.world.cylinders:
+        return None
+    clearance = clearances(config)[1] + config.map_margin_m
+    here = tuple(scenario.robot(formation.leader).start[:2])
+    route: list[Point] = []
+    for waypoint in formation.waypoints:
+        route.extend(plan_route(scenario.world, here, tuple(waypoint), clearance, config.route_prefer_clearance_m))
+        here = tuple(waypoint)
+    return tuple(route)
+
+
 def map_routes(scenario, config) -> dict[str, tuple[Point, ...]]:
     """{robot id: waypoints} of every robot with its own goal in a map with static
     obstacles (``config.map_routes``; a scenarios.model.Scenario and an

@@ -341,3 +341,28 @@ def test_the_fallback_never_trades_a_body_clearance_for_the_centre_spacing():
     default = AnalyticFilter(config.replace(fallback_keeps_bodies=False)).filter(obs, np.array([0.0, -config.omega_max]))
     _, body_default = barrier_next(state, default.u[None, :], others, config, with_body=True)
     assert np.min(body_default) < -0.01
+
+
+def _wall(x, n=41):
+    return [[x, y] for y in np.linspace(-1.0, 1.0, n)]
+
+
+def test_the_fallback_backs_away_only_when_enabled_and_only_where_the_way_back_is_clear():
+    from agent.safety import AnalyticFilter, barrier_next, gather_others
+
+    # Stopped 0.36 m from a wall ahead: inside the clearance, every forward or turning
+    # input keeps the barrier where it is at best, so the default stands pinned.
+    obs = _obs([0.0, 0.0, 0.0, 0.0], points=_wall(0.36))
+    stands = AnalyticFilter(CFG).filter(obs, np.array([0.5, 0.0]))
+    assert stands.braking and stands.u[0] == 0.0
+    config = CFG.replace(reverse_speed_m_s=0.2)
+    backs = AnalyticFilter(config).filter(obs, np.array([0.5, 0.0]))
+    assert backs.braking and backs.u[0] == config.a_min and backs.u[1] == 0.0
+    others = gather_others(obs, config)
+    h_stand, h_back = barrier_next(obs.state, np.vstack([stands.u, backs.u]), others, config).min(axis=1)
+    assert h_back > h_stand + config.filter_tie_m
+    # A second wall 0.40 m behind: backing away would close on it faster than the barrier
+    # condition allows, so the robot stands.
+    boxed = _obs([0.0, 0.0, 0.0, 0.0], points=_wall(0.36) + _wall(-0.40))
+    assert AnalyticFilter(config).filter(boxed, np.array([0.5, 0.0])).u[0] == 0.0
+
