@@ -147,11 +147,26 @@ def formation_route(scenario, config) -> tuple[Point, ...] | None:
     if formation is None or not config.formation_routes or not scenario.world.boxes and not scenario.world.cylinders:
         return None
     clearance = clearances(config)[1] + config.map_margin_m
+    obstacles = [o for _, o in static_obstacles(scenario.world)]
     here = tuple(scenario.robot(formation.leader).start[:2])
+    # The formation ends at the heading of the task's last leg (its slots are laid out
+    # in that frame): a detour's last leg runs along it, for the formation's depth and a
+    # metre more, where that stretch is free.
+    depth = max([-dx for dx, _ in formation.offsets.values()] + [0.0]) + 1.0
     route: list[Point] = []
-    for waypoint in formation.waypoints:
-        route.extend(plan_route(scenario.world, here, tuple(waypoint), clearance, config.route_prefer_clearance_m))
-        here = tuple(waypoint)
+    for i, waypoint in enumerate(formation.waypoints):
+        goal = tuple(waypoint)
+        if i == len(formation.waypoints) - 1:
+            leg = np.asarray(goal) - np.asarray(here)
+            length = float(np.hypot(*leg))
+            if length > depth and not segment_is_free(obstacles, here, goal, clearance):
+                approach = tuple(float(c) for c in np.asarray(goal) - leg * (depth / length))
+                if segment_is_free(obstacles, approach, goal, clearance):
+                    route.extend(plan_route(scenario.world, here, approach, clearance,
+                                            config.route_prefer_clearance_m))
+                    here = approach
+        route.extend(plan_route(scenario.world, here, goal, clearance, config.route_prefer_clearance_m))
+        here = goal
     return tuple(route)
 
 

@@ -229,3 +229,35 @@ def test_observation_matches_the_reference_bit_for_bit():
         got = (obs.neighbour_states, obs.neighbour_velocities, obs.obstacle_points, obs.obstacle_velocities)
         for g, w in zip(got, want):
             assert g.shape == w.shape and np.array_equal(g, w), i
+
+
+def test_a_formation_leader_walks_round_a_cylinder_on_its_path():
+    from agent.routes import formation_route, segment_clearance
+    from agent.safety import clearances
+    from scenarios.model import Cylinder, World
+
+    robots = (RobotSpec("l", start=(-4, 0.0, 0)), RobotSpec("f", start=(-5, -1.0, 0)))
+    formation = Formation(leader="l", offsets={"l": (0, 0), "f": (-1, -1)}, topology={"f": ("l",)},
+                          hears_leader=("f",), waypoints=((4.0, 0.0),))
+    world = World(cylinders=(Cylinder(centre=(0.0, 0.1), radius=0.3),))
+    scenario = Scenario("post", robots, world=world, formation=formation)
+    assert formation_route(scenario, config_for_scenario(scenario)) is None  # off by default
+    cfg = config_for_scenario(scenario, {"formation_routes": True})
+    route = formation_route(scenario, cfg)
+    assert route[-1] == (4.0, 0.0) and len(route) > 1
+    need = clearances(cfg)[1] + cfg.map_margin_m
+    legs = list(zip(((-4.0, 0.0),) + route[:-1], route))
+    assert min(segment_clearance(list(world.cylinders), a, b) for a, b in legs) >= need - 1e-9
+    # It ends along the task's last leg, the heading the formation's slots are laid out in.
+    (ax, ay), (gx, gy) = route[-2], route[-1]
+    assert math.atan2(gy - ay, gx - ax) == pytest.approx(0.0, abs=1e-9) and gx - ax >= 2.0
+    # The leader tracks that route, and a follower takes it as the formation's path.
+    leader, follower = Controller(cfg, "l", scenario), Controller(cfg, "f", scenario)
+    np.testing.assert_allclose(leader.reference.points[1:], np.array(route))
+    np.testing.assert_allclose(follower.route[1:], np.array(route))
+    # Closed loop on the planning model: the leader never comes within the clearance.
+    result = simulate(scenario, cfg, 30.0)
+    leader_path = result.states[:, list(result.robot_ids).index("l"), :2]
+    gap = np.hypot(leader_path[:, 0] - 0.0, leader_path[:, 1] - 0.1) - 0.3
+    assert gap.min() >= clearances(cfg)[1] - 0.02
+    assert np.linalg.norm(leader_path[-1] - [4.0, 0.0]) < 0.3
