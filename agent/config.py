@@ -126,7 +126,9 @@ class ControllerConfig:
     README, "The controller, as built")."""
     solver: str = "sqp-daqp"
     """MPC solver: "sqp-daqp" (CasADi sqpmethod + DAQP, default), "sqp-qrqp",
-    "sqp-osqp", "ipopt" (warm-started IPOPT). See agent.mpc for measurements."""
+    "sqp-osqp", "ipopt" (warm-started IPOPT), "rti-daqp" (real-time iteration: one
+    Gauss-Newton QP per tick, warm-started, solved with DAQP; agent.rti). See agent.mpc
+    for measurements."""
     mpc_jit: bool = False
     """Compile the MPC's CasADi functions to C at start: faster solves for seconds of
     compiling per agent at start (needs a C compiler; agent.mpc has the measurements).
@@ -527,7 +529,7 @@ class ControllerConfig:
         return self.__class__.from_overrides({**dataclasses.asdict(self), **changes})
 
 
-SOLVERS = ("sqp-daqp", "sqp-qrqp", "sqp-osqp", "ipopt")
+SOLVERS = ("sqp-daqp", "sqp-qrqp", "sqp-osqp", "ipopt", "rti-daqp")
 
 
 def _coerce(key: str, value: Any, kind: type) -> Any:

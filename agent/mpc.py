@@ -51,6 +51,7 @@ import numpy as np
 
 from agent import dynamics
 from agent.config import ControllerConfig
+from agent.rti import RtiDaqp
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +78,28 @@ class MpcResult:
     solve_ms: float
 
 
+def _clf_errors(x, xhat, config: ControllerConfig, xp=np):
+    """(rx, ry, speed_err) of ``clf_value``: the look-ahead points' error (m) and the
+    backstepping speed error (m/s)."""
+    L = config.clf_lookahead_m
+    c, s = xp.cos(x[2]), xp.sin(x[2])
+    rx = xhat[0] + L * xp.cos(xhat[2]) - (x[0] + L * c)
+    ry = xhat[1] + L * xp.sin(xhat[2]) - (x[1] + L * s)
+    along = rx * c + ry * s
+    # Saturated so that a distant target does not demand an unreachable speed.
+    cap = config.clf_speed_margin
+    speed_err = x[3] - xhat[3] - cap * xp.tanh(config.clf_speed_gain * along / cap)
+    return rx, ry, speed_err
+
+
+def clf_residuals(x, xhat, config: ControllerConfig, xp=np) -> list:
+    """Residuals r with sum(r_i^2) = ``clf_value`` (2(1 - cos d) = (2 sin(d/2))^2): the
+    least-squares form the Gauss-Newton Hessian of the RTI solver (agent.rti) needs."""
+    rx, ry, speed_err = _clf_errors(x, xhat, config, xp)
+    wp, wh, wv = (float(np.sqrt(w)) for w in (config.clf_weight_pos, config.clf_weight_heading, config.clf_weight_speed))
+    return [wp * rx, wp * ry, wh * 2.0 * xp.sin(0.5 * (x[2] - xhat[2])), wv * speed_err]
+
+
 def clf_value(x, xhat, config: ControllerConfig, xp=np):
     """V(e) for state x and nominal xhat (4,) each; numpy or casadi (``xp``).
 
@@ -86,14 +109,7 @@ def clf_value(x, xhat, config: ControllerConfig, xp=np):
     derivative of V does not depend on u whenever the speeds match (relative degree 2
     along the track), and the hard CLF decrease is infeasible exactly there.
     """
-    L = config.clf_lookahead_m
-    c, s = xp.cos(x[2]), xp.sin(x[2])
-    rx = xhat[0] + L * xp.cos(xhat[2]) - (x[0] + L * c)
-    ry = xhat[1] + L * xp.sin(xhat[2]) - (x[1] + L * s)
-    along = rx * c + ry * s
-    # Saturated so that a distant target does not demand an unreachable speed.
-    cap = config.clf_speed_margin
-    speed_err = x[3] - xhat[3] - cap * xp.tanh(config.clf_speed_gain * along / cap)
+    rx, ry, speed_err = _clf_errors(x, xhat, config, xp)
     return (
         config.clf_weight_pos * (rx**2 + ry**2)
         + config.clf_weight_heading * 2.0 * (1.0 - xp.cos(x[2] - xhat[2]))
@@ -139,8 +155,7 @@ class MpcClf:
         self.N = config.horizon
         self._build()
         self._prev_w: np.ndarray | None = None
-        self._prev_lam_g: np.ndarray | None = None
-        self._prev_lam_x: np.ndarray | None = None
+        self._prev_duals: tuple | np.ndarray | None = None  # (lam_g, lam_x) for CasADi, DAQP's lam for RTI
         self._warm_up()
 
     # --- construction ------------------------------------------------------------------------
@@ -160,6 +175,9 @@ class MpcClf:
         avoid = 0
         x = x0
         v_rows, clf_rows = [], []
+        # Least-squares residuals of the objective (f = |r|^2 + rho sum S), only for the
+        # Gauss-Newton Hessian of the RTI solver; the objective itself is built as before.
+        avoid_res = []
         v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
         effort = 0
         for k in range(N):
@@ -170,11 +188,15 @@ class MpcClf:
                 tk = (k + 1) * dt
                 for j in range(M):
                     d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)
-                    avoid += ca.fmax(0, Orad[j] - d) ** 2
+                    intrusion = ca.fmax(0, Orad[j] - d)
+                    avoid += intrusion**2
+                    avoid_res.append(intrusion)
                 for j in range(K):
                     c = j * N + k
                     d = ca.sqrt((x[0] - Npos[0, c]) ** 2 + (x[1] - Npos[1, c]) ** 2 + 1e-6)
-                    avoid += ca.fmax(0, Nrad[j] - d) ** 2
+                    intrusion = ca.fmax(0, Nrad[j] - d)
+                    avoid += intrusion**2
+                    avoid_res.append(intrusion)
             v_rows.append(x[3])
             v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
             clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
@@ -187,6 +209,11 @@ class MpcClf:
         p = ca.vertcat(x0, ca.vec(Xhat), w_prev, ca.vec(Opos), ca.vec(Ovel), Orad, ca.vec(Npos), Nrad)
         g = ca.vertcat(*v_rows, *clf_rows, *slew_rows)
         self._nlp = {"x": w, "p": p, "f": objective, "g": g}
+        residuals = [np.sqrt(dt * cfg.weight_a) * U[0, :].T, np.sqrt(dt * cfg.weight_omega) * U[1, :].T,
+                     np.sqrt(cfg.slack_penalty) * S, np.sqrt(cfg.terminal_weight) * ca.vertcat(*clf_residuals(x, Xhat[:, N], cfg, ca))]
+        if avoid_res:
+            residuals.append(np.sqrt(cfg.mpc_avoid_weight) * ca.vertcat(*avoid_res))
+        self._residuals = ca.vertcat(*residuals)
         self._effort_fn = ca.Function("effort", [w], [effort])
         self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
         self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])
@@ -195,8 +222,11 @@ class MpcClf:
         self.ubg = np.concatenate([np.full(N, cfg.v_max), np.zeros(N), np.full(N, slew)])
         self._solver = self._make_solver(cfg.solver)
 
-    def _make_solver(self, name: str) -> ca.Function:
+    def _make_solver(self, name: str) -> "ca.Function | RtiDaqp":
         cfg = self.config
+        if name == "rti-daqp":
+            nlp = self._nlp
+            return RtiDaqp(nlp["x"], nlp["p"], nlp["f"], nlp["g"], self._residuals, cfg.sqp_max_iter)
         common: dict = {"print_time": False, "error_on_fail": False}
         if cfg.mpc_jit:
             # Compile the NLP's functions to C (needs a C compiler; costs ~seconds at start).
@@ -254,8 +284,7 @@ class MpcClf:
     def reset(self) -> None:
         """Forget the warm start (e.g. after a long pause)."""
         self._prev_w = None
-        self._prev_lam_g = None
-        self._prev_lam_x = None
+        self._prev_duals = None
 
     # --- solving ---------------------------------------------------------------------------------
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -290,37 +319,26 @@ class MpcClf:
             lbg, ubg = lbg.copy(), ubg.copy()
             lbg[2 * N], ubg[2 * N] = -np.inf, np.inf
         p = np.concatenate([x0, xhat.reshape(-1), [float(omega_prev)], self._avoid_params(avoid)])
-        args = {
-            "x0": self._initial_guess(x0),
-            "p": p,
-            "lbx": self.lbw,
-            "ubx": self.ubw,
-            "lbg": lbg,
-            "ubg": ubg,
-        }
-        if self._prev_lam_g is not None:
-            args["lam_g0"] = self._prev_lam_g
-            args["lam_x0"] = self._prev_lam_x
         try:
-            sol = self._solver(**args)
+            if isinstance(self._solver, RtiDaqp):
+                step = self._solver.solve(self._initial_guess(x0), p, self.lbw, self.ubw, lbg, ubg, self._prev_duals)
+                w, status, usable, duals = step.w, step.status, step.ok, step.duals
+            else:
+                w, status, usable, duals = self._solve_nlp(x0, p, lbg, ubg)
         except RuntimeError as exc:  # CasADi raises on internal errors
             log.warning("MPC solver raised: %s", exc)
             return self._fallback(x0, xhat, f"solver error: {exc}", t0)
-        stats = self._solver.stats()
-        w = np.asarray(sol["x"]).reshape(-1)
         solve_s = time.perf_counter() - t0
         if not np.all(np.isfinite(w)):
             self.reset()
             return self._fallback(x0, xhat, "non-finite solution", t0)
         if solve_s > cfg.solve_deadline_s:
             return self._fallback(x0, xhat, f"late ({solve_s * 1e3:.1f} ms)", t0)
-        status = str(stats.get("return_status", "unknown"))
-        if not self._usable(stats):
+        if not usable:
             self.reset()
             return self._fallback(x0, xhat, f"solver failed: {status}", t0)
         self._prev_w = w
-        self._prev_lam_g = np.asarray(sol["lam_g"]).reshape(-1)
-        self._prev_lam_x = np.asarray(sol["lam_x"]).reshape(-1)
+        self._prev_duals = duals
         inputs = np.clip(w[: 2 * N].reshape(N, 2), self.lbw[:2], self.ubw[:2])
         slack = float(np.max(w[2 * N :]))
         states = dynamics.rollout(x0, inputs, cfg.dt)
@@ -339,6 +357,25 @@ class MpcClf:
             status=status,
             solve_ms=(time.perf_counter() - t0) * 1e3,
         )
+
+    def _solve_nlp(self, x0: np.ndarray, p: np.ndarray, lbg: np.ndarray,
+                   ubg: np.ndarray) -> tuple[np.ndarray, str, bool, tuple[np.ndarray, np.ndarray]]:
+        """One CasADi nlpsol call, warm-started: (w, status, usable, (lam_g, lam_x))."""
+        args = {
+            "x0": self._initial_guess(x0),
+            "p": p,
+            "lbx": self.lbw,
+            "ubx": self.ubw,
+            "lbg": lbg,
+            "ubg": ubg,
+        }
+        if self._prev_duals is not None:
+            args["lam_g0"], args["lam_x0"] = self._prev_duals
+        sol = self._solver(**args)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).reshape(-1)
+        duals = (np.asarray(sol["lam_g"]).reshape(-1), np.asarray(sol["lam_x"]).reshape(-1))
+        return w, str(stats.get("return_status", "unknown")), self._usable(stats), duals
 
     def _avoid_params(self, avoid: "AvoidSet | None") -> np.ndarray:
         """The avoidance parameters, unused slots parked far away (radius 0)."""

@@ -1,0 +1,115 @@
+"""Real-time iteration (RTI) backend of the MPC-CLF (``ControllerConfig.solver = "rti-daqp"``).
+
+One Gauss-Newton SQP iteration per control tick on the condensed problem of agent.mpc
+(decision vector w = (U, S): the states are eliminated by single shooting, so the QP is
+dense in 3N variables), linearised at the previous solution shifted by one step:
+
+    min_dw  1/2 dw' H dw + grad f(w̄)' dw
+    s.t.    lbw - w̄ <= dw <= ubw - w̄                         (input bounds, s >= 0)
+            lbg - g(w̄) <= Jg(w̄) dw <= ubg - g(w̄)              (speed, CLF, yaw slew)
+    w = w̄ + dw   (full step, no line search: the RTI scheme)
+
+H = 2 Jr' Jr + reg I is the Gauss-Newton Hessian of the objective written as a sum of
+squared residuals r(w) (effort, slack, terminal CLF, avoidance; agent.mpc builds them):
+positive definite without convexification, and it leaves the fixed point unchanged (a
+fixed point of the iteration is a KKT point of the NLP, since the gradient is exact).
+The QP is solved by DAQP (dual active set), warm-started with the previous multipliers.
+A cold start (no previous solution: the first tick, or after a fallback) iterates up to
+``sqp_max_iter`` times instead of once, so it starts from a converged plan.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+_INF = 1.0e30  # DAQP's infinity: bounds beyond it are treated as absent
+_REG = 1.0e-6  # Hessian regularisation, as the SQP path's convexify margin
+
+
+@dataclass(frozen=True)
+class RtiStep:
+    """One RTI solve: the new iterate w (3N,), DAQP's multipliers (bounds then rows) for
+    the next warm start, whether every QP was solved, and a status text."""
+
+    w: np.ndarray
+    duals: np.ndarray
+    ok: bool
+    status: str
+
+
+class RtiDaqp:
+    """The condensed QP of one Gauss-Newton iteration, built once, solved with DAQP.
+
+    w, p: the NLP's decision and parameter symbols (CasADi SX); f: objective; g: rows;
+    residuals: r(w, p) with f = |r|^2 + (terms linear in w) (so the GN Hessian is exact
+    for the quadratic parts).
+    """
+
+    def __init__(self, w: ca.SX, p: ca.SX, f: ca.SX, g: ca.SX, residuals: ca.SX, max_cold_iter: int) -> None:
+        import daqp  # a dependency of swarm; imported here so other solvers do not load it
+
+        self._daqp = daqp
+        self.n = int(w.numel())
+        self.max_cold_iter = max(1, int(max_cold_iter))
+        jr = ca.densify(ca.jacobian(residuals, w))
+        jg = ca.densify(ca.jacobian(g, w))
+        grad = ca.densify(ca.gradient(f, w))
+        self._shapes = [jr.shape, grad.shape, g.shape, jg.shape]
+        # One call, one flat output: everything the QP needs at w̄. Evaluated through
+        # CasADi's buffer interface into preallocated numpy arrays: converting DM outputs
+        # to numpy costs several times the evaluation itself.
+        qp_data = ca.Function("rti_qp_data", [w, p], [ca.vertcat(*(ca.vec(e) for e in (jr, grad, g, jg)))], {"cse": True})
+        self._w_in = np.zeros(self.n)
+        self._p_in = np.zeros(int(p.numel()))
+        self._out = np.zeros(int(qp_data.numel_out(0)))
+        self._qp_data = qp_data  # keeps the function alive for its buffer
+        buffer, self._evaluate = qp_data.buffer()
+        buffer.set_arg(0, memoryview(self._w_in))
+        buffer.set_arg(1, memoryview(self._p_in))
+        buffer.set_res(0, memoryview(self._out))
+        self._buffer = buffer
+        self._reg = _REG * np.eye(self.n)
+
+    def _linearise(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(Jr, grad f, g, Jg) at (w, p), views into the output buffer (column-major vec)."""
+        self._w_in[:] = w
+        self._p_in[:] = p
+        self._evaluate()
+        parts, start = [], 0
+        for rows, cols in self._shapes:
+            parts.append(self._out[start : start + rows * cols].reshape(cols, rows).T)
+            start += rows * cols
+        return parts[0], parts[1].reshape(-1), parts[2].reshape(-1), parts[3]
+
+    def solve(self, w_guess: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
+              lbg: np.ndarray, ubg: np.ndarray, duals: np.ndarray | None) -> RtiStep:
+        """Iterate from ``w_guess`` (one step when ``duals`` from a previous solve are given,
+        else up to ``max_cold_iter`` steps until the step is below 1e-6)."""
+        w = np.array(w_guess, dtype=float)
+        iterations = 1 if duals is not None else self.max_cold_iter
+        status = "rti: no iteration"
+        for it in range(iterations):
+            jr, grad, g, jg = self._linearise(w, p)
+            H = 2.0 * (jr.T @ jr) + self._reg
+            upper = np.concatenate([ubw - w, ubg - g])
+            lower = np.concatenate([lbw - w, lbg - g])
+            np.clip(upper, -_INF, _INF, out=upper)
+            np.clip(lower, -_INF, _INF, out=lower)
+            dw, _, exitflag, info = self._daqp.solve(
+                H, grad.copy(), np.ascontiguousarray(jg), upper, lower,
+                dual_start=duals,
+            )
+            if exitflag < 1:
+                return RtiStep(w, np.zeros(0), False, f"rti: DAQP exit flag {exitflag} (iteration {it + 1})")
+            w = w + np.asarray(dw)
+            duals = np.asarray(info["lam"])
+            status = f"rti: {it + 1} iteration(s)"
+            if iterations > 1 and float(np.max(np.abs(dw))) < 1e-6:
+                break
+        return RtiStep(w, duals, True, status)
