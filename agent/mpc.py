@@ -147,6 +147,22 @@ class AvoidSet:
     neighbour_radius: np.ndarray
 
 
+def avoid_slots(avoid: "AvoidSet | None", config: ControllerConfig) -> tuple[np.ndarray, ...]:
+    """The MPC's fixed avoidance slots filled from ``avoid``, world frame: obstacle points
+    (M, 2) m, their velocities (M, 2) m/s, radii (M,) m, neighbours' positions at steps
+    1..N (K, N, 2) m, their radii (K,) m; unused slots parked far away with radius 0, and
+    non-finite entries parked too."""
+    N, M, K = config.horizon, config.mpc_avoid_points, config.mpc_avoid_neighbours
+    opos, ovel, orad = np.full((M, 2), _FAR), np.zeros((M, 2)), np.zeros(M)
+    npos, nrad = np.full((K, N, 2), _FAR), np.zeros(K)
+    if avoid is not None:
+        m = min(M, len(avoid.points))
+        opos[:m], ovel[:m], orad[:m] = avoid.points[:m], avoid.velocities[:m], avoid.point_radius[:m]
+        k = min(K, len(avoid.neighbours))
+        npos[:k], nrad[:k] = avoid.neighbours[:k, 1 : N + 1], avoid.neighbour_radius[:k]
+    return tuple(np.where(np.isfinite(part), part, _FAR) for part in (opos, ovel, orad, npos, nrad))
+
+
 class MpcClf:
     """The MPC-CLF of one robot: fixed structure, built once, warm-started every solve."""
 
@@ -378,19 +394,9 @@ class MpcClf:
         return w, str(stats.get("return_status", "unknown")), self._usable(stats), duals
 
     def _avoid_params(self, avoid: "AvoidSet | None") -> np.ndarray:
-        """The avoidance parameters, unused slots parked far away (radius 0)."""
-        cfg, N = self.config, self.N
-        M, K = cfg.mpc_avoid_points, cfg.mpc_avoid_neighbours
-        opos, ovel, orad = np.full((M, 2), _FAR), np.zeros((M, 2)), np.zeros(M)
-        npos, nrad = np.full((K, N, 2), _FAR), np.zeros(K)
-        if avoid is not None:
-            m = min(M, len(avoid.points))
-            opos[:m], ovel[:m], orad[:m] = avoid.points[:m], avoid.velocities[:m], avoid.point_radius[:m]
-            k = min(K, len(avoid.neighbours))
-            npos[:k], nrad[:k] = avoid.neighbours[:k, 1 : N + 1], avoid.neighbour_radius[:k]
+        """The avoidance parameters of the NLP, flat (see ``avoid_slots``)."""
         # Row-major (M, 2) / (K, N, 2) flattening is CasADi's column-major vec of (2, M) / (2, K*N).
-        p = np.concatenate([opos.reshape(-1), ovel.reshape(-1), orad, npos.reshape(-1), nrad])
-        return np.where(np.isfinite(p), p, _FAR)
+        return np.concatenate([part.reshape(-1) for part in avoid_slots(avoid, self.config)])
 
     def _speeds_ok(self, x0: np.ndarray, states: np.ndarray) -> bool:
         """The plan keeps v in bounds (or, starting outside them, moves towards them)."""

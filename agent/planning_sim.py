@@ -11,6 +11,7 @@ true velocity). Walls are not modelled. World frame, SI units.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -94,10 +95,16 @@ def simulate(
     config: ControllerConfig,
     duration_s: float,
     initial_speed: float = 0.0,
+    on_start: Callable[[Mapping[str, Controller]], None] | None = None,
 ) -> SimResult:
-    """Run every robot of ``scenario`` for ``duration_s`` s at the control period."""
+    """Run every robot of ``scenario`` for ``duration_s`` s at the control period.
+
+    ``on_start``: called with the controllers (by robot id) before the first tick, e.g. to
+    instrument them (the control benchmark records every MPC problem)."""
     ids = scenario.robot_ids
     controllers = {rid: Controller(config, rid, scenario) for rid in ids}
+    if on_start is not None:
+        on_start(controllers)
     dt = config.dt
     steps = int(round(duration_s / dt))
     states = np.array([[*scenario.robot(r).start, initial_speed] for r in ids], dtype=float)

@@ -150,8 +150,11 @@ def _bench_control(args: argparse.Namespace) -> int:
     from agent.config import ControllerConfig
 
     overrides = {"safety_filter": args.controller} if args.controller else {}
+    if args.solver:
+        overrides["solver"] = args.solver
     report = main(ControllerConfig.from_overrides(overrides), filters=tuple(args.filters.split(",")),
-                  solvers=tuple(args.solvers.split(",")) if args.solvers else None, duration_s=args.duration)
+                  solvers=tuple(args.solvers.split(",")) if args.solvers else None, duration_s=args.duration,
+                  peer=args.peer)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n")
@@ -710,7 +713,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     control = kinds.add_parser("control", help="the full control step: nominal state + MPC + filter")
     control.add_argument("--controller", choices=FILTER_NAMES, help="filter of the headline figures")
     control.add_argument("--filters", default=",".join(FILTER_NAMES), help="filters to time")
-    control.add_argument("--solvers", metavar="A,B", help="MPC solvers to compare (sqp-daqp,sqp-qrqp,sqp-osqp,ipopt)")
+    control.add_argument("--solvers", metavar="A,B", help="MPC solvers to compare (sqp-daqp,sqp-qrqp,sqp-osqp,ipopt,rti-daqp)")
+    control.add_argument("--solver", help="solver of the headline figures (default: the controller's, sqp-daqp)")
+    control.add_argument("--peer", choices=("do-mpc",),
+                         help="also solve each solver's recorded MPC problems with this peer (needs do-mpc)")
     control.add_argument("--duration", type=float, default=20.0, help="simulated s per filter")
     control.add_argument("--json", type=Path, metavar="OUT")
     control.set_defaults(run=_bench_control)
