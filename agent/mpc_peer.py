@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -53,7 +54,10 @@ class MpcProblem:
 
 def _import_do_mpc():
     try:
-        import do_mpc  # noqa: F401  (heavy, and only the benchmark needs it)
+        with warnings.catch_warnings():
+            # do-mpc warns at import that its optional OPC UA part is missing.
+            warnings.filterwarnings("ignore", message="The opcua feature is not available")
+            import do_mpc  # noqa: F401  (heavy, and only the benchmark needs it)
     except ImportError as exc:
         raise ImportError(
             "the do-mpc peer needs do-mpc: python3 -m pip install 'do-mpc==5.1.2' "
@@ -112,6 +116,7 @@ class DoMpcPeer:
                  + cfg.mpc_avoid_weight * avoid)
         mterm = cfg.terminal_weight * clf_value(x, xhat, cfg, ca)  # x̂ of the last stage: x̂_N
         mpc.set_objective(lterm=lterm, mterm=mterm)
+        mpc.set_rterm(a=0.0, omega=0.0, s=0.0)  # the MPC-CLF has no input-rate penalty
         mpc.bounds["lower", "_u", "a"], mpc.bounds["upper", "_u", "a"] = cfg.a_min, cfg.a_max
         mpc.bounds["lower", "_u", "omega"], mpc.bounds["upper", "_u", "omega"] = -cfg.omega_max, cfg.omega_max
         mpc.bounds["lower", "_u", "s"] = 0.0
@@ -124,7 +129,10 @@ class DoMpcPeer:
             mpc.set_nl_cons("slew_down", om_last - om, ub=self._slew)
         self._tvp = mpc.get_tvp_template()
         mpc.set_tvp_fun(lambda t_now: self._tvp)
-        mpc.setup()
+        with warnings.catch_warnings():
+            # do-mpc's own checks call numpy on CasADi values (CasADi 3.8 warns once).
+            warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
+            mpc.setup()
         self._mpc = mpc
         self._first = True
 
