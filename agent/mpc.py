@@ -51,7 +51,7 @@ import numpy as np
 
 from agent import dynamics
 from agent.config import ControllerConfig
-from agent.rti import RtiDaqp
+from agent.rti import NumpyFunction, RtiDaqp
 
 log = logging.getLogger(__name__)
 
@@ -230,7 +230,7 @@ class MpcClf:
         if avoid_res:
             residuals.append(np.sqrt(cfg.mpc_avoid_weight) * ca.vertcat(*avoid_res))
         self._residuals = ca.vertcat(*residuals)
-        self._effort_fn = ca.Function("effort", [w], [effort])
+        self._effort_fn = NumpyFunction(ca.Function("effort", [w], [effort]))
         self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
         self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])
         slew = cfg.yaw_accel_max * dt if cfg.yaw_accel_max > 0 else np.inf
@@ -366,7 +366,7 @@ class MpcClf:
             inputs=inputs,
             states=states,
             clf=float(clf_value(x0, xhat[0], cfg)),
-            effort=float(self._effort_fn(w)),
+            effort=float(self._effort_fn(w)[0]),
             slack=max(slack, 0.0),
             slack_active=slack > cfg.slack_active_tol,
             fallback=False,

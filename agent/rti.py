@@ -32,6 +32,31 @@ _INF = 1.0e30  # DAQP's infinity: bounds beyond it are treated as absent
 _REG = 1.0e-6  # Hessian regularisation, as the SQP path's convexify margin
 
 
+class NumpyFunction:
+    """A CasADi function of dense vector inputs evaluated through CasADi's buffer interface
+    into preallocated numpy arrays: the same evaluation as calling it (same results, bit
+    for bit), without the DM conversions of a call, which cost more than a small function
+    itself. ``__call__`` copies the inputs in and returns the first output (a view,
+    overwritten by the next call)."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self._fn = fn  # keeps the function alive for its buffer
+        self._args = [np.zeros(fn.numel_in(i)) for i in range(fn.n_in())]
+        self._res = [np.zeros(fn.numel_out(i)) for i in range(fn.n_out())]
+        buffer, self._evaluate = fn.buffer()
+        for i, a in enumerate(self._args):
+            buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            buffer.set_res(i, memoryview(r))
+        self._buffer = buffer
+
+    def __call__(self, *args: np.ndarray) -> np.ndarray:
+        for dst, src in zip(self._args, args):
+            dst[:] = src
+        self._evaluate()
+        return self._res[0]
+
+
 @dataclass(frozen=True)
 class RtiStep:
     """One RTI solve: the new iterate w (3N,), DAQP's multipliers (bounds then rows) for
@@ -61,29 +86,17 @@ class RtiDaqp:
         jg = ca.densify(ca.jacobian(g, w))
         grad = ca.densify(ca.gradient(f, w))
         self._shapes = [jr.shape, grad.shape, g.shape, jg.shape]
-        # One call, one flat output: everything the QP needs at w̄. Evaluated through
-        # CasADi's buffer interface into preallocated numpy arrays: converting DM outputs
-        # to numpy costs several times the evaluation itself.
-        qp_data = ca.Function("rti_qp_data", [w, p], [ca.vertcat(*(ca.vec(e) for e in (jr, grad, g, jg)))], {"cse": True})
-        self._w_in = np.zeros(self.n)
-        self._p_in = np.zeros(int(p.numel()))
-        self._out = np.zeros(int(qp_data.numel_out(0)))
-        self._qp_data = qp_data  # keeps the function alive for its buffer
-        buffer, self._evaluate = qp_data.buffer()
-        buffer.set_arg(0, memoryview(self._w_in))
-        buffer.set_arg(1, memoryview(self._p_in))
-        buffer.set_res(0, memoryview(self._out))
-        self._buffer = buffer
+        # One call, one flat output: everything the QP needs at w̄.
+        self._qp_data = NumpyFunction(ca.Function(
+            "rti_qp_data", [w, p], [ca.vertcat(*(ca.vec(e) for e in (jr, grad, g, jg)))], {"cse": True}))
         self._reg = _REG * np.eye(self.n)
 
     def _linearise(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(Jr, grad f, g, Jg) at (w, p), views into the output buffer (column-major vec)."""
-        self._w_in[:] = w
-        self._p_in[:] = p
-        self._evaluate()
+        out = self._qp_data(w, p)
         parts, start = [], 0
         for rows, cols in self._shapes:
-            parts.append(self._out[start : start + rows * cols].reshape(cols, rows).T)
+            parts.append(out[start : start + rows * cols].reshape(cols, rows).T)
             start += rows * cols
         return parts[0], parts[1].reshape(-1), parts[2].reshape(-1), parts[3]
 
