@@ -51,7 +51,7 @@ import numpy as np
 
 from agent import dynamics
 from agent.config import ControllerConfig
-from agent.rti import NumpyFunction, RtiDaqp
+from agent.rti import CondensedNlp, NumpyFunction, RtiDaqp
 
 log = logging.getLogger(__name__)
 
@@ -188,48 +188,65 @@ class MpcClf:
         Orad = ca.SX.sym("Orad", M)  # avoidance radius R_j, m
         Npos = ca.SX.sym("Npos", 2, K * N)  # neighbour j at step k+1: column j*N + k, world m
         Nrad = ca.SX.sym("Nrad", K)
-        avoid = 0
-        x = x0
-        v_rows, clf_rows = [], []
-        # Least-squares residuals of the objective (f = |r|^2 + rho sum S), only for the
-        # Gauss-Newton Hessian of the RTI solver; the objective itself is built as before.
-        avoid_res = []
-        v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
+        # Single shooting: x_{k+1} = step(x_k, u_k), the predicted states as expressions of U.
+        states, x = [], x0
+        for k in range(N):
+            x = dynamics.step(x, U[:, k], dt, ca)
+            states.append(x)
         effort = 0
         for k in range(N):
             u = U[:, k]
             effort += dt * (cfg.weight_a * u[0] ** 2 + cfg.weight_omega * u[1] ** 2)
-            x = dynamics.step(x, u, dt, ca)
-            if cfg.mpc_avoid_weight > 0:
-                tk = (k + 1) * dt
-                for j in range(M):
-                    d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)
-                    intrusion = ca.fmax(0, Orad[j] - d)
-                    avoid += intrusion**2
-                    avoid_res.append(intrusion)
-                for j in range(K):
-                    c = j * N + k
-                    d = ca.sqrt((x[0] - Npos[0, c]) ** 2 + (x[1] - Npos[1, c]) ** 2 + 1e-6)
-                    intrusion = ca.fmax(0, Nrad[j] - d)
-                    avoid += intrusion**2
-                    avoid_res.append(intrusion)
-            v_rows.append(x[3])
-            v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
-            clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
-            v_prev = v_next
+
+        def state_terms(xs: list) -> tuple:
+            """What depends on the predicted states x_1..x_N (``xs``): the avoidance cost,
+            its residuals, the speed and CLF rows, V(e_N), and the terminal residuals."""
+            avoid, avoid_res, v_rows, clf_rows = 0, [], [], []
+            v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
+            for k, x in enumerate(xs):
+                if cfg.mpc_avoid_weight > 0:
+                    tk = (k + 1) * dt
+                    for j in range(M):
+                        d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)
+                        intrusion = ca.fmax(0, Orad[j] - d)
+                        avoid += intrusion**2
+                        avoid_res.append(intrusion)
+                    for j in range(K):
+                        c = j * N + k
+                        d = ca.sqrt((x[0] - Npos[0, c]) ** 2 + (x[1] - Npos[1, c]) ** 2 + 1e-6)
+                        intrusion = ca.fmax(0, Nrad[j] - d)
+                        avoid += intrusion**2
+                        avoid_res.append(intrusion)
+                v_rows.append(x[3])
+                v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
+                clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
+                v_prev = v_next
+            terminal_res = clf_residuals(xs[-1], Xhat[:, N], cfg, ca)
+            return avoid, avoid_res, v_rows, clf_rows, v_prev, terminal_res
+
+        avoid, _, v_rows, clf_rows, v_end, _ = state_terms(states)
         slack_cost = cfg.slack_penalty * (ca.sum1(S) + ca.sumsqr(S))
-        objective = effort + slack_cost + cfg.terminal_weight * v_prev + cfg.mpc_avoid_weight * avoid
+        objective = effort + slack_cost + cfg.terminal_weight * v_end + cfg.mpc_avoid_weight * avoid
         # Yaw-rate slew: omega_k - omega_{k-1} (omega_{-1} the last command), linear rows.
         slew_rows = [U[1, 0] - w_prev] + [U[1, k] - U[1, k - 1] for k in range(1, N)]
         w = ca.vertcat(ca.vec(U), S)
         p = ca.vertcat(x0, ca.vec(Xhat), w_prev, ca.vec(Opos), ca.vec(Ovel), Orad, ca.vec(Npos), Nrad)
         g = ca.vertcat(*v_rows, *clf_rows, *slew_rows)
         self._nlp = {"x": w, "p": p, "f": objective, "g": g}
+        # The same objective and rows with the predicted states as free symbols Xs (4, N),
+        # for the RTI solver's condensing: derivatives through Xs are local (sparse), and
+        # d states / d U is one small Jacobian (agent.rti).
+        Xs = ca.SX.sym("Xs", 4, N)
+        avoid_s, avoid_res, v_rows_s, clf_rows_s, v_end_s, terminal_res = state_terms([Xs[:, k] for k in range(N)])
         residuals = [np.sqrt(dt * cfg.weight_a) * U[0, :].T, np.sqrt(dt * cfg.weight_omega) * U[1, :].T,
-                     np.sqrt(cfg.slack_penalty) * S, np.sqrt(cfg.terminal_weight) * ca.vertcat(*clf_residuals(x, Xhat[:, N], cfg, ca))]
+                     np.sqrt(cfg.slack_penalty) * S, np.sqrt(cfg.terminal_weight) * ca.vertcat(*terminal_res)]
         if avoid_res:
             residuals.append(np.sqrt(cfg.mpc_avoid_weight) * ca.vertcat(*avoid_res))
-        self._residuals = ca.vertcat(*residuals)
+        self._condensing = CondensedNlp(
+            w=w, p=p, states=ca.vertcat(*states), xs=ca.vec(Xs),
+            f=effort + slack_cost + cfg.terminal_weight * v_end_s + cfg.mpc_avoid_weight * avoid_s,
+            g=ca.vertcat(*v_rows_s, *clf_rows_s, *slew_rows), residuals=ca.vertcat(*residuals),
+        )
         self._effort_fn = NumpyFunction(ca.Function("effort", [w], [effort]))
         self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
         self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])
@@ -241,8 +258,7 @@ class MpcClf:
     def _make_solver(self, name: str) -> "ca.Function | RtiDaqp":
         cfg = self.config
         if name == "rti-daqp":
-            nlp = self._nlp
-            return RtiDaqp(nlp["x"], nlp["p"], nlp["f"], nlp["g"], self._residuals, cfg.sqp_max_iter)
+            return RtiDaqp(self._condensing, cfg.sqp_max_iter)
         common: dict = {"print_time": False, "error_on_fail": False}
         if cfg.mpc_jit:
             # Compile the NLP's functions to C (needs a C compiler; costs ~seconds at start).

@@ -41,8 +41,8 @@ class NumpyFunction:
 
     def __init__(self, fn: ca.Function) -> None:
         self._fn = fn  # keeps the function alive for its buffer
-        self._args = [np.zeros(fn.numel_in(i)) for i in range(fn.n_in())]
-        self._res = [np.zeros(fn.numel_out(i)) for i in range(fn.n_out())]
+        self._args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         buffer, self._evaluate = fn.buffer()
         for i, a in enumerate(self._args):
             buffer.set_arg(i, memoryview(a))
@@ -51,10 +51,28 @@ class NumpyFunction:
         self._buffer = buffer
 
     def __call__(self, *args: np.ndarray) -> np.ndarray:
+        return self.evaluate(*args)[0]
+
+    def evaluate(self, *args: np.ndarray) -> list[np.ndarray]:
+        """Every output's nonzeros (views, overwritten by the next call)."""
         for dst, src in zip(self._args, args):
             dst[:] = src
         self._evaluate()
-        return self._res[0]
+        return self._res
+
+
+class _Scatter:
+    """A dense (rows, cols) numpy matrix filled from a CasADi sparse output's nonzeros: the
+    structural zeros are written once, so a call writes only the nonzeros."""
+
+    def __init__(self, expr: ca.SX) -> None:
+        rows, cols = expr.sparsity().get_triplet()
+        self.dense = np.zeros(expr.shape)
+        self._index = np.asarray(rows, dtype=np.intp) * expr.shape[1] + np.asarray(cols, dtype=np.intp)
+
+    def fill(self, nonzeros: np.ndarray) -> np.ndarray:
+        self.dense.flat[self._index] = nonzeros
+        return self.dense
 
 
 @dataclass(frozen=True)
@@ -68,37 +86,61 @@ class RtiStep:
     status: str
 
 
+@dataclass(frozen=True)
+class CondensedNlp:
+    """The MPC's NLP for condensing (CasADi SX): decisions w (3N: U then S), parameters p,
+    the predicted states (4N) as expressions of (w, p) (single shooting), and with the
+    states as free symbols xs (4N, same order): objective f(xs, w, p), rows g(xs, w, p),
+    residuals r(xs, w, p) with f = |r|^2 + (terms linear in w)."""
+
+    w: ca.SX
+    p: ca.SX
+    states: ca.SX
+    xs: ca.SX
+    f: ca.SX
+    g: ca.SX
+    residuals: ca.SX
+
+
 class RtiDaqp:
     """The condensed QP of one Gauss-Newton iteration, built once, solved with DAQP.
 
-    w, p: the NLP's decision and parameter symbols (CasADi SX); f: objective; g: rows;
-    residuals: r(w, p) with f = |r|^2 + (terms linear in w) (so the GN Hessian is exact
-    for the quadratic parts).
+    Derivatives by condensing: Jx = d states / d w once, then every other derivative taken
+    with respect to the states as free symbols (each residual and row depends on one or
+    two states) and chained in numpy: d r / d w = (d r / d xs) Jx + (d r / d w)|xs. The
+    same numbers as differentiating through the shooting expressions, at a fraction of
+    the operations.
     """
 
-    def __init__(self, w: ca.SX, p: ca.SX, f: ca.SX, g: ca.SX, residuals: ca.SX, max_cold_iter: int) -> None:
+    def __init__(self, nlp: CondensedNlp, max_cold_iter: int) -> None:
         import daqp  # a dependency of swarm; imported here so other solvers do not load it
 
         self._daqp = daqp
-        self.n = int(w.numel())
+        self.n = int(nlp.w.numel())
         self.max_cold_iter = max(1, int(max_cold_iter))
-        jr = ca.densify(ca.jacobian(residuals, w))
-        jg = ca.densify(ca.jacobian(g, w))
-        grad = ca.densify(ca.gradient(f, w))
-        self._shapes = [jr.shape, grad.shape, g.shape, jg.shape]
-        # One call, one flat output: everything the QP needs at w̄.
-        self._qp_data = NumpyFunction(ca.Function(
-            "rti_qp_data", [w, p], [ca.vertcat(*(ca.vec(e) for e in (jr, grad, g, jg)))], {"cse": True}))
+        # Sparse outputs (writing the structural zeros would be most of the work), scattered
+        # into dense numpy matrices.
+        jx = ca.jacobian(nlp.states, nlp.w)
+        self._states = NumpyFunction(ca.Function("rti_states", [nlp.w, nlp.p], [nlp.states, jx], {"cse": True}))
+        self._jx = _Scatter(jx)
+        # Residuals, rows and objective stacked, so one product chains them all:
+        # [dr; dg; df'] / dw = A_x Jx + A_w.
+        stacked = ca.vertcat(nlp.residuals, nlp.g, nlp.f)
+        local = [ca.jacobian(stacked, nlp.xs), ca.jacobian(stacked, nlp.w), nlp.g]
+        self._local = NumpyFunction(ca.Function("rti_local", [nlp.xs, nlp.w, nlp.p], local, {"cse": True}))
+        self._chain, self._direct = _Scatter(local[0]), _Scatter(local[1])
+        self._n_res = int(nlp.residuals.numel())
         self._reg = _REG * np.eye(self.n)
 
     def _linearise(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(Jr, grad f, g, Jg) at (w, p), views into the output buffer (column-major vec)."""
-        out = self._qp_data(w, p)
-        parts, start = [], 0
-        for rows, cols in self._shapes:
-            parts.append(out[start : start + rows * cols].reshape(cols, rows).T)
-            start += rows * cols
-        return parts[0], parts[1].reshape(-1), parts[2].reshape(-1), parts[3]
+        """(Jr, grad f, g, Jg) at (w, p), by condensing."""
+        states, jx_nz = self._states.evaluate(w, p)
+        jx = self._jx.fill(jx_nz)  # (4N, 3N)
+        a_x_nz, a_w_nz, g = self._local.evaluate(states, w, p)
+        # A dense product: numpy's sparse-style alternatives (gather + reduceat) were slower here.
+        jac = self._chain.fill(a_x_nz) @ jx + self._direct.fill(a_w_nz)
+        nr = self._n_res
+        return jac[:nr], jac[-1], g.copy(), jac[nr:-1]
 
     def solve(self, w_guess: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
               lbg: np.ndarray, ubg: np.ndarray, duals: np.ndarray | None) -> RtiStep:
@@ -109,6 +151,7 @@ class RtiDaqp:
         status = "rti: no iteration"
         for it in range(iterations):
             jr, grad, g, jg = self._linearise(w, p)
+            jr = jr[np.any(jr != 0.0, axis=1)]  # most avoidance residuals are inactive (zero rows)
             H = 2.0 * (jr.T @ jr) + self._reg
             upper = np.concatenate([ubw - w, ubg - g])
             lower = np.concatenate([lbw - w, lbg - g])
