@@ -27,7 +27,10 @@ Solvers (``ControllerConfig.solver``):
               solver DAQP, a few warm-started iterations (default: fastest and steady);
   "sqp-qrqp"  the same with CasADi's qrqp (fast median, long active-set tails);
   "sqp-osqp"  the same with OSQP (ADMM);
-  "ipopt"     interior point, warm-started.
+  "ipopt"     interior point, warm-started;
+  "rti-daqp"  real-time iteration (agent.rti): one Gauss-Newton QP per tick at the shifted
+              previous plan, condensed, solved by DAQP warm-started from the previous
+              multipliers (a cold start iterates up to ``sqp_max_iter`` times).
 Every solver is built and solved once at construction so the first control step has no
 cold-start spike. A failed, non-finite or late solve gives the braking plan.
 
@@ -373,7 +376,10 @@ class MpcClf:
         self._prev_duals = duals
         inputs = np.clip(w[: 2 * N].reshape(N, 2), self.lbw[:2], self.ubw[:2])
         slack = float(np.max(w[2 * N :]))
-        states = dynamics.rollout(x0, inputs, cfg.dt)
+        if isinstance(self._solver, RtiDaqp):
+            states = self._solver.rollout(inputs, x0, p)
+        else:
+            states = dynamics.rollout(x0, inputs, cfg.dt)
         if not self._speeds_ok(x0, states):
             self.reset()
             return self._fallback(x0, xhat, f"infeasible plan ({status})", t0)

@@ -142,6 +142,14 @@ class RtiDaqp:
         nr = self._n_res
         return jac[:nr], jac[-1], g.copy(), jac[nr:-1]
 
+    def rollout(self, inputs: np.ndarray, x0: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """States (N+1, 4) under ``inputs`` (N, 2) from x0: agent.dynamics.rollout's model,
+        evaluated by the shooting function already built (a Python loop costs more)."""
+        w = np.zeros(self.n)
+        w[: inputs.size] = inputs.reshape(-1)
+        states = self._states.evaluate(w, p)[0]
+        return np.vstack([x0, states.reshape(-1, 4)])
+
     def solve(self, w_guess: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
               lbg: np.ndarray, ubg: np.ndarray, duals: np.ndarray | None) -> RtiStep:
         """Iterate from ``w_guess`` (one step when ``duals`` from a previous solve are given,
