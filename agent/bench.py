@@ -76,7 +76,7 @@ class _RecordingMpc:
         result = self._mpc.solve(x0, xhat, omega_prev, avoid)
         # Copied after the solve: outside mpc_solve_ms (inside the control step, a few µs).
         self._sink.append(MpcProblem(np.array(x0, dtype=float), np.array(xhat, dtype=float), omega_prev,
-                                     avoid, result.u.copy(), bool(result.fallback)))
+                                     avoid, result.u.copy(), bool(result.fallback), result.inputs.copy()))
         return result
 
     def __getattr__(self, name: str):
@@ -156,10 +156,16 @@ def _run(config: ControllerConfig, duration_s: float, problems: list | None = No
 
 def _peer_report(peer: str, problems: list, config: ControllerConfig, run: dict) -> dict:
     """The peer on a run's recorded problems: its step times and how its answers compare."""
-    from agent.mpc_peer import replay
+    from agent.mpc_peer import DISAGREE, replay
 
-    solved = replay(problems, config, peer)
+    # Our SQP run to convergence from scratch: the reference optimum of a disagreement.
+    judge = MpcClf(dataclasses.replace(config, solver="sqp-daqp", sqp_max_iter=100, solve_deadline_s=float("inf")))
+    solved = replay(problems, config, peer, judge)
     step = percentiles(solved["step_ms"])
+    dis = solved["disagreements"]
+    tol = 1e-3  # a plan that leaves a bound by more than this is not a candidate answer
+    ours_better = sum(d["ours"][0] < d["peer"][0] and d["ours"][1] <= tol for d in dis)
+    peer_infeasible = sum(d["peer"][1] > tol for d in dis)
     return {
         "name": peer,
         "steps": len(solved["step_ms"]),
@@ -170,6 +176,21 @@ def _peer_report(peer: str, problems: list, config: ControllerConfig, run: dict)
         # |peer - ours| of the first input where neither fell back: a in m/s^2, omega in rad/s
         "first_input_diff": {"a": percentiles(solved["diff_a"]), "omega": percentiles(solved["diff_omega"]),
                              "compared": len(solved["diff_a"])},
+        # Steps whose first inputs differ by more than agent.mpc_peer.DISAGREE, both plans
+        # costed by our objective (least CLF slacks): a lower cost is a better local
+        # optimum of the same problem (the avoidance penalty makes it non-convex).
+        "disagreements": {
+            "threshold": DISAGREE,
+            "count": len(dis),
+            "ours_lower_cost": ours_better,
+            "peer_lower_cost": sum(d["peer"][0] < d["ours"][0] and d["peer"][1] <= tol for d in dis),
+            "peer_infeasible": peer_infeasible,
+            "cost_ratio_peer_over_ours": percentiles([d["peer"][0] / d["ours"][0] for d in dis if d["ours"][0] > 0]),
+            # the reference: our SQP to convergence; within 5 % of it is "the same optimum"
+            "ours_within_5pct_of_converged": sum(abs(d["ours"][0] - d["converged"][0]) <= 0.05 * abs(d["converged"][0]) for d in dis),
+            "peer_within_5pct_of_converged": sum(abs(d["peer"][0] - d["converged"][0]) <= 0.05 * abs(d["converged"][0]) for d in dis),
+            "cost_ratio_ours_over_converged": percentiles([d["ours"][0] / d["converged"][0] for d in dis if d["converged"][0] > 0]),
+        },
     }
 
 

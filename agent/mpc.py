@@ -420,6 +420,31 @@ class MpcClf:
         # Row-major (M, 2) / (K, N, 2) flattening is CasADi's column-major vec of (2, M) / (2, K*N).
         return np.concatenate([part.reshape(-1) for part in avoid_slots(avoid, self.config)])
 
+    def plan_cost(self, x0: np.ndarray, xhat: np.ndarray, inputs: np.ndarray, omega_prev: float | None = None,
+                  avoid: "AvoidSet | None" = None) -> tuple[float, float]:
+        """(objective, worst bound violation) of a plan ``inputs`` (N, 2) for the problem
+        ``solve`` would get, with the least CLF slacks the plan needs: to compare the
+        answers of two solvers (agent.mpc_peer). Violation: of the speed, slew and input
+        bounds, in their units (0 when feasible)."""
+        N = self.N
+        if not hasattr(self, "_cost_fn"):
+            nlp = self._nlp
+            self._cost_fn = ca.Function("plan_cost", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+        omega = 0.0 if omega_prev is None or not np.isfinite(omega_prev) else float(omega_prev)
+        p = np.concatenate([np.asarray(x0, dtype=float), np.asarray(xhat, dtype=float).reshape(-1), [omega],
+                            self._avoid_params(avoid)])
+        u = np.asarray(inputs, dtype=float).reshape(-1)
+        _, g = self._cost_fn(np.concatenate([u, np.zeros(N)]), p)
+        slack = np.maximum(np.asarray(g).reshape(-1)[N : 2 * N], 0.0)  # CLF rows at zero slack
+        f, g = self._cost_fn(np.concatenate([u, slack]), p)
+        g = np.asarray(g).reshape(-1)
+        lbg, ubg = self.lbg.copy(), self.ubg.copy()
+        if omega_prev is None:
+            lbg[2 * N], ubg[2 * N] = -np.inf, np.inf
+        viol = max(float(np.max(np.maximum(lbg - g, 0.0))), float(np.max(np.maximum(g - ubg, 0.0))),
+                   float(np.max(np.maximum(self.lbw[: 2 * N] - u, 0.0))), float(np.max(np.maximum(u - self.ubw[: 2 * N], 0.0))))
+        return float(f), viol
+
     def _speeds_ok(self, x0: np.ndarray, states: np.ndarray) -> bool:
         """The plan keeps v in bounds (or, starting outside them, moves towards them)."""
         cfg, tol = self.config, self.config.plan_speed_tol

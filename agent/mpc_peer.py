@@ -30,7 +30,7 @@ import numpy as np
 
 from agent import dynamics
 from agent.config import ControllerConfig
-from agent.mpc import AvoidSet, avoid_slots, clf_value
+from agent.mpc import AvoidSet, MpcClf, avoid_slots, clf_value
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +50,7 @@ class MpcProblem:
     avoid: AvoidSet | None
     u: np.ndarray
     fallback: bool
+    inputs: np.ndarray | None = None  # our whole plan (N, 2)
 
 
 def _import_do_mpc():
@@ -178,16 +179,31 @@ class DoMpcPeer:
         ms = (time.perf_counter() - t0) * 1e3
         return u[:2].copy(), ms, bool(self._mpc.solver_stats.get("success", False))
 
+    def plan(self) -> np.ndarray:
+        """The last solve's inputs (N, 2): (a, omega) of every stage."""
+        opt = self._mpc.opt_x_num
+        return np.array([np.asarray(opt["_u", k, 0]).reshape(-1)[:2] for k in range(self.config.horizon)])
 
-def replay(problems: Sequence[Sequence[MpcProblem]], config: ControllerConfig, peer: str = "do-mpc") -> dict:
+
+# First inputs farther apart than this (either component, m/s^2 or rad/s) are a
+# disagreement, whose plans are then costed by our objective.
+DISAGREE = 0.05
+
+
+def replay(problems: Sequence[Sequence[MpcProblem]], config: ControllerConfig, peer: str = "do-mpc",
+           judge: MpcClf | None = None) -> dict:
     """Solve every robot's recorded problems in order with ``peer`` (restarted for each
     robot, so its warm start follows that robot's run). Returns the peer's step times (ms, list),
-    its failures, and the first inputs' differences to ours where neither fell back."""
+    its failures, the first inputs' differences to ours where neither fell back, and for
+    each disagreement (> ``DISAGREE``) the objective and bound violation
+    (``judge.plan_cost``) of both plans and of ``judge``'s own solve from scratch (give it
+    enough iterations to converge; None: not costed)."""
     if peer not in PEERS:
         raise ValueError(f"unknown peer {peer!r}; valid: {list(PEERS)}")
     times: list[float] = []
     diff_a: list[float] = []
     diff_w: list[float] = []
+    disagreements: list[dict] = []
     failures = 0
     solver = DoMpcPeer(config)
     for robot in problems:
@@ -196,7 +212,16 @@ def replay(problems: Sequence[Sequence[MpcProblem]], config: ControllerConfig, p
             u, ms, ok = solver.solve(prob.x0, prob.xhat, prob.omega_prev, prob.avoid)
             times.append(ms)
             failures += not ok
-            if ok and not prob.fallback:
-                diff_a.append(abs(float(u[0] - prob.u[0])))
-                diff_w.append(abs(float(u[1] - prob.u[1])))
-    return {"step_ms": times, "failures": failures, "diff_a": diff_a, "diff_omega": diff_w}
+            if not ok or prob.fallback:
+                continue
+            diff_a.append(abs(float(u[0] - prob.u[0])))
+            diff_w.append(abs(float(u[1] - prob.u[1])))
+            if judge is not None and prob.inputs is not None and max(diff_a[-1], diff_w[-1]) > DISAGREE:
+                ours = judge.plan_cost(prob.x0, prob.xhat, prob.inputs, prob.omega_prev, prob.avoid)
+                theirs = judge.plan_cost(prob.x0, prob.xhat, solver.plan(), prob.omega_prev, prob.avoid)
+                judge.reset()  # a cold solve to convergence: the reference optimum
+                ref = judge.solve(prob.x0, prob.xhat, prob.omega_prev, prob.avoid)
+                converged = judge.plan_cost(prob.x0, prob.xhat, ref.inputs, prob.omega_prev, prob.avoid)
+                disagreements.append({"ours": ours, "peer": theirs, "converged": converged})
+    return {"step_ms": times, "failures": failures, "diff_a": diff_a, "diff_omega": diff_w,
+            "disagreements": disagreements}
