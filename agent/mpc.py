@@ -40,7 +40,9 @@ ms p50/p95/p99/max: sqp-daqp 0.90/1.10/1.23/2.67; sqp-qrqp 1.42/3.87/6.01/184.93
 active-set tails, 1 late fallback); sqp-osqp 3.80/4.18/5.40/9.47; ipopt (warm-started)
 4.83/14.58/29.11/148.46 (1 late fallback). ``mpc_jit`` (C-compiled functions) gives
 sqp-daqp 0.67/0.84/1.01/3.74 for ~5 s of compiling at start. The full control step
-with sqp-daqp + analytic filter: 1.68/2.18/2.51/6.81 ms.
+with sqp-daqp + analytic filter: 1.68/2.18/2.51/6.81 ms. rti-daqp (2026-12-18, the same
+benchmark with the sapie filter, load 4-10, 3 runs): MPC solve p50 0.62-0.97 ms against
+sqp-daqp's 5.2-5.4 ms in the same runs (README, "Benchmarks", for the do-mpc peer).
 """
 
 from __future__ import annotations

@@ -101,3 +101,23 @@ def test_rti_failed_qp_gives_braking_and_a_cold_restart(rti, monkeypatch):
     monkeypatch.undo()
     res = rti.solve(x0, xhat)  # the warm start was dropped: iterates from scratch again
     assert not res.fallback and res.status != "rti: 1 iteration(s)", res.status
+
+
+def test_plan_cost_ranks_the_converged_plan_first_and_flags_bound_violations():
+    """MpcClf.plan_cost (what the do-mpc comparison costs plans with): a converged plan costs
+    less than a perturbed one, and a plan outside the input bounds is reported so."""
+    cfg = ControllerConfig(solve_deadline_s=NO_DEADLINE, sqp_max_iter=50)
+    mpc = MpcClf(cfg)
+    x0 = np.array([0.0, 0.0, 0.0, 0.3])
+    xhat = _moving_nominal(cfg, (0.6, 0.3), speed=0.3)
+    best = mpc.solve(x0, xhat)
+    cost, violation = mpc.plan_cost(x0, xhat, best.inputs)
+    assert violation == 0.0 and cost > 0
+    lo, hi = np.array([cfg.a_min, -cfg.omega_max]), np.array([cfg.a_max, cfg.omega_max])
+    for step in ([0.1, -0.1], [-0.1, 0.1], [0.0, 0.05]):  # other plans within the bounds cost more
+        worse = np.clip(best.inputs + np.array(step), lo, hi)
+        worse_cost, worse_violation = mpc.plan_cost(x0, xhat, worse)
+        assert worse_violation == 0.0 and worse_cost > cost, step
+    outside = best.inputs.copy()
+    outside[3, 0] = cfg.a_max + 0.5
+    assert mpc.plan_cost(x0, xhat, outside)[1] == pytest.approx(0.5)
