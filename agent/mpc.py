@@ -27,7 +27,10 @@ Solvers (``ControllerConfig.solver``):
               solver DAQP, a few warm-started iterations (default: fastest and steady);
   "sqp-qrqp"  the same with CasADi's qrqp (fast median, long active-set tails);
   "sqp-osqp"  the same with OSQP (ADMM);
-  "ipopt"     interior point, warm-started.
+  "ipopt"     interior point, warm-started;
+  "rti-daqp"  real-time iteration (agent.rti): one Gauss-Newton QP per tick at the shifted
+              previous plan, condensed, solved by DAQP warm-started from the previous
+              multipliers (a cold start iterates up to ``sqp_max_iter`` times).
 Every solver is built and solved once at construction so the first control step has no
 cold-start spike. A failed, non-finite or late solve gives the braking plan.
 
@@ -37,7 +40,9 @@ ms p50/p95/p99/max: sqp-daqp 0.90/1.10/1.23/2.67; sqp-qrqp 1.42/3.87/6.01/184.93
 active-set tails, 1 late fallback); sqp-osqp 3.80/4.18/5.40/9.47; ipopt (warm-started)
 4.83/14.58/29.11/148.46 (1 late fallback). ``mpc_jit`` (C-compiled functions) gives
 sqp-daqp 0.67/0.84/1.01/3.74 for ~5 s of compiling at start. The full control step
-with sqp-daqp + analytic filter: 1.68/2.18/2.51/6.81 ms.
+with sqp-daqp + analytic filter: 1.68/2.18/2.51/6.81 ms. rti-daqp (2026-12-18, the same
+benchmark with the sapie filter, load 4-10, 3 runs): MPC solve p50 0.62-0.97 ms against
+sqp-daqp's 5.2-5.4 ms in the same runs (README, "Benchmarks", for the do-mpc peer).
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ import numpy as np
 
 from agent import dynamics
 from agent.config import ControllerConfig
+from agent.rti import CondensedNlp, NumpyFunction, RtiDaqp
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +83,28 @@ class MpcResult:
     solve_ms: float
 
 
+def _clf_errors(x, xhat, config: ControllerConfig, xp=np):
+    """(rx, ry, speed_err) of ``clf_value``: the look-ahead points' error (m) and the
+    backstepping speed error (m/s)."""
+    L = config.clf_lookahead_m
+    c, s = xp.cos(x[2]), xp.sin(x[2])
+    rx = xhat[0] + L * xp.cos(xhat[2]) - (x[0] + L * c)
+    ry = xhat[1] + L * xp.sin(xhat[2]) - (x[1] + L * s)
+    along = rx * c + ry * s
+    # Saturated so that a distant target does not demand an unreachable speed.
+    cap = config.clf_speed_margin
+    speed_err = x[3] - xhat[3] - cap * xp.tanh(config.clf_speed_gain * along / cap)
+    return rx, ry, speed_err
+
+
+def clf_residuals(x, xhat, config: ControllerConfig, xp=np) -> list:
+    """Residuals r with sum(r_i^2) = ``clf_value`` (2(1 - cos d) = (2 sin(d/2))^2): the
+    least-squares form the Gauss-Newton Hessian of the RTI solver (agent.rti) needs."""
+    rx, ry, speed_err = _clf_errors(x, xhat, config, xp)
+    wp, wh, wv = (float(np.sqrt(w)) for w in (config.clf_weight_pos, config.clf_weight_heading, config.clf_weight_speed))
+    return [wp * rx, wp * ry, wh * 2.0 * xp.sin(0.5 * (x[2] - xhat[2])), wv * speed_err]
+
+
 def clf_value(x, xhat, config: ControllerConfig, xp=np):
     """V(e) for state x and nominal xhat (4,) each; numpy or casadi (``xp``).
 
@@ -86,14 +114,7 @@ def clf_value(x, xhat, config: ControllerConfig, xp=np):
     derivative of V does not depend on u whenever the speeds match (relative degree 2
     along the track), and the hard CLF decrease is infeasible exactly there.
     """
-    L = config.clf_lookahead_m
-    c, s = xp.cos(x[2]), xp.sin(x[2])
-    rx = xhat[0] + L * xp.cos(xhat[2]) - (x[0] + L * c)
-    ry = xhat[1] + L * xp.sin(xhat[2]) - (x[1] + L * s)
-    along = rx * c + ry * s
-    # Saturated so that a distant target does not demand an unreachable speed.
-    cap = config.clf_speed_margin
-    speed_err = x[3] - xhat[3] - cap * xp.tanh(config.clf_speed_gain * along / cap)
+    rx, ry, speed_err = _clf_errors(x, xhat, config, xp)
     return (
         config.clf_weight_pos * (rx**2 + ry**2)
         + config.clf_weight_heading * 2.0 * (1.0 - xp.cos(x[2] - xhat[2]))
@@ -131,6 +152,22 @@ class AvoidSet:
     neighbour_radius: np.ndarray
 
 
+def avoid_slots(avoid: "AvoidSet | None", config: ControllerConfig) -> tuple[np.ndarray, ...]:
+    """The MPC's fixed avoidance slots filled from ``avoid``, world frame: obstacle points
+    (M, 2) m, their velocities (M, 2) m/s, radii (M,) m, neighbours' positions at steps
+    1..N (K, N, 2) m, their radii (K,) m; unused slots parked far away with radius 0, and
+    non-finite entries parked too."""
+    N, M, K = config.horizon, config.mpc_avoid_points, config.mpc_avoid_neighbours
+    opos, ovel, orad = np.full((M, 2), _FAR), np.zeros((M, 2)), np.zeros(M)
+    npos, nrad = np.full((K, N, 2), _FAR), np.zeros(K)
+    if avoid is not None:
+        m = min(M, len(avoid.points))
+        opos[:m], ovel[:m], orad[:m] = avoid.points[:m], avoid.velocities[:m], avoid.point_radius[:m]
+        k = min(K, len(avoid.neighbours))
+        npos[:k], nrad[:k] = avoid.neighbours[:k, 1 : N + 1], avoid.neighbour_radius[:k]
+    return tuple(np.where(np.isfinite(part), part, _FAR) for part in (opos, ovel, orad, npos, nrad))
+
+
 class MpcClf:
     """The MPC-CLF of one robot: fixed structure, built once, warm-started every solve."""
 
@@ -139,8 +176,7 @@ class MpcClf:
         self.N = config.horizon
         self._build()
         self._prev_w: np.ndarray | None = None
-        self._prev_lam_g: np.ndarray | None = None
-        self._prev_lam_x: np.ndarray | None = None
+        self._prev_duals: tuple | np.ndarray | None = None  # (lam_g, lam_x) for CasADi, DAQP's lam for RTI
         self._warm_up()
 
     # --- construction ------------------------------------------------------------------------
@@ -157,37 +193,66 @@ class MpcClf:
         Orad = ca.SX.sym("Orad", M)  # avoidance radius R_j, m
         Npos = ca.SX.sym("Npos", 2, K * N)  # neighbour j at step k+1: column j*N + k, world m
         Nrad = ca.SX.sym("Nrad", K)
-        avoid = 0
-        x = x0
-        v_rows, clf_rows = [], []
-        v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
+        # Single shooting: x_{k+1} = step(x_k, u_k), the predicted states as expressions of U.
+        states, x = [], x0
+        for k in range(N):
+            x = dynamics.step(x, U[:, k], dt, ca)
+            states.append(x)
         effort = 0
         for k in range(N):
             u = U[:, k]
             effort += dt * (cfg.weight_a * u[0] ** 2 + cfg.weight_omega * u[1] ** 2)
-            x = dynamics.step(x, u, dt, ca)
-            if cfg.mpc_avoid_weight > 0:
-                tk = (k + 1) * dt
-                for j in range(M):
-                    d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)
-                    avoid += ca.fmax(0, Orad[j] - d) ** 2
-                for j in range(K):
-                    c = j * N + k
-                    d = ca.sqrt((x[0] - Npos[0, c]) ** 2 + (x[1] - Npos[1, c]) ** 2 + 1e-6)
-                    avoid += ca.fmax(0, Nrad[j] - d) ** 2
-            v_rows.append(x[3])
-            v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
-            clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
-            v_prev = v_next
+
+        def state_terms(xs: list) -> tuple:
+            """What depends on the predicted states x_1..x_N (``xs``): the avoidance cost,
+            its residuals, the speed and CLF rows, V(e_N), and the terminal residuals."""
+            avoid, avoid_res, v_rows, clf_rows = 0, [], [], []
+            v_prev = clf_value(x0, Xhat[:, 0], cfg, ca)
+            for k, x in enumerate(xs):
+                if cfg.mpc_avoid_weight > 0:
+                    tk = (k + 1) * dt
+                    for j in range(M):
+                        d = ca.sqrt((x[0] - Opos[0, j] - tk * Ovel[0, j]) ** 2 + (x[1] - Opos[1, j] - tk * Ovel[1, j]) ** 2 + 1e-6)
+                        intrusion = ca.fmax(0, Orad[j] - d)
+                        avoid += intrusion**2
+                        avoid_res.append(intrusion)
+                    for j in range(K):
+                        c = j * N + k
+                        d = ca.sqrt((x[0] - Npos[0, c]) ** 2 + (x[1] - Npos[1, c]) ** 2 + 1e-6)
+                        intrusion = ca.fmax(0, Nrad[j] - d)
+                        avoid += intrusion**2
+                        avoid_res.append(intrusion)
+                v_rows.append(x[3])
+                v_next = clf_value(x, Xhat[:, k + 1], cfg, ca)
+                clf_rows.append(v_next - (1.0 - cfg.beta * dt) * v_prev - S[k])
+                v_prev = v_next
+            terminal_res = clf_residuals(xs[-1], Xhat[:, N], cfg, ca)
+            return avoid, avoid_res, v_rows, clf_rows, v_prev, terminal_res
+
+        avoid, _, v_rows, clf_rows, v_end, _ = state_terms(states)
         slack_cost = cfg.slack_penalty * (ca.sum1(S) + ca.sumsqr(S))
-        objective = effort + slack_cost + cfg.terminal_weight * v_prev + cfg.mpc_avoid_weight * avoid
+        objective = effort + slack_cost + cfg.terminal_weight * v_end + cfg.mpc_avoid_weight * avoid
         # Yaw-rate slew: omega_k - omega_{k-1} (omega_{-1} the last command), linear rows.
         slew_rows = [U[1, 0] - w_prev] + [U[1, k] - U[1, k - 1] for k in range(1, N)]
         w = ca.vertcat(ca.vec(U), S)
         p = ca.vertcat(x0, ca.vec(Xhat), w_prev, ca.vec(Opos), ca.vec(Ovel), Orad, ca.vec(Npos), Nrad)
         g = ca.vertcat(*v_rows, *clf_rows, *slew_rows)
         self._nlp = {"x": w, "p": p, "f": objective, "g": g}
-        self._effort_fn = ca.Function("effort", [w], [effort])
+        # The same objective and rows with the predicted states as free symbols Xs (4, N),
+        # for the RTI solver's condensing: derivatives through Xs are local (sparse), and
+        # d states / d U is one small Jacobian (agent.rti).
+        Xs = ca.SX.sym("Xs", 4, N)
+        avoid_s, avoid_res, v_rows_s, clf_rows_s, v_end_s, terminal_res = state_terms([Xs[:, k] for k in range(N)])
+        residuals = [np.sqrt(dt * cfg.weight_a) * U[0, :].T, np.sqrt(dt * cfg.weight_omega) * U[1, :].T,
+                     np.sqrt(cfg.slack_penalty) * S, np.sqrt(cfg.terminal_weight) * ca.vertcat(*terminal_res)]
+        if avoid_res:
+            residuals.append(np.sqrt(cfg.mpc_avoid_weight) * ca.vertcat(*avoid_res))
+        self._condensing = CondensedNlp(
+            w=w, p=p, states=ca.vertcat(*states), xs=ca.vec(Xs),
+            f=effort + slack_cost + cfg.terminal_weight * v_end_s + cfg.mpc_avoid_weight * avoid_s,
+            g=ca.vertcat(*v_rows_s, *clf_rows_s, *slew_rows), residuals=ca.vertcat(*residuals),
+        )
+        self._effort_fn = NumpyFunction(ca.Function("effort", [w], [effort]))
         self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
         self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])
         slew = cfg.yaw_accel_max * dt if cfg.yaw_accel_max > 0 else np.inf
@@ -195,8 +260,10 @@ class MpcClf:
         self.ubg = np.concatenate([np.full(N, cfg.v_max), np.zeros(N), np.full(N, slew)])
         self._solver = self._make_solver(cfg.solver)
 
-    def _make_solver(self, name: str) -> ca.Function:
+    def _make_solver(self, name: str) -> "ca.Function | RtiDaqp":
         cfg = self.config
+        if name == "rti-daqp":
+            return RtiDaqp(self._condensing, cfg.sqp_max_iter)
         common: dict = {"print_time": False, "error_on_fail": False}
         if cfg.mpc_jit:
             # Compile the NLP's functions to C (needs a C compiler; costs ~seconds at start).
@@ -254,8 +321,7 @@ class MpcClf:
     def reset(self) -> None:
         """Forget the warm start (e.g. after a long pause)."""
         self._prev_w = None
-        self._prev_lam_g = None
-        self._prev_lam_x = None
+        self._prev_duals = None
 
     # --- solving ---------------------------------------------------------------------------------
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -290,40 +356,32 @@ class MpcClf:
             lbg, ubg = lbg.copy(), ubg.copy()
             lbg[2 * N], ubg[2 * N] = -np.inf, np.inf
         p = np.concatenate([x0, xhat.reshape(-1), [float(omega_prev)], self._avoid_params(avoid)])
-        args = {
-            "x0": self._initial_guess(x0),
-            "p": p,
-            "lbx": self.lbw,
-            "ubx": self.ubw,
-            "lbg": lbg,
-            "ubg": ubg,
-        }
-        if self._prev_lam_g is not None:
-            args["lam_g0"] = self._prev_lam_g
-            args["lam_x0"] = self._prev_lam_x
         try:
-            sol = self._solver(**args)
+            if isinstance(self._solver, RtiDaqp):
+                step = self._solver.solve(self._initial_guess(x0), p, self.lbw, self.ubw, lbg, ubg, self._prev_duals)
+                w, status, usable, duals = step.w, step.status, step.ok, step.duals
+            else:
+                w, status, usable, duals = self._solve_nlp(x0, p, lbg, ubg)
         except RuntimeError as exc:  # CasADi raises on internal errors
             log.warning("MPC solver raised: %s", exc)
             return self._fallback(x0, xhat, f"solver error: {exc}", t0)
-        stats = self._solver.stats()
-        w = np.asarray(sol["x"]).reshape(-1)
         solve_s = time.perf_counter() - t0
         if not np.all(np.isfinite(w)):
             self.reset()
             return self._fallback(x0, xhat, "non-finite solution", t0)
         if solve_s > cfg.solve_deadline_s:
             return self._fallback(x0, xhat, f"late ({solve_s * 1e3:.1f} ms)", t0)
-        status = str(stats.get("return_status", "unknown"))
-        if not self._usable(stats):
+        if not usable:
             self.reset()
             return self._fallback(x0, xhat, f"solver failed: {status}", t0)
         self._prev_w = w
-        self._prev_lam_g = np.asarray(sol["lam_g"]).reshape(-1)
-        self._prev_lam_x = np.asarray(sol["lam_x"]).reshape(-1)
+        self._prev_duals = duals
         inputs = np.clip(w[: 2 * N].reshape(N, 2), self.lbw[:2], self.ubw[:2])
         slack = float(np.max(w[2 * N :]))
-        states = dynamics.rollout(x0, inputs, cfg.dt)
+        if isinstance(self._solver, RtiDaqp):
+            states = self._solver.rollout(inputs, x0, p)
+        else:
+            states = dynamics.rollout(x0, inputs, cfg.dt)
         if not self._speeds_ok(x0, states):
             self.reset()
             return self._fallback(x0, xhat, f"infeasible plan ({status})", t0)
@@ -332,7 +390,7 @@ class MpcClf:
             inputs=inputs,
             states=states,
             clf=float(clf_value(x0, xhat[0], cfg)),
-            effort=float(self._effort_fn(w)),
+            effort=float(self._effort_fn(w)[0]),
             slack=max(slack, 0.0),
             slack_active=slack > cfg.slack_active_tol,
             fallback=False,
@@ -340,20 +398,54 @@ class MpcClf:
             solve_ms=(time.perf_counter() - t0) * 1e3,
         )
 
+    def _solve_nlp(self, x0: np.ndarray, p: np.ndarray, lbg: np.ndarray,
+                   ubg: np.ndarray) -> tuple[np.ndarray, str, bool, tuple[np.ndarray, np.ndarray]]:
+        """One CasADi nlpsol call, warm-started: (w, status, usable, (lam_g, lam_x))."""
+        args = {
+            "x0": self._initial_guess(x0),
+            "p": p,
+            "lbx": self.lbw,
+            "ubx": self.ubw,
+            "lbg": lbg,
+            "ubg": ubg,
+        }
+        if self._prev_duals is not None:
+            args["lam_g0"], args["lam_x0"] = self._prev_duals
+        sol = self._solver(**args)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).reshape(-1)
+        duals = (np.asarray(sol["lam_g"]).reshape(-1), np.asarray(sol["lam_x"]).reshape(-1))
+        return w, str(stats.get("return_status", "unknown")), self._usable(stats), duals
+
     def _avoid_params(self, avoid: "AvoidSet | None") -> np.ndarray:
-        """The avoidance parameters, unused slots parked far away (radius 0)."""
-        cfg, N = self.config, self.N
-        M, K = cfg.mpc_avoid_points, cfg.mpc_avoid_neighbours
-        opos, ovel, orad = np.full((M, 2), _FAR), np.zeros((M, 2)), np.zeros(M)
-        npos, nrad = np.full((K, N, 2), _FAR), np.zeros(K)
-        if avoid is not None:
-            m = min(M, len(avoid.points))
-            opos[:m], ovel[:m], orad[:m] = avoid.points[:m], avoid.velocities[:m], avoid.point_radius[:m]
-            k = min(K, len(avoid.neighbours))
-            npos[:k], nrad[:k] = avoid.neighbours[:k, 1 : N + 1], avoid.neighbour_radius[:k]
+        """The avoidance parameters of the NLP, flat (see ``avoid_slots``)."""
         # Row-major (M, 2) / (K, N, 2) flattening is CasADi's column-major vec of (2, M) / (2, K*N).
-        p = np.concatenate([opos.reshape(-1), ovel.reshape(-1), orad, npos.reshape(-1), nrad])
-        return np.where(np.isfinite(p), p, _FAR)
+        return np.concatenate([part.reshape(-1) for part in avoid_slots(avoid, self.config)])
+
+    def plan_cost(self, x0: np.ndarray, xhat: np.ndarray, inputs: np.ndarray, omega_prev: float | None = None,
+                  avoid: "AvoidSet | None" = None) -> tuple[float, float]:
+        """(objective, worst bound violation) of a plan ``inputs`` (N, 2) for the problem
+        ``solve`` would get, with the least CLF slacks the plan needs: to compare the
+        answers of two solvers (agent.mpc_peer). Violation: of the speed, slew and input
+        bounds, in their units (0 when feasible)."""
+        N = self.N
+        if not hasattr(self, "_cost_fn"):
+            nlp = self._nlp
+            self._cost_fn = ca.Function("plan_cost", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
+        omega = 0.0 if omega_prev is None or not np.isfinite(omega_prev) else float(omega_prev)
+        p = np.concatenate([np.asarray(x0, dtype=float), np.asarray(xhat, dtype=float).reshape(-1), [omega],
+                            self._avoid_params(avoid)])
+        u = np.asarray(inputs, dtype=float).reshape(-1)
+        _, g = self._cost_fn(np.concatenate([u, np.zeros(N)]), p)
+        slack = np.maximum(np.asarray(g).reshape(-1)[N : 2 * N], 0.0)  # CLF rows at zero slack
+        f, g = self._cost_fn(np.concatenate([u, slack]), p)
+        g = np.asarray(g).reshape(-1)
+        lbg, ubg = self.lbg.copy(), self.ubg.copy()
+        if omega_prev is None:
+            lbg[2 * N], ubg[2 * N] = -np.inf, np.inf
+        viol = max(float(np.max(np.maximum(lbg - g, 0.0))), float(np.max(np.maximum(g - ubg, 0.0))),
+                   float(np.max(np.maximum(self.lbw[: 2 * N] - u, 0.0))), float(np.max(np.maximum(u - self.ubw[: 2 * N], 0.0))))
+        return float(f), viol
 
     def _speeds_ok(self, x0: np.ndarray, states: np.ndarray) -> bool:
         """The plan keeps v in bounds (or, starting outside them, moves towards them)."""
