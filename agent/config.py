@@ -234,11 +234,11 @@ class ControllerConfig:
     """A robot with its own goal whose straight line to it is blocked by the map's static
     obstacles walks a planned route round them (agent.routes) instead, and its bottlenecks
     are taken in turn (``passage_order``)."""
-    formation_routes: bool = False
+    formation_routes: bool = True
     """A formation's leader walks its path round the map's static obstacles too (each leg
     planned as a robot's own route, agent.routes.formation_route), and the followers take
-    that route as the formation's; False (default): the straight legs between the
-    waypoints, into any cylinder on them (README, "The controller, as built")."""
+    that route as the formation's. False: the straight legs between the waypoints, into
+    any cylinder on them (measurements in the README, "The controller, as built")."""
     route_prefer_clearance_m: float = 1.0
     """Planned routes keep up to this clearance from the static obstacles where the map
     allows (passing closer costs extra), so a route runs through the middle of a door, m."""

@@ -241,8 +241,8 @@ def test_a_formation_leader_walks_round_a_cylinder_on_its_path():
                           hears_leader=("f",), waypoints=((4.0, 0.0),))
     world = World(cylinders=(Cylinder(centre=(0.0, 0.1), radius=0.3),))
     scenario = Scenario("post", robots, world=world, formation=formation)
-    assert formation_route(scenario, config_for_scenario(scenario)) is None  # off by default
-    cfg = config_for_scenario(scenario, {"formation_routes": True})
+    assert formation_route(scenario, config_for_scenario(scenario, {"formation_routes": False})) is None
+    cfg = config_for_scenario(scenario)
     route = formation_route(scenario, cfg)
     assert route[-1] == (4.0, 0.0) and len(route) > 1
     need = clearances(cfg)[1] + cfg.map_margin_m
