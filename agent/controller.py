@@ -26,7 +26,7 @@ from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
 from agent.passage import PassageGate, passage_gate
 from agent.rotary import rotary_waypoints
-from agent.routes import formation_route, map_routes
+from agent.routes import formation_route, map_routes, planning_clearance
 from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
 from agent.settle import Settler
@@ -135,7 +135,7 @@ class Controller:
         self.route = np.array([self.role.start[:2], *self.role.waypoints], dtype=float).reshape(-1, 2)
         self.free_slots = None
         if config.formation_free_slots and self.role.formation and not self.role.is_leader:
-            self.free_slots = FreeSlots(scenario.world, self.route, clearances(config)[1] + config.map_margin_m)
+            self.free_slots = FreeSlots(scenario.world, self.route, planning_clearance(config))
         self._frame_heading: float | None = None
         # The last command (forward speed m/s, yaw rate rad/s): what the locomotion tracks.
         self._v_cmd: float | None = None

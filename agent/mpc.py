@@ -238,20 +238,23 @@ class MpcClf:
         p = ca.vertcat(x0, ca.vec(Xhat), w_prev, ca.vec(Opos), ca.vec(Ovel), Orad, ca.vec(Npos), Nrad)
         g = ca.vertcat(*v_rows, *clf_rows, *slew_rows)
         self._nlp = {"x": w, "p": p, "f": objective, "g": g}
-        # The same objective and rows with the predicted states as free symbols Xs (4, N),
-        # for the RTI solver's condensing: derivatives through Xs are local (sparse), and
-        # d states / d U is one small Jacobian (agent.rti).
-        Xs = ca.SX.sym("Xs", 4, N)
-        avoid_s, avoid_res, v_rows_s, clf_rows_s, v_end_s, terminal_res = state_terms([Xs[:, k] for k in range(N)])
-        residuals = [np.sqrt(dt * cfg.weight_a) * U[0, :].T, np.sqrt(dt * cfg.weight_omega) * U[1, :].T,
-                     np.sqrt(cfg.slack_penalty) * S, np.sqrt(cfg.terminal_weight) * ca.vertcat(*terminal_res)]
-        if avoid_res:
-            residuals.append(np.sqrt(cfg.mpc_avoid_weight) * ca.vertcat(*avoid_res))
-        self._condensing = CondensedNlp(
-            w=w, p=p, states=ca.vertcat(*states), xs=ca.vec(Xs),
-            f=effort + slack_cost + cfg.terminal_weight * v_end_s + cfg.mpc_avoid_weight * avoid_s,
-            g=ca.vertcat(*v_rows_s, *clf_rows_s, *slew_rows), residuals=ca.vertcat(*residuals),
-        )
+        self._condensing = None
+        if cfg.solver == "rti-daqp":
+            # The same objective and rows with the predicted states as free symbols Xs (4, N),
+            # for the RTI solver's condensing: derivatives through Xs are local (sparse), and
+            # d states / d U is one small Jacobian (agent.rti). Built only for that solver:
+            # the others would pay for it at every agent's start.
+            Xs = ca.SX.sym("Xs", 4, N)
+            avoid_s, avoid_res, v_rows_s, clf_rows_s, v_end_s, terminal_res = state_terms([Xs[:, k] for k in range(N)])
+            residuals = [np.sqrt(dt * cfg.weight_a) * U[0, :].T, np.sqrt(dt * cfg.weight_omega) * U[1, :].T,
+                         np.sqrt(cfg.slack_penalty) * S, np.sqrt(cfg.terminal_weight) * ca.vertcat(*terminal_res)]
+            if avoid_res:
+                residuals.append(np.sqrt(cfg.mpc_avoid_weight) * ca.vertcat(*avoid_res))
+            self._condensing = CondensedNlp(
+                w=w, p=p, states=ca.vertcat(*states), xs=ca.vec(Xs),
+                f=effort + slack_cost + cfg.terminal_weight * v_end_s + cfg.mpc_avoid_weight * avoid_s,
+                g=ca.vertcat(*v_rows_s, *clf_rows_s, *slew_rows), residuals=ca.vertcat(*residuals),
+            )
         self._effort_fn = NumpyFunction(ca.Function("effort", [w], [effort]))
         self.lbw = np.concatenate([np.tile([cfg.a_min, -cfg.omega_max], N), np.zeros(N)])
         self.ubw = np.concatenate([np.tile([cfg.a_max, cfg.omega_max], N), np.full(N, np.inf)])

@@ -135,18 +135,24 @@ class _Grid:
         return None
 
 
+def planning_clearance(config) -> float:
+    """The clearance (m) that plans made on the map keep from its static obstacles: the
+    filter's obstacle distance plus ``map_margin_m`` (an agent.config.ControllerConfig)."""
+    from agent.safety import clearances  # here: agent.safety imports the config only
+
+    return clearances(config)[1] + config.map_margin_m
+
+
 def formation_route(scenario, config) -> tuple[Point, ...] | None:
     """The formation leader's waypoints round the map's static obstacles
     (``config.formation_routes``; a scenarios.model.Scenario and an
     agent.config.ControllerConfig): every leg of the formation's path planned as
     ``plan_route`` plans a robot's own route, at the leader's own clearance. None without a
     formation, the option, or a static obstacle; every agent computes the same route."""
-    from agent.safety import clearances  # here: agent.safety imports the config only
-
     formation = scenario.formation
     if formation is None or not config.formation_routes or not scenario.world.boxes and not scenario.world.cylinders:
         return None
-    clearance = clearances(config)[1] + config.map_margin_m
+    clearance = planning_clearance(config)
     obstacles = [o for _, o in static_obstacles(scenario.world)]
     here = tuple(scenario.robot(formation.leader).start[:2])
     # The formation ends at the heading of the task's last leg (its slots are laid out
@@ -175,13 +181,11 @@ def map_routes(scenario, config) -> dict[str, tuple[Point, ...]]:
     obstacles (``config.map_routes``; a scenarios.model.Scenario and an
     agent.config.ControllerConfig): ``(goal,)`` where the straight line keeps the
     clearance, else a planned route. Every agent computes the same dict."""
-    from agent.safety import clearances  # here: agent.safety imports the config only
-
     if not config.map_routes or not scenario.world.boxes and not scenario.world.cylinders:
         return {}
     formation = scenario.formation
     members = set(formation.offsets) | {formation.leader} if formation is not None else set()
-    clearance = clearances(config)[1] + config.map_margin_m
+    clearance = planning_clearance(config)
     routes = {}
     for spec in scenario.robots:
         if spec.id in members or spec.goal is None:

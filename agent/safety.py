@@ -596,8 +596,9 @@ class AnalyticFilter(SafetyFilter):
     ) -> np.ndarray:
         """Fallback input: strongest allowed deceleration, steering as û asks, straight, or
         hard left/right, or (``reverse_speed_m_s`` > 0) a straight reverse, whichever keeps
-        the worst barrier margin largest (û's steering, then straight, win ties). Never accelerates: accelerating candidates chatter
-        against braking ones and creep into the boundary.
+        the worst barrier margin largest (û's steering, then straight, win ties). Never
+        accelerates: accelerating candidates chatter against braking ones and creep into
+        the boundary.
 
         With ``fallback_keeps_bodies`` the bodies come first: only candidates that keep
         every footprint barrier at zero or more (or, one already below, no lower than now)
