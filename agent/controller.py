@@ -144,6 +144,19 @@ class Controller:
         # turn sweep, agent.safety.turn_profile).
         self._w_robot = 0.0
 
+    def topology(self) -> frozenset[str]:
+        """The other robots this controller needs wherever they are: its formation
+        neighbours (c_ij = 1), the leader whose reference it follows, and the robots its
+        passage gate waits on. Every other robot matters only when near."""
+        role = self.role
+        ids = set(role.neighbours)
+        if role.hears_leader and not role.is_leader:
+            ids.add(role.leader_id)
+        if self.gate is not None:
+            ids |= self.gate.watched()
+        ids.discard(self.robot_id)
+        return frozenset(ids)
+
     # --- the step ------------------------------------------------------------------------------
     def step(
         self,

@@ -191,6 +191,10 @@ class PassageGate:
         self.opened: set[int] = set()
         self.t_first: float | None = None
 
+    def watched(self) -> frozenset[str]:
+        """The robots whose progress this gate waits on (before this one in a passage)."""
+        return frozenset(j for passage in self.mine for j in self._before_me(passage))
+
     def hold_s(self, positions: dict[str, np.ndarray], t: float) -> float:
         """Arc length (m) of this robot's route its reference may not pass at time ``t`` s
         (inf: none), from the other robots' ``positions`` (world m) heard this tick."""

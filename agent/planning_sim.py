@@ -10,6 +10,7 @@ true velocity). Walls are not modelled. World frame, SI units.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
@@ -102,6 +103,9 @@ def simulate(
     ``on_start``: called with the controllers (by robot id) before the first tick, e.g. to
     instrument them (the control benchmark records every MPC problem)."""
     ids = scenario.robot_ids
+    # Simulated time stands still while the controllers compute, as in lockstep: a loaded
+    # machine must not change the run through the MPC's wall-clock deadline.
+    config = config.replace(solve_deadline_s=math.inf)
     controllers = {rid: Controller(config, rid, scenario) for rid in ids}
     if on_start is not None:
         on_start(controllers)

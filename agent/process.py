@@ -1,8 +1,16 @@
 """``swarm agent``: one robot's controller process, wired to the fleet through swarmlink.
 
-Inputs: its robot's ``robots/<id>/state`` and ``/scan``, every other agent's
+Inputs: its robot's ``robots/<id>/state`` and ``/scan``, the other agents'
 ``agents/<j>/state`` and ``/plan``. Outputs: ``robots/<id>/cmd`` and its own
 ``agents/<id>/{state,plan,status}``. Nothing else: no shared memory, no map.
+
+Scope: with cells (swarmlink.keys, ``LinkConfig.cell_m`` > 0) an agent publishes its state
+and plan into its robot's cell and hears only the cells within ``neighbour_range_m`` +
+``neighbour_margin_m`` of its robot, plus the robots its controller needs wherever they are
+(``Controller.topology``: formation neighbours, the leader, passage co-users). Its
+controller sees the neighbours within ``neighbour_range_m`` (more than every range the
+controller uses: sensing, MPC avoidance, yielding) and its topology, so its cost and
+traffic grow with its neighbours, not with the fleet. Without cells it hears everyone.
 
 Lockstep (evaluation): on ``world/tick`` k it publishes its state for tick k, waits
 (bounded) for the other live agents' tick-k states, computes and answers with the
@@ -41,9 +49,11 @@ from agent.config import ControllerConfig
 from agent.controller import ControlOutput, Controller
 from agent.neighbours import NeighbourInfo
 from agent.perception import Obstacles, ObstacleTracker, PoseHistory
+from agent.timing import TickTiming
 from scenarios.geometry import static_obstacles
 from scenarios.model import Scenario
-from swarmlink import COMMAND, EVENT, STATE, LinkConfig, Received, Session
+from swarmlink import COMMAND, EVENT, STATE, Keys, LinkConfig, Received, Session
+from swarmlink.config import lockstep_link
 from swarmlink.messages import ERROR_DRIVER, AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
 from swarmlink.lifecycle import stop_on_signals
 
@@ -70,7 +80,14 @@ class AgentConfig:
     late: the MPC's wall-clock ``solve_deadline_s`` is replaced by
     ``lockstep_solve_deadline_s`` (otherwise a loaded machine changes the run's result).
     ``neighbour_wait_s`` also bounds the wait for the tick's own state and scan;
-    ``fleet_wait_s`` the wait for every agent of the scenario before the first tick (wall s)."""
+    ``fleet_wait_s`` the wait for every agent of the scenario before the first tick (wall s).
+
+    With cells (see the module's Scope): ``neighbour_range_m`` (m) the neighbours the
+    controller sees; cells are heard out to ``neighbour_range_m + neighbour_margin_m`` and
+    kept until ``neighbour_range_m + 2 * neighbour_margin_m`` (fewer re-subscriptions); in
+    lockstep the agent waits for every live agent last seen within
+    ``neighbour_range_m + neighbour_margin_m / 2`` (or whose start is, before it is heard),
+    so any agent that can come within range this tick is waited for."""
 
     scenario: Scenario
     robot_id: str
@@ -89,6 +106,8 @@ class AgentConfig:
     resume_reference: bool = True
     lockstep_solve_deadline_s: float = math.inf
     fleet_wait_s: float = 60.0
+    neighbour_range_m: float = 5.0
+    neighbour_margin_m: float = 1.5
 
 
 _MIN_RING_POINTS = 6  # a hexagon at least, whatever the spacing
@@ -118,10 +137,19 @@ def planning_state(state: RobotState) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Agent:
-    """The process's state and its per-tick work; a context manager."""
+    """The process's state and its per-tick work; a context manager. ``timing``: the
+    real-time loop's late ticks and command latency (agent.timing; None in lockstep)."""
+
+    timing: TickTiming | None = None
 
     def __init__(self, config: AgentConfig, stop: threading.Event | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, session: Session | None = None,
+                 compute_lock: threading.Lock | None = None) -> None:
+        """``session``: a session shared with other agents of this process (agent.host),
+        left open on close; None: its own, on ``config.link``. ``compute_lock``: held for
+        each control step, shared by the agents of one process (the numerical libraries
+        underneath are not all safe to run from two threads at once)."""
+        self._compute_lock = compute_lock or threading.Lock()
         self.config = config
         self.robot_id = rid = config.robot_id
         self.stop = stop or threading.Event()
@@ -138,24 +166,34 @@ class Agent:
         self._ticks: list[Tick] = []
         self._tick_cond = threading.Condition()
         self._peer_cond = threading.Condition()  # before the subscriptions whose callbacks use it
-        self.session = Session(config.link, f"agent-{rid}")
+        self._own_session = session is None
+        link = lockstep_link(config.link) if config.lockstep else config.link
+        self.session = Session(link, f"agent-{rid}") if session is None else session
         keys = self.session.keys
+        self.spatial = keys.spatial
+        self.topology = self.controller.topology()
+        # Where each other agent was last seen (x, y) world m; its start until it is heard.
+        self._last_seen = {j: tuple(config.scenario.robot(j).start[:2]) for j in config.scenario.robot_ids if j != rid}
+        self._cells: frozenset = frozenset()
+        self._scope_at(np.array(config.scenario.robot(rid).start[:2], dtype=float), initial=True)
         self.poses = PoseHistory()  # before the subscription whose callback fills it
         self.robot_state = self.session.subscribe(keys.robot(rid, "state"), RobotState, self._on_robot_state,
                                                   deadline_s=config.state_deadline_s)
         self.scan = self.session.subscribe(keys.robot(rid, "scan"), Scan)
+        # With cells, neighbours' data has no keep-last cache to fetch (CellPublisher).
         self.peer_states = self.session.subscribe(
-            keys.all_agents("state"), AgentState, self._on_peer_state, history=True, deadline_s=config.neighbour_deadline_s
+            self._scope_exprs("state"), AgentState, self._on_peer_state, history=not self.spatial,
+            deadline_s=config.neighbour_deadline_s,
         )
         self._plans: dict[str, tuple[Received[Plan] | None, Received[Plan]]] = {}  # key -> (previous, latest)
         self._plans_lock = threading.Lock()
-        self.peer_plans = self.session.subscribe(keys.all_agents("plan"), Plan, self._on_plan, history=True)
-        if config.lockstep:
-            self.session.subscribe(keys.world("tick"), Tick, self._on_tick)
+        self.peer_plans = self.session.subscribe(self._scope_exprs("plan"), Plan, self._on_plan,
+                                                 history=not self.spatial)
+        self._extra = [self.session.subscribe(keys.world("tick"), Tick, self._on_tick)] if config.lockstep else []
         self.agents = self.session.membership("agent")
         self._cmd_pub = self.session.publisher(keys.robot(rid, "cmd"), Command, COMMAND)
-        self._state_pub = self.session.publisher(keys.agent(rid, "state"), AgentState, STATE)
-        self._plan_pub = self.session.publisher(keys.agent(rid, "plan"), Plan, STATE)
+        self._state_pub = self.session.cell_publisher(rid, "state", AgentState, STATE)
+        self._plan_pub = self.session.cell_publisher(rid, "plan", Plan, STATE)
         self._status_pub = self.session.publisher(keys.agent(rid, "status"), AgentStatus, EVENT)
         self._token = self.session.announce("agent", rid)
         self.ticks_done = 0
@@ -170,7 +208,57 @@ class Agent:
         self.close()
 
     def close(self) -> None:
-        self.session.close()
+        if self._own_session:
+            self.session.close()
+            return
+        for entity in (self.robot_state, self.scan, self.peer_states, self.peer_plans, self.agents, self._cmd_pub,
+                       self._state_pub, self._plan_pub, self._status_pub, self._token, *self._extra):
+            entity.close()
+
+    # ------------------------------------------------ scope
+    def _scope_exprs(self, topic: str) -> list[str]:
+        """What this agent hears of ``topic``: its cells and its topology, or everyone."""
+        keys = self.session.keys
+        if not self.spatial:
+            return [keys.all_agents(topic)]
+        return ([keys.agents_in_cell(topic, c) for c in sorted(self._cells)]
+                + [keys.agent_anywhere(j, topic) for j in sorted(self.topology)])
+
+    def _scope_at(self, position: np.ndarray, initial: bool = False) -> None:
+        """Hear the cells near ``position`` (x, y) world m: those within range + margin
+        join, those beyond range + 2 margins go; the neighbours last seen in a cell not
+        heard (we moved, or their last sample said they moved there) are forgotten: they
+        left, they are not lost."""
+        if not self.spatial:
+            return
+        cfg, keys = self.config, self.session.keys
+        x, y = float(position[0]), float(position[1])
+        near = cfg.neighbour_range_m + cfg.neighbour_margin_m
+        cells = keys.cells_within(x, y, near) | (self._cells & keys.cells_within(x, y, near + cfg.neighbour_margin_m))
+        changed, self._cells = cells != self._cells, cells
+        if initial:
+            return
+        if changed:
+            self.peer_states.set_key_exprs(self._scope_exprs("state"))
+            self.peer_plans.set_key_exprs(self._scope_exprs("plan"))
+        for key, received in self.peer_states.all_latest().items():
+            rid = keys.parse_id(key)
+            px, py = received.message.state[0], received.message.state[1]
+            if rid not in self.topology and keys.cell_of(px, py) not in cells:
+                self._forget(key)
+
+    def _forget(self, key: str) -> None:
+        self.peer_states.forget(key)
+        plan_key = self.session.keys.agent(self.session.keys.parse_id(key), "plan")
+        with self._plans_lock:
+            self._plans.pop(plan_key, None)
+
+    def _in_scope(self, rid: str, position, own: np.ndarray, radius: float) -> bool:
+        """A neighbour this controller deals with: in its topology or within ``radius`` m."""
+        if not self.spatial or rid in self.topology:
+            return True
+        dx, dy = float(position[0]) - float(own[0]), float(position[1]) - float(own[1])
+        return dx * dx + dy * dy <= radius * radius
 
     # ------------------------------------------------ inputs
     def _on_tick(self, received: Received[Tick]) -> None:
@@ -198,8 +286,8 @@ class Agent:
 
     def _on_plan(self, received: Received[Plan]) -> None:
         with self._plans_lock:
-            last = self._plans.get(received.key)
-            self._plans[received.key] = (last[1] if last else None, received)
+            last = self._plans.get(Keys.entity(received.key))
+            self._plans[Keys.entity(received.key)] = (last[1] if last else None, received)
         with self._peer_cond:
             self._peer_cond.notify_all()
 
@@ -214,8 +302,13 @@ class Agent:
         return previous if previous is not None and previous.message.tick < tick else None
 
     def _own_state(self) -> Received[RobotState] | None:
+        """The robot's newest state if fresh: younger than ``state_deadline_s`` (real time;
+        in lockstep the tick's sim time decides, see ``_await_own_state``, not how long a
+        loaded machine kept this thread waiting), and vouched for by its driver."""
         received = self.robot_state.latest(self.session.keys.robot(self.robot_id, "state"))
-        if received is None or received.age() > self.config.state_deadline_s:
+        if received is None:
+            return None
+        if not self.config.lockstep and received.age() > self.config.state_deadline_s:
             return None
         if received.message.error == ERROR_DRIVER:  # the driver cannot vouch for this pose
             return None
@@ -232,9 +325,12 @@ class Agent:
             return sender_time_s
         return t - received.age()
 
-    def _neighbours(self, t: float, tick: int = -1) -> tuple[dict[str, NeighbourInfo], dict[str, tuple[np.ndarray, float]]]:
-        """(fresh neighbours by id, lost neighbours by id -> (last position (2,) m, age s))."""
+    def _neighbours(self, t: float, tick: int = -1, own: np.ndarray | None = None
+                    ) -> tuple[dict[str, NeighbourInfo], dict[str, tuple[np.ndarray, float]]]:
+        """(fresh neighbours by id, lost neighbours by id -> (last position (2,) m, age s)),
+        of those in scope of ``own`` (x, y) world m (see the module's Scope)."""
         keys = self.session.keys
+        own = np.zeros(2) if own is None else own
         with self._plans_lock:
             plan_keys = list(self._plans)
         plans = {keys.parse_id(k): self._plan_for(k, tick) for k in plan_keys}
@@ -245,6 +341,8 @@ class Agent:
             if rid is None or rid == self.robot_id:
                 continue
             msg = received.message
+            if not self._in_scope(rid, msg.state, own, self.config.neighbour_range_m):
+                continue
             age = t - self._data_time(t, msg.sim_time_s, received)
             if age > self.config.neighbour_deadline_s:
                 lost[rid] = (np.array(msg.state[:2], dtype=float), age)
@@ -293,16 +391,20 @@ class Agent:
                          velocities=np.vstack([self.obstacles.velocities, np.zeros_like(extra)]))
 
     # ------------------------------------------------ one control step
-    def publish_own_state(self, tick: int, t: float) -> tuple[np.ndarray, RobotState] | None:
-        own = self._own_state()
+    def publish_own_state(self, tick: int, t: float, own: Received[RobotState] | None = None
+                          ) -> tuple[np.ndarray, RobotState] | None:
+        """Publish the robot's state (``own``: the sample to use; None: the newest, if
+        fresh) as this agent's; (planning state, robot state), None without a fresh one."""
+        own = self._own_state() if own is None else own
         if own is None:
             return None
         x, vel = planning_state(own.message)
+        self._scope_at(x[:2])
         reference = self.controller.reference.state() if self.controller.reference is not None else None
         self._state_pub.publish(AgentState(
             self.robot_id, t, tuple(float(v) for v in x), tuple(float(v) for v in vel),
             tuple(float(v) for v in reference) if reference is not None else None, False, tick,
-        ))
+        ), position=(x[0], x[1]))
         return x, own.message
 
     def control(self, tick: int, t: float, x: np.ndarray) -> ControlOutput:
@@ -311,13 +413,15 @@ class Agent:
             s = self.controller.reference.resume(x[:2])
             if s > 0.0:
                 log.info("%s: reference resumed %.2f m along its path", self.robot_id, s)
-        neighbours, lost = self._neighbours(t, tick)
+        neighbours, lost = self._neighbours(t, tick, x[:2])
         self._note_lost(lost)
         obstacles = self._update_obstacles(x[:3], neighbours, lost)
-        out = self.controller.step(x, neighbours, obstacles, t)
+        with self._compute_lock:
+            out = self.controller.step(x, neighbours, obstacles, t)
         if len(out.plan):
             self._plan_pub.publish(Plan(self.robot_id, t, self.config.controller.dt,
-                                        tuple(tuple(float(v) for v in s) for s in out.plan), tick))
+                                        tuple(tuple(float(v) for v in s) for s in out.plan), tick),
+                                   position=(x[0], x[1]))
         stand = self.config.stand_at_goal and out.status.at_goal and abs(out.forward_speed) < 0.05
         self._cmd_pub.publish(Command(self.robot_id, "stand" if stand else "walk",
                                       out.forward_speed, 0.0, out.yaw_rate, tick, t))
@@ -340,6 +444,7 @@ class Agent:
 
     def _publish_status(self, t: float, out: ControlOutput | None, robot_stale: bool) -> None:
         s = out.status if out is not None else None
+        tick = self.timing.command_sent() if self.timing is not None else None  # the command just went out
         self._status_pub.publish(AgentStatus(
             robot_id=self.robot_id, sim_time_s=t, filter=self.controller.filter.name,
             formation_error_m=s.formation_error_m if s else 0.0, j_clf=s.j_clf if s else 0.0,
@@ -352,6 +457,9 @@ class Agent:
             control_step_ms=s.control_step_ms if s else 0.0, neighbours=s.neighbours if s else 0,
             robot_stale=robot_stale, at_goal=s.at_goal if s else False,
             rejected=self.session.rejected() or None,
+            late_ticks=tick.late_ticks if tick else 0, scheduled_ticks=tick.scheduled_ticks if tick else 0,
+            command_latency_ms=tick.command_latency_ms if tick else None,
+            tick_delay_ms=tick.tick_delay_ms if tick else None,
         ))
 
     # ------------------------------------------------ loops
@@ -365,8 +473,9 @@ class Agent:
             if own is None:
                 self.command_stop(tick.tick, tick.sim_time_s)
                 continue
-            x, _ = self.publish_own_state(tick.tick, tick.sim_time_s)
-            self._await_peers(tick.tick)
+            # The tick's own state, however long this thread waited for the CPU since.
+            x, _ = self.publish_own_state(tick.tick, tick.sim_time_s, own)
+            self._await_peers(tick.tick, x[:2])
             self.control(tick.tick, tick.sim_time_s, x)
 
     def _await_fleet(self) -> None:
@@ -402,28 +511,32 @@ class Agent:
         the simulator sends both before the tick; without the scan, which one a loaded
         agent used would depend on timing)."""
         deadline = time.monotonic() + self.config.neighbour_wait_s
-        own = None
-        while time.monotonic() < deadline:
-            own = self._own_state()
-            if own is not None and own.message.sim_time_s >= tick.sim_time_s - 1e-6:
-                scan = self.scan.latest()
-                if scan is not None and scan.message.sim_time_s >= tick.sim_time_s - 1e-6:
-                    return own
-            time.sleep(0.0005)
-        if own is not None and own.message.sim_time_s >= tick.sim_time_s - 1e-6:
-            return own  # no scan this tick: go on without it
-        return None
+        due = tick.sim_time_s - 1e-6
 
-    def _await_peers(self, tick: int) -> None:
+        def of_tick(latest: dict) -> bool:  # woken by each sample, not polled
+            return any(r.message.sim_time_s >= due for r in latest.values())
+
+        self.robot_state.wait_for(of_tick, max(deadline - time.monotonic(), 0.0))
+        own = self._own_state()
+        if own is None or own.message.sim_time_s < due:
+            return None
+        self.scan.wait_for(of_tick, max(deadline - time.monotonic(), 0.0))
+        return own  # with this tick's scan, or (none in time) without it
+
+    def _await_peers(self, tick: int, own: np.ndarray | None = None) -> None:
         """Wait until every live agent has published its state for ``tick`` and, if it
         planned at ``tick - 2``, its plan of ``tick - 1`` (bounded). Plans travel on another
         publisher and QoS than states, so one may arrive after the next tick's state; using
         whichever plan is in would make a loaded run (e.g. with a recorder) differ from an
-        idle one."""
+        idle one. With cells, only the live agents that can be in range this tick
+        (``_may_be_near``) are waited for."""
         keys = self.session.keys
+        near = self._may_be_near(own) if self.spatial and own is not None else None
 
         def ready() -> bool:
             live = self.agents.members("agent") - {self.robot_id}
+            if near is not None:
+                live &= near
             have = {
                 keys.parse_id(k) for k, r in self.peer_states.all_latest().items() if r.message.tick >= tick
             }
@@ -444,21 +557,37 @@ class Agent:
                     return
                 self._peer_cond.wait(min(remaining, 0.05))
 
+    def _may_be_near(self, own: np.ndarray) -> set[str]:
+        """The agents last seen (or, never heard, starting) within range + half the
+        margin of ``own`` (x, y) world m, and the topology: in lockstep one step moves no
+        robot anywhere near half the margin, so everyone within range now is among them."""
+        keys, last = self.session.keys, self._last_seen
+        for key, received in self.peer_states.all_latest().items():
+            last[keys.parse_id(key)] = received.message.state[:2]  # forgotten ones keep their last
+        radius = self.config.neighbour_range_m + 0.5 * self.config.neighbour_margin_m
+        return {j for j, p in last.items() if self._in_scope(j, p, own, radius)}
+
     def run_realtime(self) -> None:
         dt = self.config.controller.dt
+        self.timing = TickTiming(dt, self.clock)
         next_t = self.clock()
         while not self.stop.is_set():
             own = self._own_state()
-            if own is None:
+            published = None
+            if own is not None:
+                t = own.message.sim_time_s + own.age()  # the robot's clock, advanced to now
+                published = self.publish_own_state(-1, t)  # None: the state went stale meanwhile (a loaded host)
+            self.timing.begin(next_t, own.header.stamp if published is not None else None)
+            if published is None:
                 self.command_stop(-1, 0.0)
             else:
-                t = own.message.sim_time_s + own.age()  # the robot's clock, advanced to now
-                x, _ = self.publish_own_state(-1, t)
-                self.control(-1, t, x)
+                self.control(-1, t, published[0])
             next_t += dt
             delay = next_t - self.clock()
             if delay < -dt:  # overran by a whole tick: resynchronise rather than burst
-                next_t = self.clock()
+                now = self.clock()
+                self.timing.resynchronised(next_t, now)
+                next_t = now
             self.stop.wait(max(0.0, delay))
 
 

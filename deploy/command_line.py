@@ -72,7 +72,8 @@ def set_args(overrides: Mapping[str, Any]) -> list[str]:
 
 
 def link_args(*, mode: str | None = None, connect: Sequence[str] = (), listen: Sequence[str] = (),
-              config_file: Path | None = None, multicast: bool | None = None, fleet: str | None = None) -> list[str]:
+              config_file: Path | None = None, multicast: bool | None = None, fleet: str | None = None,
+              cell_m: float | None = None) -> list[str]:
     """The connection flags of ``swarm agent``/``swarm sim``; None (or empty): no flag, so the
     process keeps its environment's or config file's setting."""
     flags = ["--mode", mode] if mode is not None else []
@@ -86,6 +87,8 @@ def link_args(*, mode: str | None = None, connect: Sequence[str] = (), listen: S
         flags.append("--no-multicast")  # True needs no flag: the profile (or Zenoh's default) turns it on
     if fleet is not None:
         flags += ["--fleet", fleet]
+    if cell_m is not None:
+        flags += ["--cell-m", format_override(float(cell_m))]
     return flags
 
 
@@ -127,18 +130,22 @@ def ros2_driver_argv(robot_id: str, frame_offset: str, *, results: Path | None =
     return args + list(link)
 
 
-def agent_argv(scenario: ScenarioRef, robot_id: str, options: AgentOptions = AgentOptions(), *,
+def agent_argv(scenario: ScenarioRef, robot_id: str | Sequence[str], options: AgentOptions = AgentOptions(), *,
                lockstep: bool = False, link: Sequence[str] = ()) -> list[str]:
-    """``agent SCENARIO... --robot ID [options] [link flags]``: the arguments after the
-    ``swarm`` program. ``link``: from :func:`link_args`."""
-    return ["agent", *scenario.args(), "--robot", robot_id, *agent_options(options, lockstep), *link]
+    """``agent SCENARIO... --robot ID [--robot ID ...] [options] [link flags]``: the
+    arguments after the ``swarm`` program (several robots: one process hosts their
+    agents). ``link``: from :func:`link_args`."""
+    rids = [robot_id] if isinstance(robot_id, str) else list(robot_id)
+    robots = [part for rid in rids for part in ("--robot", rid)]
+    return ["agent", *scenario.args(), *robots, *agent_options(options, lockstep), *link]
 
 
 def sim_argv(scenario: ScenarioRef, *, lockstep: bool = False, duration_s: float | None = None,
              results: Path | None = None, protective_stop: bool = False, start_with_fleet: bool = False,
-             ros2: bool = False, link: Sequence[str] = ()) -> list[str]:
+             ros2: bool = False, stop_when_done: bool = True, link: Sequence[str] = ()) -> list[str]:
     """``sim SCENARIO... [--lockstep] [--start-with-fleet] [--ros2] [--duration S] [--results OUT]
-    [--protective-stop] [link flags]``. ``duration_s``: simulated seconds (None: the
+    [--protective-stop] [--no-stop-when-done] [link flags]``. ``stop_when_done`` False: run
+    the whole duration even once every robot is at its goal. ``duration_s``: simulated seconds (None: the
     scenario's time limit). ``protective_stop``: every robot driver's own protective stop
     on. ``start_with_fleet``: in real time, the clock starts once every agent is up.
     ``ros2``: the robots are ROS 2 robots (real time)."""
@@ -155,4 +162,6 @@ def sim_argv(scenario: ScenarioRef, *, lockstep: bool = False, duration_s: float
         args += ["--duration", str(duration_s)]
     if results is not None:
         args += ["--results", str(results)]
+    if not stop_when_done:
+        args.append("--no-stop-when-done")
     return args + list(link)

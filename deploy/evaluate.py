@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import tempfile
 import threading
 import time
@@ -28,7 +29,7 @@ from agent.config import config_for_scenario
 from agent.sapie.metadata import describe_model, file_sha256, model_path
 from deploy.chaos import Chaos, Kill
 from deploy.command_line import AgentOptions
-from deploy.launch import FleetRun, LocalFleetSpec, RunOutcome, restart_counts
+from deploy.launch import NETWORK_MESH, FleetRun, LocalFleetSpec, RunOutcome, fleet_layout, restart_counts
 from deploy.processes import RestartPolicy
 from deploy.recorder import recording
 from scenarios.registry import ScenarioRef
@@ -50,11 +51,15 @@ class EvalError(RuntimeError):
 class EvalConfig:
     """One evaluation run. ``controller`` None: the scenario's/default filter.
     ``overrides``: typed controller values for every agent (``--set KEY=VALUE``).
-    ``wall_timeout_s``: wall time for the whole run before it is cut off (s).
+    ``wall_timeout_s``: wall time for the whole run before it is cut off (s; None: 30 min,
+    or 30 s per robot for more than 60 robots: a lockstep run's wall time grows with them).
     ``protective_stop``: every robot driver's own protective stop on (default off: the
     controller's own safety is what the benchmarks report). ``kills``, ``chaos``:
     processes to SIGKILL at simulated times; ``restart``: how crashed agents are restarted.
-    ``via``: None (lockstep, the simulator's own drivers) or ``"ros2"`` (real time through ROS 2)."""
+    ``via``: None (lockstep, the simulator's own drivers) or ``"ros2"`` (real time through ROS 2).
+    ``agents_per_process``, ``network``: how the local fleet is laid out (None: by its
+    size, ``deploy.launch.fleet_layout``); a report says so where it is not one process
+    per robot in a mesh."""
 
     scenario: ScenarioRef
     controller: str | None = None
@@ -63,12 +68,14 @@ class EvalConfig:
     json_out: Path | None = None
     log_dir: Path | None = None
     record: Path | None = None
-    wall_timeout_s: float = 1800.0
+    wall_timeout_s: float | None = None
     protective_stop: bool = False
     kills: tuple[Kill, ...] = ()
     chaos: Chaos | None = None
     restart: RestartPolicy = RestartPolicy()
     via: str | None = None
+    agents_per_process: int | None = None
+    network: str | None = None
 
 
 class StatusCollector:
@@ -112,28 +119,50 @@ def main(config: EvalConfig) -> dict:
     log.info("controller %s, SAPIE-CBF model %s", controller_config.safety_filter, describe_model(controller_config))
     agents = AgentOptions(controller=controller_config.safety_filter,
                           deadlock_resolution=config.deadlock_resolution, overrides=config.overrides)
+    per_process, network = fleet_layout(len(scenario.robots), config.agents_per_process, config.network)
     with tempfile.TemporaryDirectory(prefix="swarm-eval-") as tmp:
         spec = LocalFleetSpec(scenario=config.scenario, lockstep=config.via is None, agents=agents,
                               sim_results=Path(tmp) / "sim.json", log_dir=config.log_dir,
-                              protective_stop=config.protective_stop, restart=config.restart, via=config.via)
+                              protective_stop=config.protective_stop, restart=config.restart, via=config.via,
+                              agents_per_process=per_process, network=network)
         collector = StatusCollector()
         started = time.monotonic()
         with FleetRun(spec, "eval", config.kills, config.chaos) as run:
             run.session.subscribe(run.session.keys.all_agents("status"), AgentStatus, collector)
             with recording(run.session, config.record, scenario):
-                outcome = run.run(config.wall_timeout_s)
+                outcome = run.run(config.wall_timeout_s or max(1800.0, 30.0 * len(scenario.robots)),
+                                  on_poll=_every(MEMORY_SAMPLE_S, run.fleet.sample_memory))
         wall = time.monotonic() - started
         sim = run.results()
     if sim["sim_time_s"] is None:
         raise EvalError(f"the simulator never reported ({outcome.reason})" + _see_logs(config))
     report = build_report(scenario, controller_config, sim, collector, wall, config, outcome)
     report.update(_supervision(run, outcome))
+    report["memory_mb"], report["links"] = run.fleet.memory_mb(), run.fleet.links()
     if config.via is not None:  # only then: the lockstep report stays as it always was
         report["via"] = config.via
+    if (per_process, network) != (1, NETWORK_MESH):  # likewise: which layout ran
+        report["agents_per_process"], report["network"] = per_process, network
     if config.json_out is not None:
         Path(config.json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(config.json_out).write_text(json.dumps(report, indent=2) + "\n")
     return report
+
+
+MEMORY_SAMPLE_S = 2.0  # how often the processes' memory is sampled, wall s
+
+
+def _every(period_s: float, action):
+    """A poll hook that runs ``action`` at most every ``period_s`` wall seconds."""
+    last = [-math.inf]
+
+    def poll() -> None:
+        now = time.monotonic()
+        if now - last[0] >= period_s:
+            last[0] = now
+            action()
+
+    return poll
 
 
 def _see_logs(config: EvalConfig) -> str:

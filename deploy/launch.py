@@ -46,10 +46,29 @@ from swarmlink import LinkConfig, Session
 log = logging.getLogger(__name__)
 
 SIM = "sim"  # the simulator's process name
+ROUTER = "router"  # the router's process name (network "router")
+NETWORK_MESH, NETWORK_ROUTER = "mesh", "router"
+NETWORKS = (NETWORK_MESH, NETWORK_ROUTER)
 VIA_ROS2 = "ros2"
 VIAS = (VIA_ROS2,)
 # A local fleet's ROS 2 processes find each other on this machine only.
 _LOCAL_ROS_ENV = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+
+
+# Past this many robots a local fleet is routed and its agents share processes: a full
+# mesh of 64 peers is 2016 links, and 64 interpreters with their imports fill memory.
+LARGE_FLEET = 32
+LARGE_FLEET_AGENTS_PER_PROCESS = 8
+
+
+def fleet_layout(robots: int, agents_per_process: int | None = None, network: str | None = None) -> tuple[int, str]:
+    """(agents per process, network) for a local fleet of ``robots``: what is given, else
+    one process per robot, or for more than ``LARGE_FLEET`` robots
+    ``LARGE_FLEET_AGENTS_PER_PROCESS`` agents per process (agent.host: one session each,
+    so 128 robots are 16 peers and 153 links, not 8128); a full mesh either way."""
+    large = robots > LARGE_FLEET
+    k = agents_per_process if agents_per_process is not None else (LARGE_FLEET_AGENTS_PER_PROCESS if large else 1)
+    return k, network if network is not None else NETWORK_MESH
 
 
 def free_ports(count: int) -> list[int]:
@@ -89,7 +108,12 @@ class LocalFleetSpec:
     scenario's time limit). ``log_dir``: one log per process (None: discarded).
     ``protective_stop``: the simulated drivers' protective stop on. ``restart``: how
     crashed agents are restarted (None: not at all, a crash is an error). ``via``: None,
-    or ``"ros2"``: the robots go through ROS 2 (real time, not lockstep)."""
+    or ``"ros2"``: the robots go through ROS 2 (real time, not lockstep).
+    ``agents_per_process``: robots whose agents share a process (agent.host; 1: one
+    process per robot, as deployed). ``network``: ``mesh``, every process a Zenoh peer
+    connected to the others (N(N-1)/2 links), or ``router``, every process a client of one
+    ``swarm router`` (N links). ``sim_stop_when_done`` False: the world runs its whole
+    duration even once every robot is at its goal (a benchmark's fixed duration)."""
 
     scenario: ScenarioRef
     lockstep: bool = True
@@ -101,8 +125,15 @@ class LocalFleetSpec:
     log_dir: Path | None = None
     restart: RestartPolicy | None = RestartPolicy()
     via: str | None = None
+    agents_per_process: int = 1
+    network: str = NETWORK_MESH
+    sim_stop_when_done: bool = True
 
     def __post_init__(self) -> None:
+        if self.agents_per_process < 1:
+            raise ValueError("agents per process must be at least 1")
+        if self.network not in NETWORKS:
+            raise ValueError(f"unknown network {self.network!r} (valid: {', '.join(NETWORKS)})")
         if self.via is not None and self.via not in VIAS:
             raise ValueError(f"unknown --via {self.via!r} (valid: {', '.join(VIAS)})")
         if self.via == VIA_ROS2 and self.lockstep:
@@ -124,25 +155,55 @@ class LocalFleet:
         self.scenario = spec.scenario.load()
         ids = self.scenario.robot_ids
         drivers = len(ids) if spec.via == VIA_ROS2 else 0
-        ports = free_ports(len(ids) + 2 + drivers)
-        self.sim_port, self.tool_port = ports[0], ports[1]
-        agent_ports, driver_ports = ports[2:2 + len(ids)], ports[2 + len(ids):]
+        ports = free_ports(len(ids) + 3 + drivers)
+        self.sim_port, self.tool_port, self.router_port = ports[0], ports[1], ports[2]
+        agent_ports, driver_ports = ports[3:3 + len(ids)], ports[3 + len(ids):]
         self.agent_ports = dict(zip(ids, agent_ports))
         self.driver_ports = dict(zip(ids, driver_ports))  # robot id -> its ROS 2 driver's port
+        k = spec.agents_per_process
+        # Each process's robots, in the scenario's order; named for its robots.
+        self.hosts = {agent_name(ids[i]) if k == 1 else f"agents-{ids[i]}-{ids[min(i + k, len(ids)) - 1]}":
+                      tuple(ids[i:i + k]) for i in range(0, len(ids), k)}
+        self.host_of = {rid: name for name, rids in self.hosts.items() for rid in rids}
         self.supervision: list[dict] = []
+        self._peak_mb: dict[str, float] = {}
         self._sim_clock: Callable[[], float | None] = lambda: None
         self.processes = ProcessGroup(on_event=self._note)
-        self.link_for_tools = LinkConfig(
-            mode="peer",
-            listen=(endpoint(self.tool_port),),
-            connect=tuple(endpoint(p) for p in [self.sim_port, *agent_ports, *driver_ports]),
-            multicast=False,
-            fleet=spec.fleet,
-        )
+        self.routed = spec.network == NETWORK_ROUTER
+        if self.routed:
+            self.link_for_tools = LinkConfig(mode="client", connect=(endpoint(self.router_port),), multicast=False,
+                                             fleet=spec.fleet)
+        else:
+            self.link_for_tools = LinkConfig(
+                mode="peer",
+                listen=(endpoint(self.tool_port),),
+                connect=tuple(endpoint(p) for p in [self.sim_port, *(self.agent_ports[h[0]] for h in self.hosts.values()),
+                                                    *driver_ports]),
+                multicast=False,
+                fleet=spec.fleet,
+            )
+        if self.routed:  # up first: clients (the orchestrator's own session too) need it to open
+            self.start_router()
 
     def _link(self, port: int, connect: list[int]) -> list[str]:
+        if self.routed:  # every process a client of the router
+            return link_args(mode="client", connect=[endpoint(self.router_port)], multicast=False,
+                             fleet=self.spec.fleet)
         return link_args(connect=[endpoint(p) for p in connect], listen=[endpoint(port)], multicast=False,
                          fleet=self.spec.fleet)
+
+    def start_router(self, timeout_s: float = 20.0) -> subprocess.Popen:
+        """Start the router and wait (bounded) until it accepts connections."""
+        proc = self._start(ROUTER, ["router", *link_args(listen=[endpoint(self.router_port)], multicast=False,
+                                                         fleet=self.spec.fleet)])
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+                if probe.connect_ex(("127.0.0.1", self.router_port)) == 0:
+                    return proc
+            time.sleep(0.05)
+        self.processes.close()
+        raise RuntimeError(f"the router did not come up on port {self.router_port} within {timeout_s:.0f} s")
 
     def _start(self, name: str, argv: list[str], restart: RestartPolicy | None = None,
                env: dict[str, str] | None = None) -> subprocess.Popen:
@@ -166,6 +227,7 @@ class LocalFleet:
         return self._start(SIM, sim_argv(spec.scenario, lockstep=spec.lockstep, duration_s=spec.sim_duration_s,
                                          results=spec.sim_results, protective_stop=spec.protective_stop,
                                          start_with_fleet=True, ros2=spec.via == VIA_ROS2,
+                                         stop_when_done=spec.sim_stop_when_done,
                                          link=self._link(self.sim_port, [self.tool_port])), env=self._ros_env())
 
     def start_driver(self, robot_id: str) -> subprocess.Popen:
@@ -179,14 +241,17 @@ class LocalFleet:
                            env=self._ros_env())
 
     def start_agent(self, robot_id: str) -> subprocess.Popen:
-        """Start ``robot_id``'s agent; it connects to the simulator, the tools and every
-        earlier agent (so the agents form a full mesh without multicast)."""
-        ids = list(self.agent_ports)
-        earlier = [self.agent_ports[j] for j in ids[: ids.index(robot_id)]]
-        own_driver = [self.driver_ports[robot_id]] if robot_id in self.driver_ports else []
-        link = self._link(self.agent_ports[robot_id], [self.sim_port, self.tool_port, *own_driver, *earlier])
-        return self._start(agent_name(robot_id), agent_argv(self.spec.scenario, robot_id, self.spec.agents,
-                                                            lockstep=self.spec.lockstep, link=link),
+        """Start the process of ``robot_id``'s agent (and of the others it hosts, see
+        ``agents_per_process``); it connects to the simulator, the tools and every earlier
+        agent (so the agents form a full mesh without multicast), or to the router."""
+        name = self.host_of[robot_id]
+        rids = self.hosts[name]
+        firsts = [host[0] for host in self.hosts.values()]
+        earlier = [self.agent_ports[j] for j in firsts[: firsts.index(rids[0])]]
+        own_driver = [self.driver_ports[r] for r in rids if r in self.driver_ports]
+        link = self._link(self.agent_ports[rids[0]], [self.sim_port, self.tool_port, *own_driver, *earlier])
+        return self._start(name, agent_argv(self.spec.scenario, rids, self.spec.agents,
+                                            lockstep=self.spec.lockstep, link=link),
                            restart=self.spec.restart)
 
     def start(self, sim_clock: Callable[[], float | None] | None = None) -> "LocalFleet":
@@ -197,18 +262,36 @@ class LocalFleet:
         self.start_sim()
         for rid in self.driver_ports:
             self.start_driver(rid)
-        for rid in self.agent_ports:
-            self.start_agent(rid)
+        for rids in self.hosts.values():
+            self.start_agent(rids[0])
         return self
+
+    def links(self) -> int:
+        """Zenoh links between this fleet's processes: a full mesh of the simulator, the
+        tools and the agent processes, or one per client to the router."""
+        processes = 2 + len(self.hosts) + len(self.driver_ports)
+        return processes if self.routed else processes * (processes - 1) // 2
+
+    def sample_memory(self) -> None:
+        """Note each process's resident memory; :meth:`memory_mb` reports the peaks."""
+        for name, mb in self.processes.rss_mb().items():
+            self._peak_mb[name] = max(self._peak_mb.get(name, 0.0), mb)
+
+    def memory_mb(self) -> dict:
+        """Peak resident memory (MB): the simulator, the agent processes together, and
+        per robot (their sum over the robots: interpreter and imports included)."""
+        agents = sum(mb for name, mb in self._peak_mb.items() if name in self.hosts)
+        return {"sim": self._peak_mb.get(SIM), "agents": agents, "per_robot": agents / max(len(self.host_of), 1),
+                "agent_processes": len(self.hosts)}
 
     def kill(self, target: str) -> bool:
         """SIGKILL ``target``'s process (a robot id: its agent; ``sim``: the simulator)
         without waiting; False when it was not running."""
-        return self.processes.send_signal(SIM if target == SIM_TARGET else agent_name(target))
+        return self.processes.send_signal(SIM if target == SIM_TARGET else self.host_of.get(target, agent_name(target)))
 
     def restarts(self) -> dict[str, ChildRestarts]:
         """Each robot's agent's restarts so far, and whether it was given up."""
-        return {rid: self.processes.restart_record(agent_name(rid)) for rid in self.agent_ports}
+        return {rid: self.processes.restart_record(self.host_of[rid]) for rid in self.agent_ports}
 
     def wait_for_sim(self, timeout_s: float | None = None, *, stop: threading.Event | None = None,
                      poll_s: float = POLL_S, on_poll: Callable[[], None] | None = None) -> int | None:
@@ -254,6 +337,9 @@ class FleetRun:
     """
 
     def __init__(self, spec: LocalFleetSpec, name: str, kills: Sequence[Kill] = (), chaos: Chaos | None = None) -> None:
+        if (kills or chaos) and spec.agents_per_process > 1:
+            raise ValueError("--kill and --chaos kill one robot's agent: run one agent per process "
+                             "(--agents-per-process 1)")
         self.spec = spec
         with ExitStack() as stack:
             self.fleet = stack.enter_context(LocalFleet(spec))

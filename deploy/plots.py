@@ -438,3 +438,53 @@ def suite_summary_plot(summary: list[dict], path: Path, title: str = "suite") ->
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _contact_free(record: dict) -> bool:
+    events = record.get("contact_events")
+    return len(events) == 0 if events is not None else record.get("collisions") == 0
+
+
+def size_sweep_plot(records: list[dict], path: Path, title: str = "suite") -> Path | None:
+    """Safe and success rate against the number of robots, one line per controller and
+    family (random-goals per density), from a suite's run records; None when no family
+    ran at two sizes. A failed run counts as neither safe nor successful."""
+    series: dict[tuple[str, str], dict[int, list[dict]]] = {}
+    for r in records:
+        robots = (r.get("params") or {}).get("robots")
+        if robots is None:
+            continue
+        density = (r.get("params") or {}).get("density")
+        family = r.get("family", "?") + (f" @{float(density):g}/100m²" if density is not None else "")
+        series.setdefault((family, r["controller"]), {}).setdefault(int(robots), []).append(r)
+    series = {k: v for k, v in series.items() if len(v) >= 2}
+    if not series:
+        return None
+    families = list(dict.fromkeys(f for f, _ in series))
+    fig, axes = plt.subplots(2, len(families), figsize=(4.2 * len(families), 6.5), squeeze=False, sharey=True)
+    for col, family in enumerate(families):
+        for (fam, controller), by_size in series.items():
+            if fam != family:
+                continue
+            sizes = sorted(by_size)
+            done = [[r for r in by_size[n] if "error" not in r] for n in sizes]
+            safe = [sum(_contact_free(r) for r in d) / len(by_size[n]) for n, d in zip(sizes, done)]
+            success = [sum(bool(r.get("success")) for r in d) / len(by_size[n]) for n, d in zip(sizes, done)]
+            axes[0][col].plot(sizes, safe, marker="o", label=controller)
+            axes[1][col].plot(sizes, success, marker="o", label=controller)
+        axes[0][col].set_title(family, fontsize=9)
+        for row, label in ((0, "safe rate (no contact)"), (1, "success rate")):
+            ax = axes[row][col]
+            ax.set_xscale("log", base=2)
+            ax.set_ylim(-0.05, 1.05)
+            ax.grid(alpha=0.3)
+            if col == 0:
+                ax.set_ylabel(label)
+        axes[1][col].set_xlabel("robots")
+    axes[0][0].legend(loc="lower left", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

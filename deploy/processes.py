@@ -217,6 +217,20 @@ class ProcessGroup:
     def is_running(self, name: str) -> bool:
         return self.procs[name].poll() is None
 
+    def rss_mb(self) -> dict[str, float]:
+        """Resident memory (MB) of each running child, by name (Linux ``/proc``)."""
+        with self._lock:
+            running = {name: p.pid for name, p in self.procs.items() if p.poll() is None}
+        out = {}
+        for name, pid in running.items():
+            try:
+                with open(f"/proc/{pid}/status") as f:
+                    line = next(x for x in f if x.startswith("VmRSS:"))
+                out[name] = int(line.split()[1]) / 1024.0
+            except (OSError, StopIteration, ValueError):  # it ended meanwhile
+                continue
+        return out
+
     def crashed(self, ignore: Sequence[str] = ()) -> list[str]:
         """Names of the unsupervised children (but those in ``ignore``) that exited with an
         error; a supervised child's crash is :meth:`supervise`'s to handle."""

@@ -1,7 +1,7 @@
 """Record every swarmlink message of a fleet to MCAP (``swarm record -o run.mcap``).
 
-Each message is written as JSON on a channel named by its concrete key (for example
-``swarm/lab/agents/r1/state``) with a JSON Schema generated from the message dataclass,
+Each message is written as JSON on a channel named by its concrete key without the cell
+it was sent from (for example ``swarm/lab/agents/r1/state``; swarmlink.keys) with a JSON Schema generated from the message dataclass,
 so the standard ``mcap`` reader and Foxglove open the file without our code. Liveliness
 changes (who joined or left) are written as ``swarm.Liveliness`` messages on the member's
 ``alive/<role>/<id>`` key.
@@ -303,8 +303,8 @@ class Recorder:
 
     def _on_message(self, received: Received) -> None:
         self._enqueue(
-            _Pending(
-                received.key, type(received.message), received.message, time.time_ns(),
+            _Pending(  # one channel per agent topic, whatever cell it was sent from
+                Keys.entity(received.key), type(received.message), received.message, time.time_ns(),
                 int(received.header.stamp * 1e9), received.header.seq & 0xFFFFFFFF,
             )
         )

@@ -8,7 +8,8 @@ to the run's ``swarm eval`` as ``--chaos`` and ``--kill``. Every entry Ã— seed Ã
 lockstep ``swarm eval`` run in its own process (so a crash is that run's failure, recorded
 with its log, never the suite's end). Each run's eval JSON lands in ``DIR/runs/`` as soon
 as it ends, so an interrupted suite resumes where it stopped; ``DIR/results.{json,md,csv}``
-and ``DIR/summary.png`` hold every run and the rates per controller and family.
+and ``DIR/summary.png`` hold every run and the rates per controller and family;
+``DIR/by_size.png`` the rates against the number of robots where a family ran at several sizes.
 
 Drawn parameters come from ``random.Random("<suite>/<entry>/<seed>")`` (only
 ``Random.random()``, which Python reproduces across versions), so a suite names the same
@@ -44,7 +45,7 @@ log = logging.getLogger(__name__)
 
 SUITE_FORMAT_VERSION = 1
 _SHIPPED_DIR = "suites"
-RUN_TIMEOUT_S = 3600.0  # wall-clock limit of one run, s (a lockstep run is about real time)
+RUN_TIMEOUT_S = 7200.0  # wall-clock limit of one run, s (a 128-robot lockstep run takes ~30 min here)
 
 
 class SuiteError(ScenarioError):
@@ -562,9 +563,10 @@ def write_results(out: Path, suite: Suite, records: list[dict], summary: list[di
         for r in records:
             writer.writerow([*(r.get(k) for k in CSV_KEYS), json.dumps(r["params"])])
     try:
-        from deploy.plots import suite_summary_plot
+        from deploy.plots import size_sweep_plot, suite_summary_plot
 
         suite_summary_plot(summary, out / "summary.png", title=f"suite {suite.name}")
+        size_sweep_plot(records, out / "by_size.png", title=f"suite {suite.name}: rates against fleet size")
     except Exception as exc:  # a plot must not lose the tables
         log.warning("summary plot failed: %s", exc)
 

@@ -104,6 +104,7 @@ class RobotDriver(ABC):
         self.clamped = 0
         self.accepted = 0
         self.commanders = 0  # how many times a new command stream took over
+        self.on_command: Callable[[], None] | None = None  # called after each accepted command
         keys = session.keys
         self._state_pub = session.publisher(keys.robot(robot_id, "state"), RobotState, STATE)
         self._scan_pub = session.publisher(keys.robot(robot_id, "scan"), Scan, STATE)
@@ -146,6 +147,9 @@ class RobotDriver(ABC):
             self.clamped += clamped
             self.accepted += 1
             self._latest = AppliedCommand(cmd.mode, vx, vy, wz, cmd.tick, now, source)
+        hook = self.on_command
+        if hook is not None:
+            hook()
 
     def _fresh(self, command: AppliedCommand, now: float) -> bool:
         """Younger than the watchdog. A command exactly ``watchdog_s`` old is stale, so in

@@ -40,6 +40,7 @@ from scenarios.scoring import Scorer
 from simhost.driver import DriverConfig, RobotDriver
 from simhost.world import World, WorldConfig
 from swarmlink import EVENT, LinkConfig, Session
+from swarmlink.config import lockstep_link
 from swarmlink.messages import ERROR_FALLEN, ERROR_NONE, ContactEvent, RobotState, Scan, Tick, WorldStatus
 from swarmlink.lifecycle import stop_on_signals
 
@@ -175,7 +176,7 @@ class SimHost:
         self.config = config
         self.stop = stop or threading.Event()
         self.world = World(config.scenario, config.world)
-        self.session = Session(config.link, "simhost")
+        self.session = Session(lockstep_link(config.link) if config.lockstep else config.link, "simhost")
         keys = self.session.keys
         self._robots_resource = None
         if robots is not None:
@@ -183,6 +184,11 @@ class SimHost:
         else:
             self.drivers = {rid: SimRobotDriver(self.session, self.world, rid, config.driver)
                             for rid in self.world.robot_ids}
+        # Woken by each command instead of polling 64 drivers every 0.2 ms (that took a core).
+        self._commands = threading.Condition()
+        self._commands_seen = 0
+        for driver in self.drivers.values():
+            driver.on_command = self._command_arrived
         self.agents = self.session.membership("agent")
         self._tick_pub = self.session.publisher(keys.world("tick"), Tick, EVENT)
         self._status_pub = self.session.publisher(keys.world("status"), WorldStatus)
@@ -292,6 +298,8 @@ class SimHost:
         """Wait (wall-bounded) until every live agent has answered ``tick``."""
         deadline = time.monotonic() + self.config.tick_timeout_s
         while time.monotonic() < deadline and not self.stop.is_set():
+            with self._commands:
+                seen = self._commands_seen
             live = self.agents.members("agent")
             pending = [
                 rid for rid, d in self.drivers.items()
@@ -299,9 +307,16 @@ class SimHost:
             ]
             if not pending:
                 return True
-            time.sleep(0.0002)
+            with self._commands:  # a driver without the hook (or a member leaving): 2 ms at most
+                if self._commands_seen == seen:
+                    self._commands.wait(min(0.002, max(deadline - time.monotonic(), 0.0)))
         log.warning("tick %d: no command from some agents within %.1f s", tick, self.config.tick_timeout_s)
         return False
+
+    def _command_arrived(self) -> None:
+        with self._commands:
+            self._commands_seen += 1
+            self._commands.notify_all()
 
     def _count_absent(self, live: set[str]) -> None:
         """Count this tick for every robot without a live agent; log when one goes or comes back."""

@@ -29,6 +29,9 @@ def add_connection_flags(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--config", type=Path, metavar="FILE", help="Zenoh json5 config file (env SWARM_ZENOH_CONFIG)")
     group.add_argument("--no-multicast", action="store_true", help="disable multicast scouting")
     group.add_argument("--fleet", help="fleet namespace (env SWARM_FLEET, default 'default')")
+    group.add_argument("--cell-m", type=float, metavar="M",
+                       help="side of the cells neighbour data is published into, m (env SWARM_CELL_M, default 4; "
+                            "0: every agent hears the whole fleet); the same for every process of a fleet")
 
 
 def link_config_from(args: argparse.Namespace, base=None):
@@ -43,6 +46,7 @@ def link_config_from(args: argparse.Namespace, base=None):
         config_file=args.config,
         multicast=False if args.no_multicast else None,
         fleet=args.fleet,
+        cell_m=args.cell_m,
     )
 
 
@@ -118,8 +122,16 @@ def _bench_link(args: argparse.Namespace) -> int:
 def _bench_mesh(args: argparse.Namespace) -> int:
     from swarmlink.bench import MeshBenchConfig, mesh_main
 
+    if args.sizes:
+        from swarmlink.cells_bench import CellsBenchConfig, main as cells_main
+
+        sizes = tuple(int(n) for n in args.sizes.split(",") if n.strip())
+        _print_json(cells_main(CellsBenchConfig(
+            sizes=sizes, density=args.density, range_m=args.range_m, cell_m=args.cell_m, rate_hz=args.rate or 10.0,
+            duration_s=args.duration, peer_mesh=args.peer_mesh, baseline=not args.no_baseline, json_out=args.json)))
+        return 0
     report = mesh_main(
-        MeshBenchConfig(peers=args.peers, rate_hz=args.rate, duration_s=args.duration, aligned=args.aligned,
+        MeshBenchConfig(peers=args.peers, rate_hz=args.rate or 50.0, duration_s=args.duration, aligned=args.aligned,
                         json_out=args.json)
     )
     _print_json(report)
@@ -162,6 +174,32 @@ def _bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"--sizes expects N,N,..., got {text!r}") from None
+    if not sizes:
+        raise ValueError("--sizes needs at least one fleet size")
+    return sizes
+
+
+def _bench_fleet(args: argparse.Namespace) -> int:
+    from deploy.bench_fleet import Connection, FleetBenchConfig, main
+    from deploy.command_line import parse_set_items
+
+    report = main(FleetBenchConfig(
+        sizes=_parse_sizes(args.sizes), scenario=args.scenario, params=parse_params(args.param), seed=args.seed,
+        duration_s=args.duration, warmup_s=args.warmup, controller=args.controller,
+        overrides=parse_set_items(args.set), max_late_fraction=args.max_late, keep_going=args.keep_going,
+        connection=Connection(mode=args.mode, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+                              config_file=args.config, fleet=args.fleet),
+        log_dir=args.logs, json_out=args.json,
+    ))
+    _print_json({**report, "sizes": [{k: v for k, v in row.items() if k != "per_agent"} for row in report["sizes"]]})
+    return 0 if report["sizes"] and all("error" not in r for r in report["sizes"]) else 1
+
+
 def _bench_filter(args: argparse.Namespace) -> int:
     from models.bench import BenchConfig, main
 
@@ -197,6 +235,7 @@ def _sim(args: argparse.Namespace) -> int:
         start_with_fleet=args.start_with_fleet,
         duration_s=args.duration,
         results_path=args.results,
+        stop_when_done=not args.no_stop_when_done,
         driver=DriverConfig(protective_stop=ProtectiveStop(enabled=args.protective_stop)),
     )
     if args.ros2:  # ROS 2 is an extra: imported only when asked for
@@ -222,10 +261,13 @@ def _agent(args: argparse.Namespace) -> int:
         overrides["safety_filter"] = args.controller
     if args.no_deadlock_resolution:
         overrides["deadlock_resolution"] = False
+    robots = list(dict.fromkeys(args.robot))
     if args.fleet_file:  # fleet file < environment < flags
+        if len(robots) > 1:
+            raise ValueError("swarm agent --fleet-file runs one robot's agent: give one --robot")
         fleet = load_fleet(args.fleet_file)
-        link = link_config_from(args, LinkConfig.from_env(link_config(fleet, args.robot)))
-        config = agent_config(fleet, args.robot, link)
+        link = link_config_from(args, LinkConfig.from_env(link_config(fleet, robots[0])))
+        config = agent_config(fleet, robots[0], link)
         if overrides:
             config = dataclasses.replace(config, controller=config.controller.replace(**overrides))
         if args.lockstep:
@@ -234,15 +276,20 @@ def _agent(args: argparse.Namespace) -> int:
     if not args.scenario:
         raise ValueError("swarm agent needs a SCENARIO or --fleet-file")
     scenario = load_scenario_from(args)
-    scenario.robot(args.robot)  # a clear error for an unknown robot id
-    config = AgentConfig(
+    for rid in robots:
+        scenario.robot(rid)  # a clear error for an unknown robot id
+    configs = [AgentConfig(
         scenario=scenario,
-        robot_id=args.robot,
+        robot_id=rid,
         link=link_config_from(args),
-        controller=config_for_scenario(scenario, overrides, args.robot),
+        controller=config_for_scenario(scenario, overrides, rid),
         lockstep=args.lockstep,
-    )
-    return main(config)
+    ) for rid in robots]
+    if len(configs) == 1:
+        return main(configs[0])
+    from agent.host import main as host_main
+
+    return host_main(configs)
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -271,6 +318,8 @@ def _eval(args: argparse.Namespace) -> int:
         **chaos_from(args),
         protective_stop=args.protective_stop,
         via=args.via,
+        agents_per_process=args.agents_per_process,
+        network=args.network,
     ))
     _print_json({k: v for k, v in report.items() if k not in ("formation_series", "final_poses")})
     return _run_exit_code(report["partial"], report["partial_reason"])
@@ -294,7 +343,8 @@ def _eval_suite(args: argparse.Namespace) -> int:
                   ("--controller", args.controller), ("--json", args.json),
                   ("--logs", args.logs), ("--record", args.record), ("--matrix", args.matrix),
                   ("--repeat", args.repeat), ("--plots", args.plots), ("--kill", args.kill), ("--chaos", args.chaos),
-                  ("--no-deadlock-resolution", args.no_deadlock_resolution), ("--via", args.via))
+                  ("--no-deadlock-resolution", args.no_deadlock_resolution), ("--via", args.via),
+                  ("--agents-per-process", args.agents_per_process), ("--network", args.network))
     for flag, given in single_run:
         if given:
             raise ValueError(f"{flag} does not apply to a suite: the suite file names its runs")
@@ -317,7 +367,8 @@ def _eval_matrix(args: argparse.Namespace) -> int:
         raise ValueError("in matrix mode give parameters per scenario as SPEC:key=value,key=value")
     for flag, given in (("--json", args.json), ("--logs", args.logs), ("--record", args.record),
                         ("--kill", args.kill), ("--chaos", args.chaos), ("--via", args.via),
-                        ("--no-deadlock-resolution", args.no_deadlock_resolution)):
+                        ("--no-deadlock-resolution", args.no_deadlock_resolution),
+                        ("--agents-per-process", args.agents_per_process), ("--network", args.network)):
         if given:
             raise ValueError(f"{flag} is for one run; in matrix mode use --out "
                              "(and SPEC!nodl for no deadlock resolution)")
@@ -447,6 +498,8 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
                      help="real time: hold the clock at 0 until every agent of the scenario is up")
     sim.add_argument("--duration", type=float, help="sim seconds to run (default: the scenario's time limit)")
     sim.add_argument("--results", type=Path, metavar="OUT", help="write ground truth and scores as JSON")
+    sim.add_argument("--no-stop-when-done", action="store_true",
+                     help="run the whole duration even once every robot is at its goal")
     sim.add_argument("--ros2", action="store_true",
                      help="present every robot as a ROS 2 robot (/ID/cmd_vel, /ID/odom, /ID/scan; real time; "
                           "needs the ros2 extra); bridge each with swarm driver ros2")
@@ -456,7 +509,9 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
 
     agent = sub.add_parser("agent", help="run one robot's controller")
     add_scenario_args(agent, optional=True)
-    agent.add_argument("--robot", required=True, metavar="ID")
+    agent.add_argument("--robot", required=True, action="append", metavar="ID",
+                       help="the robot (repeat to host several robots' agents in this process, each its own "
+                            "agent and thread, sharing one session: for large simulated fleets)")
     agent.add_argument("--fleet-file", type=Path, metavar="FLEET.toml", help="take scenario, controller and connection from a fleet file")
     agent.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="controller override (repeatable)")
     agent.add_argument("--controller", choices=FILTER_NAMES, help="safety filter")
@@ -486,6 +541,11 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--json", type=Path, metavar="OUT")
     ev.add_argument("--logs", type=Path, metavar="DIR", help="keep every process's log here")
     ev.add_argument("--record", type=Path, metavar="OUT.mcap", help="record the run to MCAP")
+    ev.add_argument("--agents-per-process", type=int, metavar="K",
+                    help="host K robots' agents per process (default 1; 8 past 32 robots): each still its own agent")
+    ev.add_argument("--network", choices=("mesh", "router"),
+                    help="mesh: every process a peer of the others (default); router: clients of one swarm router "
+                         "(default past 32 robots)")
     add_chaos_flags(ev)
     add_protective_stop_flag(ev)
     add_via_flag(ev)
@@ -732,12 +792,40 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     faults.add_argument("--markdown", type=Path, metavar="OUT.md")
     faults.add_argument("--logs", type=Path, metavar="DIR")
     faults.set_defaults(run=_bench_faults)
+    fleet = kinds.add_parser("fleet", help="the largest fleet (simulator + one agent process per robot) that runs "
+                                           "in real time here: late ticks, command latency, CPU per agent")
+    fleet.add_argument("scenario", metavar="SCENARIO", nargs="?", default="random-goals",
+                       help="a family sized by -p robots=N (default random-goals; circle-swap also fits)")
+    fleet.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
+                       help="family parameter (repeatable; robots is set to each size)")
+    fleet.add_argument("--seed", type=int, help="the family's seed")
+    fleet.add_argument("--sizes", default="4,8,16,24,32", metavar="N,N,...",
+                       help="fleet sizes, ramped in order (stops after the first that is not real time)")
+    fleet.add_argument("--duration", type=float, default=20.0, help="measured wall s per size")
+    fleet.add_argument("--warmup", type=float, default=5.0, help="simulated s after the world starts before measuring")
+    fleet.add_argument("--max-late", type=float, default=0.01, metavar="FRACTION",
+                       help="real time: at most this fraction of late ticks (default 0.01)")
+    fleet.add_argument("--keep-going", action="store_true", help="try every size, even after one fails")
+    fleet.add_argument("--controller", choices=FILTER_NAMES, help="safety filter of every agent")
+    fleet.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="controller override for every agent (e.g. solver=rti-daqp)")
+    fleet.add_argument("--logs", type=Path, metavar="DIR", help="one log per process, per size")
+    fleet.add_argument("--json", type=Path, metavar="OUT")
+    add_connection_flags(fleet)
+    fleet.set_defaults(run=_bench_fleet)
     mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")
     mesh.add_argument("--peers", type=int, default=20)
-    mesh.add_argument("--rate", type=float, default=50.0, help="Hz per peer")
+    mesh.add_argument("--rate", type=float, help="Hz per peer (default 50; 10 with --sizes)")
     mesh.add_argument("--duration", type=float, default=10.0, help="s")
     mesh.add_argument("--aligned", action="store_true",
                       help="all peers publish at the same instant (worst case) instead of each at its own phase")
+    scale = mesh.add_argument_group("scaling (--sizes): walking peers at a constant density, each hearing its cells")
+    scale.add_argument("--sizes", metavar="N,N,...", help="fleet sizes to run, e.g. 8,16,32,64")
+    scale.add_argument("--density", type=float, default=10.0, help="peers per 100 m² (default 10)")
+    scale.add_argument("--range-m", type=float, default=5.0, help="neighbour range, m (default 5)")
+    scale.add_argument("--cell-m", type=float, default=4.0, help="cell side, m (default 4)")
+    scale.add_argument("--peer-mesh", action="store_true", help="peers connect to each other, not to one router")
+    scale.add_argument("--no-baseline", action="store_true", help="skip the runs without cells")
     mesh.add_argument("--json", type=Path, metavar="OUT")
     mesh.set_defaults(run=_bench_mesh)
 

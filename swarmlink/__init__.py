@@ -9,9 +9,9 @@ from swarmlink.codec import DecodeError, Header
 from swarmlink.config import LinkConfig, LinkConfigError, loopback
 from swarmlink.keys import Keys
 from swarmlink.qos import COMMAND, EVENT, STATE, QoS
-from swarmlink.session import Membership, Publisher, Received, Session, Subscription
+from swarmlink.session import CellPublisher, Membership, Publisher, Received, Session, Subscription
 
 __all__ = [
-    "COMMAND", "EVENT", "STATE", "DecodeError", "Header", "Keys", "LinkConfig", "LinkConfigError",
+    "COMMAND", "EVENT", "STATE", "CellPublisher", "DecodeError", "Header", "Keys", "LinkConfig", "LinkConfigError",
     "Membership", "Publisher", "QoS", "Received", "Session", "Subscription", "loopback",
 ]

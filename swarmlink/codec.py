@@ -191,9 +191,10 @@ def checker_for(annotation: Any) -> Check:
 class Schema:
     """A message class's wire description, compiled once.
 
-    ``decoder``: msgspec decoder of the whole envelope with this class's body.
-    ``fields``: attribute getter of the body, in field order. ``checks``: the slow path's
-    per-field validators. ``construct``: the message from all its field values.
+    ``decoder``: msgspec decoder of the whole envelope (a 7-tuple) with this class's body
+    (a ``Struct``). ``fields``: attribute getter of the body, in field order. ``checks``:
+    the slow path's per-field validators. ``construct``: the message from its decoded body.
+    ``decode``: ``decode(self, payload)`` with everything bound (the receive hot path).
     """
 
     cls: type
@@ -204,7 +205,8 @@ class Schema:
     decoder: msgspec.msgpack.Decoder
     fields: Callable[[Any], tuple]
     checks: tuple[Check, ...]
-    construct: Callable[[tuple], Any]
+    construct: Callable[[Any], Any]
+    decode: Callable[[bytes], tuple[Header, Any]]
 
 
 def compile_schema(cls: type) -> Schema:
@@ -218,17 +220,41 @@ def compile_schema(cls: type) -> Schema:
         f"{cls.__name__}Body", [(f.name, wire_type(hints[f.name]), *_wire_default(f)) for f in fields],
         array_like=True, forbid_unknown_fields=True,
     )
-    envelope = msgspec.defstruct(
-        f"{cls.__name__}Envelope",
-        [("schema", str), ("version", int), ("seq", int), ("stamp", _Finite), ("source", _Str),
-         ("incarnation", int), ("body", body)],
-        array_like=True, forbid_unknown_fields=True,
-    )
+    # A tuple, not a Struct: the header is then one slice of it (no attribute reads).
+    envelope = tuple[str, int, int, _Finite, _Str, int, body]
     getter = operator.attrgetter(*names) if len(names) > 1 else (lambda m: (getattr(m, names[0]),))
-    return Schema(
-        cls, cls.SCHEMA, cls.VERSION, names, required, msgspec.msgpack.Decoder(envelope), getter,
-        tuple(checker_for(hints[name]) for name in names), _constructor(cls, names),
+    decoder = msgspec.msgpack.Decoder(envelope)
+    construct = _constructor(cls, names)
+    name, version = cls.SCHEMA, cls.VERSION
+    decode_envelope = decoder.decode
+    # No __post_init__ (nothing can raise) and a __dict__: build the message right here.
+    plain = "__slots__" not in vars(cls) and getattr(cls, "__post_init__", None) is None
+    new, set_dict, asdict = object.__new__, object.__setattr__, msgspec.structs.asdict
+
+    def decode_sample(payload: bytes) -> tuple[Header, Any]:  # what decode() does, one call deep
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise DecodeError("too_large", f"{len(payload)} bytes")
+        try:
+            env = decode_envelope(payload)
+        except Exception:  # msgspec.DecodeError/ValidationError, or anything odd: explain it
+            return decode_checked(schema, payload)
+        header = _new_header(Header, env[:6])
+        if header[0] != name or header[1] != version:
+            _check_schema(schema, header)
+        if plain:
+            message = new(cls)
+            set_dict(message, "__dict__", asdict(env[6]))
+            return header, message
+        try:
+            return header, construct(env[6])
+        except (TypeError, ValueError) as exc:  # __post_init__ range checks
+            raise DecodeError("invalid_value", str(exc)) from None
+
+    schema = Schema(
+        cls, name, version, names, required, decoder, getter,
+        tuple(checker_for(hints[name]) for name in names), construct, decode_sample,
     )
+    return schema
 
 
 def _wire_default(f: dataclasses.Field) -> tuple:
@@ -239,24 +265,33 @@ def _wire_default(f: dataclasses.Field) -> tuple:
     return ()
 
 
-def _constructor(cls: type, names: tuple[str, ...]) -> Callable[[tuple], Any]:
-    """Build a message from all its field values, already validated.
+def _constructor(cls: type, names: tuple[str, ...]) -> Callable[[Any], Any]:
+    """Build a message from its decoded body (a ``Struct`` of the same field names), already
+    validated.
 
     A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``
-    (~2 µs for AgentState, the largest cost of a decode); filling ``__dict__`` directly
-    gives the same object, and ``__post_init__`` still runs its range checks.
+    (~2 µs for AgentState, the largest cost of a decode); giving the new instance the
+    body's field dict as its ``__dict__`` gives the same object (~0.5 µs), and
+    ``__post_init__`` still runs its range checks.
     """
     if "__slots__" in vars(cls):  # no __dict__ to fill
-        return lambda values: cls(*values)
+        return lambda body: cls(*_astuple(body))
     new = object.__new__
+    set_dict = object.__setattr__  # the frozen class's own __setattr__ refuses
+    asdict = msgspec.structs.asdict
     post_init = getattr(cls, "__post_init__", None)
 
-    def construct(values: tuple) -> Any:
-        message = new(cls)
-        message.__dict__.update(zip(names, values))
-        if post_init is not None:
+    if post_init is None:
+        def construct(body: Any) -> Any:
+            message = new(cls)
+            set_dict(message, "__dict__", asdict(body))
+            return message
+    else:
+        def construct(body: Any) -> Any:
+            message = new(cls)
+            set_dict(message, "__dict__", asdict(body))
             post_init(message)
-        return message
+            return message
 
     return construct
 
@@ -268,21 +303,24 @@ def encode(schema: Schema, message: Any, seq: int, stamp: float, source: str, in
     return _ENCODER.encode((schema.name, schema.version, seq, stamp, source, incarnation, schema.fields(message)))
 
 
+def encoder(schema: Schema, source: str, incarnation: int) -> Callable[[Any, int, float], bytes]:
+    """``encode`` for one publisher: ``(message, seq, stamp) -> bytes``, the envelope's
+    fixed fields bound once (the publish hot path)."""
+    encode_raw, name, version, fields = _ENCODER.encode, schema.name, schema.version, schema.fields
+
+    def encode_sample(message: Any, seq: int, stamp: float) -> bytes:
+        return encode_raw((name, version, seq, stamp, source, incarnation, fields(message)))
+
+    return encode_sample
+
+
 def decode(schema: Schema, payload: bytes) -> tuple[Header, Any]:
-    """Decode and validate one sample of ``schema``; raises DecodeError."""
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise DecodeError("too_large", f"{len(payload)} bytes")
-    try:
-        env = schema.decoder.decode(payload)
-    except Exception:  # msgspec.DecodeError/ValidationError, or anything odd: explain it
-        return decode_checked(schema, payload)
-    header = _new_header(Header, (env.schema, env.version, env.seq, env.stamp, env.source, env.incarnation))
-    if header.schema != schema.name or header.version != schema.version:
-        _check_schema(schema, header)
-    try:
-        return header, schema.construct(_astuple(env.body))
-    except (TypeError, ValueError) as exc:  # __post_init__ range checks
-        raise DecodeError("invalid_value", str(exc)) from None
+    """Decode and validate one sample of ``schema``; raises DecodeError.
+
+    The oversize check comes before any parsing; one C-level msgspec pass decodes and
+    validates the envelope and body; only a sample that fails it is walked again by
+    ``decode_checked`` to name the reason."""
+    return schema.decode(payload)
 
 
 _astuple = msgspec.structs.astuple

@@ -26,6 +26,8 @@ ENV_CONNECT = "SWARM_CONNECT"
 ENV_LISTEN = "SWARM_LISTEN"
 ENV_FLEET = "SWARM_FLEET"
 ENV_MULTICAST = "SWARM_MULTICAST"
+ENV_CELL = "SWARM_CELL_M"
+DEFAULT_CELL_M = 4.0
 
 
 class LinkConfigError(ValueError):
@@ -47,7 +49,12 @@ class LinkConfig:
     Zenoh's default (peer). ``connect``/``listen``: Zenoh endpoints
     such as ``tcp/127.0.0.1:7447``. ``multicast``: multicast scouting on or off (``None``
     keeps the json5 file's or Zenoh's default). ``config_file``: a Zenoh json5 file.
-    ``fleet``: the namespace every key lives under.
+    ``fleet``: the namespace every key lives under. ``cell_m``: the side (m) of the cells
+    neighbour data is published into (swarmlink.keys); 0: no cells, every agent hears the
+    whole fleet. Every process of a fleet must use the same value. ``lossless``: every
+    publisher blocks instead of dropping when a link is congested (lockstep runs: one
+    dropped state or command stalls a tick and changes the run; bursts of many robots'
+    samples on one link, from a host of agents or through a router, do congest it).
     """
 
     mode: str | None = None
@@ -56,11 +63,15 @@ class LinkConfig:
     multicast: bool | None = None
     config_file: Path | None = None
     fleet: str = DEFAULT_FLEET
+    cell_m: float = DEFAULT_CELL_M
+    lossless: bool = False
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
             raise LinkConfigError(f"invalid mode {self.mode!r}: choose one of {', '.join(MODES)}")
         check_name("fleet", self.fleet)
+        if not isinstance(self.cell_m, (int, float)) or not (0.0 <= float(self.cell_m) < float("inf")):
+            raise LinkConfigError(f"invalid cell_m {self.cell_m!r}: a number of metres >= 0 (0: no cells)")
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise LinkConfigError(f"Zenoh config file not found: {self.config_file}")
 
@@ -86,6 +97,11 @@ class LinkConfig:
             changes["fleet"] = env[ENV_FLEET]
         if env.get(ENV_MULTICAST):
             changes["multicast"] = env[ENV_MULTICAST].strip().lower() in ("1", "true", "yes", "on")
+        if env.get(ENV_CELL):
+            try:
+                changes["cell_m"] = float(env[ENV_CELL])
+            except ValueError:
+                raise LinkConfigError(f"invalid {ENV_CELL} {env[ENV_CELL]!r}: a number of metres >= 0") from None
         return base.with_overrides(**changes)
 
     def to_json5_entries(self) -> dict[str, str]:
@@ -105,6 +121,11 @@ class LinkConfig:
         return entries
 
 
+def lockstep_link(config: LinkConfig) -> LinkConfig:
+    """The link of a lockstep process: lossless (see ``LinkConfig.lossless``)."""
+    return replace(config, lossless=True)
+
+
 def file_mode(path: Path) -> str:
     """The mode (peer, client or router) a Zenoh json5 file sets, as Zenoh itself reads
     the file; peer, Zenoh's default, when it sets none. LinkConfigError when Zenoh cannot
@@ -120,7 +141,8 @@ def _split_endpoints(text: str) -> tuple[str, ...]:
     return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
-def loopback(port: int, connect_ports: tuple[int, ...] = (), fleet: str = DEFAULT_FLEET) -> LinkConfig:
+def loopback(port: int, connect_ports: tuple[int, ...] = (), fleet: str = DEFAULT_FLEET,
+             cell_m: float = DEFAULT_CELL_M) -> LinkConfig:
     """A loopback-only peer config with multicast off: the shape tests and local runs use."""
     return LinkConfig(
         mode="peer",
@@ -128,4 +150,5 @@ def loopback(port: int, connect_ports: tuple[int, ...] = (), fleet: str = DEFAUL
         connect=tuple(f"tcp/127.0.0.1:{p}" for p in connect_ports),
         multicast=False,
         fleet=fleet,
+        cell_m=cell_m,
     )

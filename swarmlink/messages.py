@@ -148,6 +148,13 @@ class AgentStatus:
 
     formation_error_m: ‖p − p̂‖. j_clf: the MPC's CLF cost. h: barrier value (≥ 0 safe).
     correction: ‖ǔ − û‖. rejected: dropped-message counts by reason.
+
+    Real time only (agent.timing; 0 / None in lockstep): ``late_ticks`` and
+    ``scheduled_ticks`` so far (a tick is late when its command went out more than one
+    control period after its scheduled time; skipped ticks count as late);
+    ``command_latency_ms``: the age of the robot state this tick's command was computed
+    from when the command was published (None: no robot state); ``tick_delay_ms``: the
+    command's publish time after the tick's scheduled time.
     """
 
     SCHEMA = "swarm.AgentStatus"
@@ -173,6 +180,10 @@ class AgentStatus:
     robot_stale: bool = False
     at_goal: bool = False
     rejected: dict[str, int] | None = None
+    late_ticks: int = 0
+    scheduled_ticks: int = 0
+    command_latency_ms: float | None = None
+    tick_delay_ms: float | None = None
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ Builds Zenoh 1.x ``access_control`` configuration (rules, subjects, policies) fo
 to be used together with mutual TLS (``deploy/profiles/tls-mutual.json5``), so that every
 link's remote peer is known by the common name (CN) of its certificate:
 
-- ``agent-<id>`` may publish ``robots/<id>/cmd`` and its own ``agents/<id>/*``, nothing else;
+- ``agent-<id>`` may publish ``robots/<id>/cmd`` and its own ``agents/<id>/**``, nothing else;
 - the simulator (``sim``) may publish every robot's ``state``/``scan`` and ``world/*``; a
   hardware driver (``driver-<id>``) only its own robot's ``state``/``scan``;
 - tools (dashboard, recorder, the launcher) only subscribe;
@@ -110,7 +110,7 @@ def acl_config(ids: FleetIdentities) -> dict:
         policies.append({"id": rule_id, "rules": [rule_id], "subjects": [cn]})
 
     for rid in ids.robots:
-        grant(ids.agent(rid), [keys.robot(rid, "cmd"), f"{keys.prefix}/agents/{rid}/*"])
+        grant(ids.agent(rid), [keys.robot(rid, "cmd"), f"{keys.prefix}/agents/{rid}/**"])
         grant(ids.driver(rid), [keys.robot(rid, "state"), keys.robot(rid, "scan")])
     if ids.sim_cn:
         grant(ids.sim_cn, [keys.all_robots("state"), keys.all_robots("scan"), f"{keys.prefix}/world/*"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import itertools
 import logging
 import random
@@ -36,6 +37,7 @@ _CONGESTION = {Congestion.DROP: zenoh.CongestionControl.DROP, Congestion.BLOCK: 
 _SCHEMAS: dict[type, codec.Schema] = {}
 _OPEN_SESSIONS: "weakref.WeakSet[Session]" = weakref.WeakSet()
 _new_tuple = tuple.__new__  # builds a NamedTuple without its Python-level __new__ (hot path)
+_wall_time, _monotonic = time.time, time.monotonic
 
 
 def schema_of(message_type: type) -> codec.Schema:
@@ -93,111 +95,192 @@ class Stats:
 class Publisher(Generic[M]):
     """Publishes one message type on one key; numbers samples and stamps them."""
 
-    def __init__(self, session: "Session", key: str, message_type: type[M], qos: QoS) -> None:
+    def __init__(self, session: "Session", key: str | None, message_type: type[M], qos: QoS) -> None:
         self._schema = schema_of(message_type)
         self._type = message_type
         self._source = session.name
         self._incarnation = random.getrandbits(31)
         self._seq = itertools.count(1)  # next() on it is atomic under the GIL: no lock per sample
+        self._z = session._z
         self.key = key
         self.qos = qos
-        options = dict(
-            congestion_control=_CONGESTION[qos.congestion],
+        congestion = Congestion.BLOCK if session.config.lossless else qos.congestion
+        self._options = dict(
+            congestion_control=_CONGESTION[congestion],
             priority=_PRIORITY[qos.priority],
             express=qos.express,
             reliability=zenoh.Reliability.RELIABLE if qos.reliable else zenoh.Reliability.BEST_EFFORT,
         )
-        if qos.keep_last:
-            self._zpub = zenoh.ext.declare_advanced_publisher(
-                session._z, key, cache=zenoh.ext.CacheConfig(max_samples=1), **options
-            )
-        else:
-            self._zpub = session._z.declare_publisher(key, **options)
+        self._encode = codec.encoder(self._schema, self._source, self._incarnation)
+        self._zpub = self._declare(key) if key is not None else None
 
-    def publish(self, message: M, stamp: float | None = None) -> int:
-        """Send ``message``; returns its sequence number. ``stamp``: sender clock, s."""
+    def _declare(self, key: str):
+        if self.qos.keep_last:
+            return zenoh.ext.declare_advanced_publisher(
+                self._z, key, cache=zenoh.ext.CacheConfig(max_samples=1), **self._options
+            )
+        return self._z.declare_publisher(key, **self._options)
+
+    def _payload(self, message: M, stamp: float | None) -> tuple[int, bytes]:
         if type(message) is not self._type:
             raise TypeError(f"publisher on {self.key} sends {self._type.__name__}, not {type(message).__name__}")
         seq = next(self._seq)
-        payload = codec.encode(
-            self._schema, message, seq, time.time() if stamp is None else stamp, self._source, self._incarnation
-        )
+        return seq, self._encode(message, seq, _wall_time() if stamp is None else stamp)
+
+    def publish(self, message: M, stamp: float | None = None) -> int:
+        """Send ``message``; returns its sequence number. ``stamp``: sender clock, s."""
+        seq, payload = self._payload(message, stamp)
         self._zpub.put(payload)
         return seq
 
     def close(self) -> None:
-        try:
-            self._zpub.undeclare()
-        except Exception:  # already undeclared with its session
-            pass
+        if self._zpub is not None:
+            _undeclare(self._zpub)
+
+
+class CellPublisher(Publisher[M]):
+    """Publishes one agent's spatial topic (swarmlink.keys.SPATIAL_TOPICS) into the cell
+    its robot stands in. At a cell change the sample goes to the new cell and, once, to
+    the old one, so the old cell's receivers see where it went; the old key's publisher
+    then goes. With cells it keeps no keep-last cache whatever ``qos`` says: a late joiner
+    of a cell would get samples from where an agent was, and every new cell's publisher
+    would be queried by every listener (the advanced subscriber holds live samples back
+    meanwhile: lockstep ticks stalled on it); a late joiner has the next sample within one
+    period. Without cells it is a plain publisher on ``agents/<id>/<topic>`` with ``qos``."""
+
+    def __init__(self, session: "Session", robot_id: str, topic: str, message_type: type[M], qos: QoS) -> None:
+        self._keys = session.keys
+        self._robot_id, self._topic = robot_id, topic
+        self._keys.agent_in_cell(robot_id, topic, (0, 0))  # a clear error for a topic without cells
+        self.cell: tuple[int, int] | None = None
+        if self._keys.spatial:
+            qos = dataclasses.replace(qos, keep_last=False)
+        super().__init__(session, None, message_type, qos)  # declared at the first sample, in its cell
+
+    def publish(self, message: M, stamp: float | None = None, *, position: tuple[float, float] = (0.0, 0.0)) -> int:
+        """Send ``message`` from world ``position`` (x, y) m; returns its sequence number."""
+        cell = self._keys.cell_of(float(position[0]), float(position[1]))
+        seq, payload = self._payload(message, stamp)
+        if cell == self.cell:
+            self._zpub.put(payload)
+            return seq
+        old = self._zpub
+        self.key = self._keys.agent_in_cell(self._robot_id, self._topic, cell)
+        self._zpub, self.cell = self._declare(self.key), cell
+        self._zpub.put(payload)
+        if old is not None:
+            old.put(payload)
+            _undeclare(old)
+        return seq
 
 
 class Subscription(Generic[M]):
-    """Receives one message type on a key expression (wildcards allowed).
+    """Receives one message type on a set of key expressions (wildcards allowed).
 
-    Keeps the latest accepted sample per concrete key, counts rejections by reason, drops
-    replayed or out-of-order samples per (key, source, incarnation), and calls ``callback``
-    (if any) on the Zenoh thread with every exception caught. ``deadline_s``: a key with no
-    sample for longer is *stale*.
+    Keeps the latest accepted sample per *entity* (a concrete key without its cell,
+    swarmlink.keys: one agent's topic wherever it stands), counts rejections by reason,
+    drops replayed or out-of-order samples per (entity, source, incarnation), and calls
+    ``callback`` (if any) on the Zenoh thread with every exception caught. A sample sent
+    into two cells at a cell change, or heard through two overlapping key expressions,
+    is taken once and not counted as a rejection. ``deadline_s``: a key with no sample
+    for longer is *stale*. ``set_key_exprs`` changes what is heard (new ones declared
+    before old ones go, so nothing in both is missed).
     """
 
     def __init__(
         self,
         session: "Session",
-        key_expr: str,
+        key_expr: str | tuple[str, ...] | list[str] | frozenset[str],
         message_type: type[M],
         callback: Callable[[Received[M]], None] | None,
         history: bool,
         deadline_s: float | None,
     ) -> None:
         self._schema = schema_of(message_type)
+        self._decode = self._schema.decode
         self._callback = callback
+        self._session = session
+        self._history = history
         self._latest: dict[str, Received[M]] = {}
-        self._last_seq: dict[tuple[str, str, int], int] = {}
-        self._cond = threading.Condition()
+        # stream -> (seq, concrete key, expression index) of the last accepted sample
+        self._last_seq: dict[tuple[str, str, int], tuple[int, str, int]] = {}
+        self._lock = threading.RLock()  # the hot path takes it directly: Condition's with is Python code
+        self._cond = threading.Condition(self._lock)
         self._waiters = 0  # threads in wait_for: notify only when someone listens
-        self.key_expr = key_expr
+        self._zsubs: dict[str, tuple[int, Any]] = {}  # key expression -> (index, zenoh subscriber)
+        self._next_index = itertools.count()
         self.deadline_s = deadline_s
         self.stats = Stats()
         self._closed = False
-        if history:
-            self._zsub = zenoh.ext.declare_advanced_subscriber(
-                session._z,
-                key_expr,
-                self._on_sample,
-                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        self.key_expr = key_expr if isinstance(key_expr, str) else ""
+        self.set_key_exprs([key_expr] if isinstance(key_expr, str) else key_expr)
+
+    @property
+    def key_exprs(self) -> frozenset[str]:
+        return frozenset(self._zsubs)
+
+    def set_key_exprs(self, key_exprs) -> None:
+        """Hear exactly ``key_exprs`` from now on."""
+        wanted = list(dict.fromkeys(key_exprs))
+        for expr in wanted:
+            if expr not in self._zsubs:
+                self._zsubs[expr] = self._declare(expr)
+        for expr in [e for e in self._zsubs if e not in set(wanted)]:
+            _, zsub = self._zsubs.pop(expr)
+            _undeclare(zsub)
+        if not self.key_expr and wanted:
+            self.key_expr = wanted[0]
+
+    def _declare(self, key_expr: str) -> tuple[int, Any]:
+        index = next(self._next_index)
+        fixed = None if "*" in key_expr else key_expr  # no wildcard: every sample's key
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._on_sample(sample, index, fixed)
+
+        z = self._session._z
+        if self._history:
+            zsub = zenoh.ext.declare_advanced_subscriber(
+                z, key_expr, on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
             )
         else:
-            self._zsub = session._z.declare_subscriber(key_expr, self._on_sample)
+            zsub = z.declare_subscriber(key_expr, on_sample)
+        return index, zsub
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, index: int = 0, fixed_key: str | None = None) -> None:
         # Runs on a Zenoh thread: nothing may escape, zenoh would swallow it silently.
         try:
-            self._handle(str(sample.key_expr), sample.payload.to_bytes())
+            self._handle(fixed_key or str(sample.key_expr), sample.payload.to_bytes(), index)
         except Exception:
             log.exception("unexpected error handling a sample on %s", self.key_expr)
             self.stats.reject("handler_error")
 
-    def _handle(self, key: str, payload: bytes) -> None:
+    def _handle(self, key: str, payload: bytes, index: int = 0) -> None:
         if self._closed:
             return
         try:
-            header, message = codec.decode(self._schema, payload)
+            header, message = self._decode(payload)
         except codec.DecodeError as exc:
             self.stats.reject(exc.reason)
             _ratelog.warning(f"{self.key_expr}:{exc.reason}", "dropped sample on %s: %s", key, exc)
             return
-        stream = (key, header.source, header.incarnation)
-        with self._cond:
+        entity = Keys.entity(key)
+        stream = (entity, header.source, header.incarnation)
+        duplicate = False
+        with self._lock:
             last = self._last_seq.get(stream)
-            replayed = last is not None and header.seq <= last
+            replayed = last is not None and header.seq <= last[0]
+            if replayed and header.seq == last[0] and (key != last[1] or index != last[2]):
+                duplicate = True  # the same sample through another cell or expression
             if not replayed:
-                self._last_seq[stream] = header.seq
-                received = _new_tuple(Received, (key, message, header, time.monotonic()))
-                self._latest[key] = received
+                self._last_seq[stream] = (header.seq, key, index)
+                received = _new_tuple(Received, (key, message, header, _monotonic()))
+                self._latest[entity] = received
                 self.stats.accepted += 1
                 if self._waiters:
                     self._cond.notify_all()
+        if duplicate:
+            return
         if replayed:
             self.stats.reject("replayed")
             _ratelog.warning(f"{self.key_expr}:replayed", "dropped replayed/out-of-order sample on %s", key)
@@ -210,15 +293,16 @@ class Subscription(Generic[M]):
                 self.stats.reject("callback_error")
 
     def latest(self, key: str | None = None) -> Received[M] | None:
-        """The newest sample on ``key`` (or on any key, if None)."""
+        """The newest sample on ``key`` (its entity: any cell; or on any key, if None)."""
         with self._cond:
             if key is not None:
-                return self._latest.get(key)
+                return self._latest.get(Keys.entity(key))
             if not self._latest:
                 return None
             return max(self._latest.values(), key=lambda r: r.received_at)
 
     def all_latest(self) -> dict[str, Received[M]]:
+        """The newest sample by entity key (without cells)."""
         with self._cond:
             return dict(self._latest)
 
@@ -231,7 +315,7 @@ class Subscription(Generic[M]):
 
     def forget(self, key: str) -> None:
         with self._cond:
-            self._latest.pop(key, None)
+            self._latest.pop(Keys.entity(key), None)
 
     def wait_for(self, predicate: Callable[[dict[str, Received[M]]], bool], timeout_s: float) -> bool:
         """Block until ``predicate(latest samples by key)`` holds or the timeout passes."""
@@ -250,10 +334,16 @@ class Subscription(Generic[M]):
 
     def close(self) -> None:
         self._closed = True
-        try:
-            self._zsub.undeclare()
-        except Exception:
-            pass
+        zsubs, self._zsubs = self._zsubs, {}
+        for _, zsub in zsubs.values():
+            _undeclare(zsub)
+
+
+def _undeclare(entity) -> None:
+    try:
+        entity.undeclare()
+    except Exception:  # already undeclared with its session
+        pass
 
 
 class Membership:
@@ -342,7 +432,7 @@ class Session:
     def __init__(self, config: LinkConfig, name: str = "swarm") -> None:
         self.config = config
         self.name = name
-        self.keys = Keys(config.fleet)
+        self.keys = Keys(config.fleet, float(config.cell_m))
         self._entities: list[Any] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -372,16 +462,22 @@ class Session:
         self._check_open()
         return self._track(Publisher(self, key, message_type, qos))
 
+    def cell_publisher(self, robot_id: str, topic: str, message_type: type[M], qos: QoS = STATE) -> CellPublisher[M]:
+        """A publisher of agent ``robot_id``'s spatial ``topic`` into its robot's cell."""
+        self._check_open()
+        return self._track(CellPublisher(self, robot_id, topic, message_type, qos))
+
     def subscribe(
         self,
-        key_expr: str,
+        key_expr: str | tuple[str, ...] | list[str] | frozenset[str],
         message_type: type[M],
         callback: Callable[[Received[M]], None] | None = None,
         *,
         history: bool = False,
         deadline_s: float | None = None,
     ) -> Subscription[M]:
-        """Subscribe; ``history`` also fetches the latest sample of keep-last publishers."""
+        """Subscribe to one key expression or several; ``history`` also fetches the latest
+        sample of keep-last publishers."""
         self._check_open()
         return self._track(Subscription(self, key_expr, message_type, callback, history, deadline_s))
 

@@ -7,6 +7,7 @@ Roles print "ready" once declared, then act; every role ends on its own (bounded
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 
@@ -48,6 +49,8 @@ def key_for(session, kind: str, topic: str, robot_id: str = "r1") -> str:
 def main() -> None:
     role, port, connect, fleet, *rest = sys.argv[1:]
     config = loopback(int(port), (int(connect),) if int(connect) else (), fleet=fleet)
+    if role == "walk":  # the test counts every sample: block rather than drop on a loaded machine
+        config = dataclasses.replace(config, lossless=True)
     with Session(config, f"worker-{role}") as session:
         if role == "publish-all":
             pubs = [(session.publisher(key_for(session, k, t), type(m), COMMAND if t == "cmd" else STATE), m)
@@ -57,6 +60,15 @@ def main() -> None:
                 for pub, msg in pubs:
                     pub.publish(msg)
                 time.sleep(0.05)
+        elif role == "walk":  # agent r1's state walking +x across cells, 0.5 m per sample
+            pub = session.cell_publisher("r1", "state", AgentState, STATE)  # lossless session: none dropped
+            print("ready", flush=True)
+            time.sleep(0.5)
+            for k in range(int(rest[0])):
+                x = 0.25 + 0.5 * k
+                pub.publish(AgentState("r1", float(k), (x, 1.0, 0.0, 0.5), (0.5, 0.0)), position=(x, 1.0))
+                time.sleep(0.05)
+            time.sleep(float(rest[1]) if len(rest) > 1 else 1.0)  # stay alive for late joiners
         elif role == "publish-once":  # late-joiner: one sample, then stay alive
             pub = session.publisher(session.keys.agent(rest[0], "state"), AgentState)
             pub.publish(SAMPLES[("agent", "state")])

@@ -54,7 +54,7 @@ def test_each_identity_may_publish_only_its_own_keys():
     config = acl_config(ids)
     assert config["enabled"] and config["default_permission"] == "deny"
     agent = _rule_keys(config, "publish-agent-r1")
-    assert "swarm/lab/robots/r1/cmd" in agent and "swarm/lab/agents/r1/*" in agent
+    assert "swarm/lab/robots/r1/cmd" in agent and "swarm/lab/agents/r1/**" in agent
     assert not any("r2" in k or "state" in k.split("/")[-1] for k in agent if "robots" in k)
     assert set(_rule_keys(config, "publish-driver-r2")) >= {"swarm/lab/robots/r2/state", "swarm/lab/robots/r2/scan"}
     sim = _rule_keys(config, "publish-sim")

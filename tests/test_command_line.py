@@ -59,7 +59,7 @@ def test_agent_argv_parses_back_to_every_value():
     argv = agent_argv(ref, "r2", options, lockstep=True, link=link)
     args = build_parser().parse_args(argv)
     assert (args.verb, args.scenario, args.param, args.seed, args.robot) == (
-        "agent", "circle-swap", ["robots=4", "radius=3"], 7, "r2")
+        "agent", "circle-swap", ["robots=4", "radius=3"], 7, ["r2"])
     assert args.controller == "analytic" and args.no_deadlock_resolution and args.lockstep
     assert args.fleet_file == Path("f.toml")
     assert parse_set_items(args.set) == options.overrides
@@ -70,6 +70,12 @@ def test_agent_argv_parses_back_to_every_value():
 def test_default_agent_options_add_no_flags():
     assert agent_options(AgentOptions(), lockstep=False) == []
     assert agent_argv(ScenarioRef("paper-scenario-1"), "r1") == ["agent", "paper-scenario-1", "--robot", "r1"]
+
+
+def test_agent_argv_hosts_several_robots_and_parses_back():
+    argv = agent_argv(ScenarioRef("paper-scenario-1"), ("r1", "r2", "r3"))
+    assert argv == ["agent", "paper-scenario-1", "--robot", "r1", "--robot", "r2", "--robot", "r3"]
+    assert build_parser().parse_args(argv).robot == ["r1", "r2", "r3"]
 
 
 def test_sim_argv_parses_back_to_every_value(tmp_path):

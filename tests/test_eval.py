@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from deploy.chaos import parse_kill
 from deploy.evaluate import EvalConfig, main
 from scenarios.registry import ScenarioRef
 
@@ -89,3 +90,25 @@ def test_three_robot_formation_reaches_its_goal_and_holds_formation():
     assert r["collisions"] == 0 and r["falls"] == 0
     assert r["reached"] == 3
     assert r["formation_rmse_m"] is not None and r["formation_rmse_m"] <= 0.15
+
+
+def test_agents_hosted_several_per_process_run_and_without_cells_the_run_is_the_same(swap_report, monkeypatch):
+    """Several agents in one process (agent.host) run the task and the report says how it
+    ran; without cells the lockstep run comes out bit for bit the same as with them."""
+    ref = ScenarioRef.of("circle-swap", {"robots": "2", "radius": "2"}, 3)
+    hosted = main(EvalConfig(ref, controller="analytic", agents_per_process=2))
+    assert hosted["agents_per_process"] == 2 and hosted["network"] == "mesh"
+    assert hosted["memory_mb"]["agent_processes"] == 1 and hosted["links"] == 3
+    assert hosted["success"] and hosted["collisions"] == 0 and hosted["reached"] == 2
+    assert "agents_per_process" not in swap_report  # one per process: the report as it always was
+    assert swap_report["memory_mb"]["agent_processes"] == 2 and swap_report["memory_mb"]["per_robot"] > 20
+    monkeypatch.setenv("SWARM_CELL_M", "0")  # the agent processes inherit it
+    whole_fleet = main(EvalConfig(ref, controller="analytic"))
+    assert whole_fleet["final_poses"] == swap_report["final_poses"]
+    assert whole_fleet["sim_time_s"] == swap_report["sim_time_s"]
+
+
+def test_kills_need_one_agent_per_process():
+    with pytest.raises(ValueError, match="agents-per-process"):
+        main(EvalConfig(ScenarioRef.of("circle-swap", {"robots": "2", "radius": "2"}, 3), controller="analytic",
+                        agents_per_process=2, kills=(parse_kill("r1@1"),)))

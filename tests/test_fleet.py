@@ -144,7 +144,7 @@ link = { listen = ["tcp/127.0.0.1:7449"] }
     for rid in fleet.scenario.robot_ids:
         cmd = agent_command(fleet, rid)
         args = build_parser().parse_args(cmd[1:])
-        assert args.verb == "agent" and args.robot == rid and args.lockstep
+        assert args.verb == "agent" and args.robot == [rid] and args.lockstep
         assert args.no_deadlock_resolution == (rid == "r1")
         assert link_config_from(args) == link_config(fleet, rid)
         assert LinkConfig.from_env(env=link_env(fleet, rid)) == link_config(fleet, rid)

@@ -128,3 +128,20 @@ def test_contact_groups_gather_nearby_events_of_the_same_parties():
 def test_missing_recording_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such recording"):
         plots.main(tmp_path / "nope.mcap", tmp_path / "out")
+
+
+def test_size_sweep_plot_draws_rates_against_fleet_size(tmp_path):
+    from deploy.plots import size_sweep_plot
+
+    def record(family, robots, controller, contacts, success, density=None, error=None):
+        params = {"robots": robots, **({"density": density} if density is not None else {})}
+        r = {"family": family, "controller": controller, "params": params, "contact_events": [{}] * contacts,
+             "collisions": contacts, "success": success}
+        return {**r, "error": error} if error else r
+
+    records = [record("circle-swap", n, c, 0 if n < 64 else 3, n < 64) for n in (8, 16, 64) for c in ("sapie", "orca")]
+    records += [record("random-goals", n, "sapie", 0, True, density=10.0) for n in (16, 32)]
+    records.append(record("random-goals", 64, "sapie", 0, False, density=10.0, error="timed out"))
+    path = size_sweep_plot(records, tmp_path / "by_size.png")
+    assert path is not None and path.stat().st_size > 10_000
+    assert size_sweep_plot([record("crossing", 4, "sapie", 0, True)], tmp_path / "none.png") is None

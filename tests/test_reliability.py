@@ -120,7 +120,7 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
     keys = link.keys
     own = link.publisher(keys.robot("r1", "state"), RobotState, STATE)
     scan_pub = link.publisher(keys.robot("r1", "scan"), Scan, STATE)
-    peer = link.publisher(keys.agent("r2", "state"), AgentState, STATE)
+    peer = link.cell_publisher("r2", "state", AgentState, STATE)  # into its cell, as an agent does
     r2 = (0.6, 0.0)  # 0.9 m ahead of r1, which faces -x towards its goal
     r2_state = AgentState("r2", ROBOT_CLOCK_S, (*r2, 0.0, 0.0), (0.0, 0.0))
     # a scan whose forward beams hit r2's body (0.25 m in front of its centre)
@@ -129,7 +129,7 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
     scan = Scan("r1", ROBOT_CLOCK_S, -math.pi, 2 * math.pi / beams, 8.0, ranges)
     _publish_until(agent.robot_state, keys.robot("r1", "state"),
                    lambda: own.publish(robot_state(1.5, 0.0, math.pi, ROBOT_CLOCK_S)))
-    _publish_until(agent.peer_states, keys.agent("r2", "state"), lambda: peer.publish(r2_state))
+    _publish_until(agent.peer_states, keys.agent("r2", "state"), lambda: peer.publish(r2_state, position=r2))
     _publish_until(agent.scan, keys.robot("r1", "scan"), lambda: scan_pub.publish(scan))
     pose = np.array([1.5, 0.0, math.pi])
 
@@ -161,7 +161,7 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
 
     # Heard again: a neighbour once more, its ring is gone.
     again = AgentState("r2", ROBOT_CLOCK_S + 0.5, (*r2, 0.0, 0.0), (0.0, 0.0))
-    assert wait_until(lambda: (peer.publish(again), agent.peer_states.latest(keys.agent("r2", "state")).age() < 0.1)[1],
+    assert wait_until(lambda: (peer.publish(again, position=r2), agent.peer_states.latest(keys.agent("r2", "state")).age() < 0.1)[1],
                       5.0, 0.05)
     fresh, lost = agent._neighbours(ROBOT_CLOCK_S + 0.5)
     assert set(fresh) == {"r2"} and not lost
@@ -201,8 +201,8 @@ def test_neighbour_clock_skew_does_not_shift_it_in_time(agent_and_link, skew_s):
     agent, link = agent_and_link
     keys = link.keys
     own = link.publisher(keys.robot("r1", "state"), RobotState, STATE)
-    peer = link.publisher(keys.agent("r2", "state"), AgentState, STATE)
-    plan_pub = link.publisher(keys.agent("r2", "plan"), Plan, STATE)
+    peer = link.cell_publisher("r2", "state", AgentState, STATE)
+    plan_pub = link.cell_publisher("r2", "plan", Plan, STATE)
     sender_t = ROBOT_CLOCK_S + skew_s
     state = AgentState("r2", sender_t, (-1.0, 0.0, 0.0, 0.5), (0.5, 0.0))
     # the plan turns r2 towards +y: distinguishable from constant-velocity extrapolation
@@ -210,8 +210,8 @@ def test_neighbour_clock_skew_does_not_shift_it_in_time(agent_and_link, skew_s):
     stamp = time.time() + skew_s
     _publish_until(agent.robot_state, keys.robot("r1", "state"),
                    lambda: own.publish(robot_state(1.5, 0.0, math.pi, ROBOT_CLOCK_S)))
-    _publish_until(agent.peer_states, keys.agent("r2", "state"), lambda: peer.publish(state, stamp=stamp))
-    _publish_until(agent.peer_plans, keys.agent("r2", "plan"), lambda: plan_pub.publish(plan, stamp=stamp))
+    _publish_until(agent.peer_states, keys.agent("r2", "state"), lambda: peer.publish(state, stamp=stamp, position=(-1.0, 0.0)))
+    _publish_until(agent.peer_plans, keys.agent("r2", "plan"), lambda: plan_pub.publish(plan, stamp=stamp, position=(-1.0, 0.0)))
 
     t = ROBOT_CLOCK_S  # r1's clock now (the samples are milliseconds old)
     fresh, lost = agent._neighbours(t)

@@ -44,6 +44,13 @@ def test_shipped_suites_cover_what_they_promise():
     robustness = expand(load_suite("robustness"))
     steps = sorted(dict(run.entry.overrides).get("sapie_fd_step", 0.01) for run in robustness)
     assert steps[0] <= 0.005 and steps[-1] >= 0.04 and {run.controller for run in robustness} == {"sapie"}
+    scale = expand(load_suite("scale"))
+    sizes = {(run.ref.spec, int(dict(run.ref.params)["robots"]), float(dict(run.ref.params).get("density", 10.0)))
+             for run in scale}
+    assert {n for spec, n, _ in sizes if spec == "circle-swap"} == {8, 16, 32, 64, 128}
+    assert {(n, d) for spec, n, d in sizes if spec == "random-goals"} == {(n, d) for n in (16, 32, 64, 128)
+                                                                          for d in (10.0, 20.0)}
+    assert {run.controller for run in scale} == {*OURS, "orca", "cbf-qp"}
 
 
 def test_draws_are_seeded_and_within_their_ranges():
