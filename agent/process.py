@@ -147,8 +147,9 @@ class Agent:
                  compute_lock: threading.Lock | None = None) -> None:
         """``session``: a session shared with other agents of this process (agent.host),
         left open on close; None: its own, on ``config.link``. ``compute_lock``: held for
-        each control step, shared by the agents of one process (the numerical libraries
-        underneath are not all safe to run from two threads at once)."""
+        each control step, shared by the agents of one process: one step at a time (the GIL
+        serialises most of it anyway, and no one has shown CasADi, DAQP and onnxruntime
+        safe to run from two threads at once)."""
         self._compute_lock = compute_lock or threading.Lock()
         self.config = config
         self.robot_id = rid = config.robot_id
@@ -286,8 +287,9 @@ class Agent:
 
     def _on_plan(self, received: Received[Plan]) -> None:
         with self._plans_lock:
-            last = self._plans.get(Keys.entity(received.key))
-            self._plans[Keys.entity(received.key)] = (last[1] if last else None, received)
+            key = Keys.entity(received.key)
+            last = self._plans.get(key)
+            self._plans[key] = (last[1] if last else None, received)
         with self._peer_cond:
             self._peer_cond.notify_all()
 

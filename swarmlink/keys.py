@@ -99,17 +99,11 @@ class Keys:
         """The key an agent publishes spatial ``topic`` on while it stands in ``cell``
         (the plain agent key without cells)."""
         key = self.agent(robot_id, topic)
-        if not self.spatial:
-            return key
-        if topic not in SPATIAL_TOPICS:
-            raise ValueError(f"agent topic {topic!r} has no cell (spatial: {', '.join(SPATIAL_TOPICS)})")
-        return f"{key}{_CELL}{cell[0]}_{cell[1]}"
+        return f"{key}{_cell_chunk(topic, cell)}" if self.spatial else key
 
     def agents_in_cell(self, topic: str, cell: Cell) -> str:
         """Every agent's spatial ``topic`` sent from ``cell``."""
-        if topic not in SPATIAL_TOPICS:
-            raise ValueError(f"agent topic {topic!r} has no cell (spatial: {', '.join(SPATIAL_TOPICS)})")
-        return f"{self.prefix}/agents/*/{topic}{_CELL}{cell[0]}_{cell[1]}"
+        return f"{self.prefix}/agents/*/{topic}{_cell_chunk(topic, cell)}"
 
     def cells_within(self, x: float, y: float, radius_m: float) -> frozenset[Cell]:
         """The cells whose square comes within ``radius_m`` of world point (x, y) m."""
@@ -162,6 +156,13 @@ class Keys:
         if len(parts) == 5 and parts[:3] == [ROOT, self.fleet, "alive"]:
             return parts[3], parts[4]
         return None
+
+
+def _cell_chunk(topic: str, cell: Cell) -> str:
+    """The key suffix of spatial ``topic`` sent from ``cell``."""
+    if topic not in SPATIAL_TOPICS:
+        raise ValueError(f"agent topic {topic!r} has no cell (spatial: {', '.join(SPATIAL_TOPICS)})")
+    return f"{_CELL}{cell[0]}_{cell[1]}"
 
 
 def _id(robot_id: str) -> str:

@@ -207,7 +207,7 @@ class Subscription(Generic[M]):
         self._lock = threading.RLock()  # the hot path takes it directly: Condition's with is Python code
         self._cond = threading.Condition(self._lock)
         self._waiters = 0  # threads in wait_for: notify only when someone listens
-        self._zsubs: dict[str, tuple[int, Any]] = {}  # key expression -> (index, zenoh subscriber)
+        self._zsubs: dict[str, Any] = {}  # key expression -> zenoh subscriber
         self._next_index = itertools.count()
         self.deadline_s = deadline_s
         self.stats = Stats()
@@ -225,13 +225,12 @@ class Subscription(Generic[M]):
         for expr in wanted:
             if expr not in self._zsubs:
                 self._zsubs[expr] = self._declare(expr)
-        for expr in [e for e in self._zsubs if e not in set(wanted)]:
-            _, zsub = self._zsubs.pop(expr)
-            _undeclare(zsub)
+        for expr in set(self._zsubs) - set(wanted):
+            _undeclare(self._zsubs.pop(expr))
         if not self.key_expr and wanted:
             self.key_expr = wanted[0]
 
-    def _declare(self, key_expr: str) -> tuple[int, Any]:
+    def _declare(self, key_expr: str):
         index = next(self._next_index)
         fixed = None if "*" in key_expr else key_expr  # no wildcard: every sample's key
 
@@ -245,7 +244,7 @@ class Subscription(Generic[M]):
             )
         else:
             zsub = z.declare_subscriber(key_expr, on_sample)
-        return index, zsub
+        return zsub
 
     def _on_sample(self, sample: zenoh.Sample, index: int = 0, fixed_key: str | None = None) -> None:
         # Runs on a Zenoh thread: nothing may escape, zenoh would swallow it silently.
@@ -335,7 +334,7 @@ class Subscription(Generic[M]):
     def close(self) -> None:
         self._closed = True
         zsubs, self._zsubs = self._zsubs, {}
-        for _, zsub in zsubs.values():
+        for zsub in zsubs.values():
             _undeclare(zsub)
 
 
