@@ -3,7 +3,12 @@
 For each fleet size N (ramped up, stopping at the first size that fails), a whole local
 fleet runs as ``swarm launch`` runs it, in real time (not lockstep): the MuJoCo simulator
 plus one real agent process per robot over Zenoh on loopback, scenario ``random-goals``
-(standard density) sized N, for a fixed real-time window. The world keeps running for the
+(standard density) sized N, for a fixed real-time window. ``agents_per_process`` K > 1
+hosts K robots' agents per process instead (agent.host: each robot still its own agent,
+loop and tick accounting; the layout as ``swarm eval --agents-per-process``,
+deploy.launch.fleet_layout), ``network`` ``router`` makes every process a client of one
+``swarm router``; each size's row says which layout ran (``agents_per_process``,
+``network``, ``processes``). The world keeps running for the
 whole window even when every robot is at its goal (``swarm sim --no-stop-when-done``);
 the window opens ``warmup_s`` of simulated time after the world's clock starts (which
 waits for every agent to be up), so the agents' start-up is not measured.
@@ -26,9 +31,11 @@ Per size (``sizes``), from what every agent publishes on ``agents/<id>/status``
 - ``cpu_per_agent``: CPU time (utime + stime of ``/proc/<pid>/stat``, every thread) per
   wall second of the window, in cores (1.0 = one core busy), mean/min/max over the
   agents; ``cpu_per_agent_ms_per_tick`` the same per tick run (one status per tick run,
-  skipped ticks not counted); the simulator's,
-  this process's and the whole machine's (``/proc/stat``, other jobs included) beside it,
-  and ``cpu_other_jobs``: the machine's busy cores less this fleet's and this process's.
+  skipped ticks not counted). A hosted agent's is its process's divided by the robots it
+  hosts (one process's threads are not told apart); ``per_process`` has each agent
+  process's own. The simulator's (and router's), this process's and the whole machine's
+  (``/proc/stat``, other jobs included) beside it, and ``cpu_other_jobs``: the machine's
+  busy cores less this fleet's and this process's.
 - ``neighbours_mean``: the mean number of neighbours each agent's controller handled per
   tick (every agent it heard, the status's ``neighbours``), and ``neighbours_in_range_mean``
   those within the sensing radius (from the agents' published positions, sampled every
@@ -36,10 +43,12 @@ Per size (``sizes``), from what every agent publishes on ``agents/<id>/status``
 - ``real_time``: ``late_tick_fraction`` ≤ ``max_late_fraction`` (1 %). The report's
   ``max_real_time_robots`` is the largest such N (null: none).
 
-``cpu_vs_neighbours``: a per-size table, and every agent of the sizes that were not
-starved (``late_tick_fraction`` ≤ ``FIT_MAX_LATE``, 5 %: a starved agent's CPU is what it
-got, not what it needs) as one point (its mean neighbours, its CPU ms per tick run), with
-a least-squares line through them: what one more neighbour costs per tick.
+``cpu_vs_neighbours``: a per-size table, and every agent process of the sizes that were
+not starved (``late_tick_fraction`` ≤ ``FIT_MAX_LATE``, 5 %: a starved agent's CPU is what
+it got, not what it needs) as one point (its robots' mean neighbours, its CPU ms per tick
+run; with one robot per process, every agent a point), with a least-squares line through
+them: what one more neighbour costs per tick. Points are processes because that is what
+``/proc`` measures: a hosted process's per-robot share is one figure for all its robots.
 """
 
 from __future__ import annotations
@@ -57,7 +66,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from deploy.command_line import AgentOptions, link_args
-from deploy.launch import SIM, LocalFleet, LocalFleetSpec, agent_name, endpoint
+from deploy.launch import (NETWORK_ROUTER, NETWORKS, ROUTER, SIM, LocalFleet, LocalFleetSpec, endpoint,
+                           fleet_layout)
 from deploy.processes import ProcessFailed, ProcessTimeout, describe_exit
 from scenarios.registry import ScenarioRef
 from swarmlink import LinkConfig, Received, Session
@@ -80,7 +90,8 @@ LATENCY_DEFINITION = (
     "the command was computed from (same host, one clock): transport + wait for the tick (state 50 Hz, ticks "
     "10 Hz) + scheduling delay + control step"
 )
-CPU_DEFINITION = "utime + stime from /proc/<pid>/stat over the window, per wall second: cores (1.0 = one core)"
+CPU_DEFINITION = ("utime + stime from /proc/<pid>/stat over the window, per wall second: cores (1.0 = one core); "
+                  "a hosted agent's: its process's divided by the robots it hosts")
 
 
 @dataclass(frozen=True)
@@ -105,7 +116,9 @@ class FleetBenchConfig:
     ``warmup_s``: simulated s after the world's clock starts before the window opens.
     ``startup_timeout_s``: wall s for the fleet to come up. ``controller``, ``overrides``:
     every agent's safety filter and ``--set`` values. ``max_late_fraction``: the
-    real-time criterion. ``log_dir``: one log per process and size."""
+    real-time criterion. ``log_dir``: one log per process and size.
+    ``agents_per_process``, ``network``: the fleet's layout (None: by its size, as
+    ``swarm eval`` lays it out: deploy.launch.fleet_layout)."""
 
     sizes: tuple[int, ...] = DEFAULT_SIZES
     scenario: str = DEFAULT_SCENARIO
@@ -120,6 +133,8 @@ class FleetBenchConfig:
     keep_going: bool = False
     sample_every_s: float = 0.5
     connection: Connection = Connection()
+    agents_per_process: int | None = None
+    network: str | None = None
     log_dir: Path | None = None
     json_out: Path | None = None
 
@@ -128,6 +143,14 @@ class FleetBenchConfig:
             raise ValueError(f"--sizes needs fleet sizes >= 1, got {self.sizes}")
         if self.duration_s <= 0 or self.warmup_s < 0:
             raise ValueError("--duration must be > 0 and --warmup >= 0")
+        if self.agents_per_process is not None and self.agents_per_process < 1:
+            raise ValueError("--agents-per-process must be at least 1")
+        if self.network is not None and self.network not in NETWORKS:
+            raise ValueError(f"unknown --network {self.network!r} (valid: {', '.join(NETWORKS)})")
+        c = self.connection
+        if self.network == NETWORK_ROUTER and (c.mode or c.connect or c.listen or c.config_file):
+            raise ValueError("--network router wires every process to its own router: "
+                             "--mode, --connect, --listen and --config do not apply")
 
 
 # ---------------------------------------------------------------- /proc
@@ -162,11 +185,14 @@ class StartTimeout(RuntimeError):
 
 
 class _BenchFleet(LocalFleet):
-    """A local fleet whose processes also take the benchmark's connection flags."""
+    """A local fleet whose processes also take the benchmark's connection flags (a mesh's
+    only: a routed fleet's are its router's, see FleetBenchConfig)."""
 
     def __init__(self, spec: LocalFleetSpec, connection: Connection) -> None:
         super().__init__(spec)
         self.connection = c = connection
+        if self.routed:
+            return
         tools = self.link_for_tools
         self.link_for_tools = LinkConfig(
             mode=c.mode or tools.mode, listen=(*tools.listen, *c.listen), connect=(*tools.connect, *c.connect),
@@ -174,6 +200,8 @@ class _BenchFleet(LocalFleet):
         )
 
     def _link(self, port: int, connect: list[int]) -> list[str]:
+        if self.routed:
+            return super()._link(port, connect)
         c = self.connection
         return link_args(mode=c.mode, connect=[*(endpoint(p) for p in connect), *c.connect],
                          listen=[endpoint(port)], config_file=c.config_file, multicast=False, fleet=self.spec.fleet)
@@ -296,49 +324,65 @@ def _round(value: float | None, digits: int = 4) -> float | None:
     return None if value is None else round(float(value), digits)
 
 
-def _summarise(cfg: FleetBenchConfig, n: int, scenario, window: _Window, recorder: _Recorder,
+def _summarise(cfg: FleetBenchConfig, n: int, fleet: _BenchFleet, window: _Window, recorder: _Recorder,
                dt: float) -> dict:
     start, end = window.start, window.end
     wall = end - start
     statuses, world = recorder.window(start, end)
-    by_robot = _per_agent(scenario.robot_ids, statuses)
+    by_robot = _per_agent(fleet.scenario.robot_ids, statuses)
+
+    def cpu_of(name: str) -> float | None:
+        c0, c1 = window.cpu_start.get(name), window.cpu_end.get(name)
+        return (c1 - c0) / wall if c0 is not None and c1 is not None else None
+
     late = scheduled = stale = 0
     latencies: list[float] = []
     delays: list[float] = []
     steps: list[float] = []
     agents: list[dict] = []
+    processes: list[dict] = []
     silent: list[str] = []
-    for rid, ss in by_robot.items():
-        name = agent_name(rid)
-        c0, c1 = window.cpu_start.get(name), window.cpu_end.get(name)
-        cpu = (c1 - c0) / wall if c0 is not None and c1 is not None else None
-        if len(ss) < 2:
-            silent.append(rid)
-            agents.append({"robot": rid, "cpu": _round(cpu), "statuses": len(ss)})
-            continue
-        a_late = ss[-1].late_ticks - ss[0].late_ticks
-        a_sched = ss[-1].scheduled_ticks - ss[0].scheduled_ticks
-        late, scheduled = late + a_late, scheduled + a_sched
-        stale += sum(s.robot_stale for s in ss[1:])
-        latencies += [s.command_latency_ms for s in ss[1:] if s.command_latency_ms is not None]
-        delays += [s.tick_delay_ms for s in ss[1:] if s.tick_delay_ms is not None]
-        steps += [s.control_step_ms for s in ss[1:] if not s.robot_stale]
-        in_range = window.in_range.get(rid, [])
-        agents.append({
-            "robot": rid, "cpu": _round(cpu),
-            # per tick run (one status each): a starved agent skips ticks, and those cost nothing
-            "cpu_ms_per_tick": _round(cpu * wall / (len(ss) - 1) * 1e3, 3) if cpu is not None else None,
-            "neighbours": _round(_mean([s.neighbours for s in ss]), 2),
-            "neighbours_in_range": _round(_mean(in_range), 2),
-            "late_ticks": a_late, "scheduled_ticks": a_sched, "statuses": len(ss),
+    for name, rids in fleet.hosts.items():
+        process_cpu = cpu_of(name)
+        cpu = process_cpu / len(rids) if process_cpu is not None else None  # a hosted agent's share
+        # per tick run (one status each): a starved agent skips ticks, and those cost nothing
+        ticks_run = sum(max(len(by_robot[rid]) - 1, 0) for rid in rids)
+        ms_per_tick = _round(process_cpu * wall / ticks_run * 1e3, 3) if process_cpu is not None and ticks_run else None
+        hosted: list[dict] = []
+        for rid in rids:
+            ss = by_robot[rid]
+            if len(ss) < 2:
+                silent.append(rid)
+                hosted.append({"robot": rid, "process": name, "cpu": _round(cpu), "statuses": len(ss)})
+                continue
+            a_late = ss[-1].late_ticks - ss[0].late_ticks
+            a_sched = ss[-1].scheduled_ticks - ss[0].scheduled_ticks
+            late, scheduled = late + a_late, scheduled + a_sched
+            stale += sum(s.robot_stale for s in ss[1:])
+            latencies += [s.command_latency_ms for s in ss[1:] if s.command_latency_ms is not None]
+            delays += [s.tick_delay_ms for s in ss[1:] if s.tick_delay_ms is not None]
+            steps += [s.control_step_ms for s in ss[1:] if not s.robot_stale]
+            hosted.append({
+                "robot": rid, "process": name, "cpu": _round(cpu), "cpu_ms_per_tick": ms_per_tick,
+                "neighbours": _round(_mean([s.neighbours for s in ss]), 2),
+                "neighbours_in_range": _round(_mean(window.in_range.get(rid, [])), 2),
+                "late_ticks": a_late, "scheduled_ticks": a_sched, "statuses": len(ss),
+            })
+        agents += hosted
+        heard = [a for a in hosted if "neighbours" in a]
+        processes.append({
+            "process": name, "robots": list(rids), "cpu": _round(process_cpu), "cpu_per_agent": _round(cpu),
+            "cpu_ms_per_tick": ms_per_tick,
+            "neighbours": _round(_mean([a["neighbours"] for a in heard]), 2),
+            "neighbours_in_range": _round(
+                _mean([a["neighbours_in_range"] for a in heard if a["neighbours_in_range"] is not None]), 2),
+            "late_ticks": sum(a["late_ticks"] for a in heard),
+            "scheduled_ticks": sum(a["scheduled_ticks"] for a in heard),
         })
     cpus = [a["cpu"] for a in agents if a["cpu"] is not None]
     per_tick = [a["cpu_ms_per_tick"] for a in agents if a.get("cpu_ms_per_tick") is not None]
-
-    def other_cpu(name: str) -> float | None:
-        c0, c1 = window.cpu_start.get(name), window.cpu_end.get(name)
-        return _round((c1 - c0) / wall) if c0 is not None and c1 is not None else None
-
+    # Everything else this fleet runs (the simulator, a router) and this process.
+    others = {name: _round(cpu_of(name)) for name in [*fleet.processes.procs, "bench"] if name not in fleet.hosts}
     busy = (window.machine_end[0] - window.machine_start[0]) / wall
     sim_rtf = ((world[-1][1] - world[0][1]) / (world[-1][0] - world[0][0])
                if len(world) >= 2 and world[-1][0] > world[0][0] else None)
@@ -350,6 +394,9 @@ def _summarise(cfg: FleetBenchConfig, n: int, scenario, window: _Window, recorde
 
     return {
         "robots": n,
+        "agents_per_process": fleet.spec.agents_per_process,
+        "network": fleet.spec.network,
+        "processes": len(fleet.hosts),
         "real_time": real_time,
         "late_tick_fraction": _round(fraction, 5),
         "late_ticks": late,
@@ -362,10 +409,11 @@ def _summarise(cfg: FleetBenchConfig, n: int, scenario, window: _Window, recorde
                           "max": _round(max(cpus)) if cpus else None},
         "cpu_per_agent_ms_per_tick": _round(_mean(per_tick), 3),
         "cpu_agents_total": _round(sum(cpus), 3),
-        "cpu_sim": other_cpu(SIM),
-        "cpu_bench": other_cpu("bench"),
+        "cpu_sim": others.get(SIM),
+        **({"cpu_router": others[ROUTER]} if ROUTER in others else {}),
+        "cpu_bench": others.get("bench"),
         "cpu_machine_busy": _round(busy, 3),
-        "cpu_other_jobs": _round(busy - sum(cpus) - (other_cpu(SIM) or 0.0) - (other_cpu("bench") or 0.0), 3),
+        "cpu_other_jobs": _round(busy - sum(cpus) - sum(v or 0.0 for v in others.values()), 3),
         "neighbours_mean": _round(_mean([a["neighbours"] for a in agents if a.get("neighbours") is not None]), 2),
         "neighbours_in_range_mean": _round(
             _mean([a["neighbours_in_range"] for a in agents if a.get("neighbours_in_range") is not None]), 2),
@@ -375,6 +423,7 @@ def _summarise(cfg: FleetBenchConfig, n: int, scenario, window: _Window, recorde
         "sim_real_time_factor": _round(sim_rtf, 3),
         "loadavg_start": window.load_start,
         "loadavg_end": window.load_end,
+        "per_process": processes,
         "per_agent": agents,
     }
 
@@ -384,6 +433,7 @@ def run_size(cfg: FleetBenchConfig, n: int) -> dict:
     from agent.config import config_for_scenario
 
     ref = ScenarioRef.of(cfg.scenario, {**cfg.params, "robots": str(n)}, cfg.seed)
+    per_process, network = fleet_layout(n, cfg.agents_per_process, cfg.network)
     spec = LocalFleetSpec(
         scenario=ref, lockstep=False,
         agents=AgentOptions(controller=cfg.controller, overrides=dict(cfg.overrides)),
@@ -392,6 +442,7 @@ def run_size(cfg: FleetBenchConfig, n: int) -> dict:
         log_dir=cfg.log_dir / f"robots-{n}" if cfg.log_dir is not None else None,
         restart=None,  # a crashed agent fails the size
         sim_stop_when_done=False,
+        agents_per_process=per_process, network=network,
     )
     overrides = dict(cfg.overrides)
     if cfg.controller:
@@ -414,9 +465,10 @@ def run_size(cfg: FleetBenchConfig, n: int) -> dict:
                 error = str(err)
             window.close_window()
             if window.start is not None:
-                row = _summarise(cfg, n, fleet.scenario, window, recorder, controller.dt)
+                row = _summarise(cfg, n, fleet, window, recorder, controller.dt)
             else:
-                row = {"robots": n, "real_time": False, "late_tick_fraction": None}
+                row = {"robots": n, "agents_per_process": per_process, "network": network,
+                       "processes": len(fleet.hosts), "real_time": False, "late_tick_fraction": None}
     row["scenario"] = fleet.scenario.name
     row["filter"], row["solver"] = controller.safety_filter, controller.solver
     row["wall_s"] = round(time.monotonic() - t0, 1)
@@ -432,11 +484,11 @@ FIT_MAX_LATE = 0.05
 
 
 def cpu_vs_neighbours(rows: Sequence[dict]) -> dict:
-    """CPU ms per tick against the neighbours handled: every agent of every size that was
-    not starved (late ticks ≤ FIT_MAX_LATE) a point."""
+    """CPU ms per tick against the neighbours handled: every agent process of every size
+    that was not starved (late ticks ≤ FIT_MAX_LATE) a point."""
     fitted = [r for r in rows if r.get("late_tick_fraction") is not None and r["late_tick_fraction"] <= FIT_MAX_LATE]
     points = [(a["neighbours"], a.get("neighbours_in_range"), a["cpu_ms_per_tick"])
-              for r in fitted for a in r.get("per_agent", ())
+              for r in fitted for a in r.get("per_process", ())
               if a.get("neighbours") is not None and a.get("cpu_ms_per_tick") is not None]
     out: dict[str, Any] = {
         "by_size": [{"robots": r["robots"], "neighbours_mean": r.get("neighbours_mean"),
@@ -445,7 +497,7 @@ def cpu_vs_neighbours(rows: Sequence[dict]) -> dict:
                      "cpu_per_agent_ms_per_tick": r.get("cpu_per_agent_ms_per_tick")} for r in rows],
         "fit_sizes": [r["robots"] for r in fitted],
         "fit_max_late_fraction": FIT_MAX_LATE,
-        "agents": len(points),
+        "processes": len(points),
     }
     for key, idx in (("fit_neighbours", 0), ("fit_neighbours_in_range", 1)):
         xs = np.array([p[idx] for p in points if p[idx] is not None], dtype=float)
@@ -480,6 +532,8 @@ def main(cfg: FleetBenchConfig) -> dict:
         "duration_s": cfg.duration_s,
         "warmup_s": cfg.warmup_s,
         "max_late_fraction": cfg.max_late_fraction,
+        "agents_per_process": cfg.agents_per_process,  # as asked (None: by size); each row says what ran
+        "network": cfg.network,
         "definitions": {"late_tick": LATE_TICK_DEFINITION, "command_latency": LATENCY_DEFINITION,
                         "cpu": CPU_DEFINITION},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
@@ -488,7 +542,8 @@ def main(cfg: FleetBenchConfig) -> dict:
         "sizes": [],
     }
     for n in cfg.sizes:
-        log.info("fleet of %d robots (%s)", n, cfg.scenario)
+        log.info("fleet of %d robots (%s, %d agents per process, %s)", n, cfg.scenario,
+                 *fleet_layout(n, cfg.agents_per_process, cfg.network))
         row = run_size(cfg, n)
         report["sizes"].append(row)
         log.info("%d robots: late %s, latency p99 %s ms, CPU/agent %s, real time %s%s", n,

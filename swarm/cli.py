@@ -61,6 +61,15 @@ def add_via_flag(parser: argparse.ArgumentParser) -> None:
                              "(real time; needs the ros2 extra)")
 
 
+def add_layout_flags(parser: argparse.ArgumentParser) -> None:
+    """How a local fleet is laid out in processes (deploy.launch.fleet_layout)."""
+    parser.add_argument("--agents-per-process", type=int, metavar="K",
+                        help="host K robots' agents per process (default 1; 8 past 32 robots): each still its own agent")
+    parser.add_argument("--network", choices=("mesh", "router"),
+                        help="mesh: every process a peer of the others (default, at any size); router: clients of "
+                             "one swarm router")
+
+
 def add_scenario_args(parser: argparse.ArgumentParser, optional: bool = False) -> None:
     parser.add_argument("scenario", metavar="SCENARIO", nargs="?" if optional else None,
                         help="a TOML file, a shipped scenario or a family name")
@@ -194,9 +203,11 @@ def _bench_fleet(args: argparse.Namespace) -> int:
         overrides=parse_set_items(args.set), max_late_fraction=args.max_late, keep_going=args.keep_going,
         connection=Connection(mode=args.mode, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                               config_file=args.config, fleet=args.fleet),
+        agents_per_process=args.agents_per_process, network=args.network,
         log_dir=args.logs, json_out=args.json,
     ))
-    _print_json({**report, "sizes": [{k: v for k, v in row.items() if k != "per_agent"} for row in report["sizes"]]})
+    _print_json({**report, "sizes": [{k: v for k, v in row.items() if k not in ("per_agent", "per_process")}
+                                     for row in report["sizes"]]})
     return 0 if report["sizes"] and all("error" not in r for r in report["sizes"]) else 1
 
 
@@ -541,11 +552,7 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--json", type=Path, metavar="OUT")
     ev.add_argument("--logs", type=Path, metavar="DIR", help="keep every process's log here")
     ev.add_argument("--record", type=Path, metavar="OUT.mcap", help="record the run to MCAP")
-    ev.add_argument("--agents-per-process", type=int, metavar="K",
-                    help="host K robots' agents per process (default 1; 8 past 32 robots): each still its own agent")
-    ev.add_argument("--network", choices=("mesh", "router"),
-                    help="mesh: every process a peer of the others (default); router: clients of one swarm router "
-                         "(default past 32 robots)")
+    add_layout_flags(ev)
     add_chaos_flags(ev)
     add_protective_stop_flag(ev)
     add_via_flag(ev)
@@ -792,8 +799,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     faults.add_argument("--markdown", type=Path, metavar="OUT.md")
     faults.add_argument("--logs", type=Path, metavar="DIR")
     faults.set_defaults(run=_bench_faults)
-    fleet = kinds.add_parser("fleet", help="the largest fleet (simulator + one agent process per robot) that runs "
-                                           "in real time here: late ticks, command latency, CPU per agent")
+    fleet = kinds.add_parser("fleet", help="the largest fleet (simulator + one agent process per robot, or K per "
+                                           "process) that runs in real time here: late ticks, command latency, "
+                                           "CPU per agent")
     fleet.add_argument("scenario", metavar="SCENARIO", nargs="?", default="random-goals",
                        help="a family sized by -p robots=N (default random-goals; circle-swap also fits)")
     fleet.add_argument("-p", "--param", action="append", default=[], metavar="KEY=VALUE",
@@ -811,6 +819,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                        help="controller override for every agent (e.g. solver=rti-daqp)")
     fleet.add_argument("--logs", type=Path, metavar="DIR", help="one log per process, per size")
     fleet.add_argument("--json", type=Path, metavar="OUT")
+    add_layout_flags(fleet)
     add_connection_flags(fleet)
     fleet.set_defaults(run=_bench_fleet)
     mesh = kinds.add_parser("mesh", help="N peers all-to-all publishing state: delivery and latency")

@@ -40,12 +40,12 @@ def test_cpu_seconds_reads_this_process():
 
 def test_cpu_vs_neighbours_fits_a_line():
     rows = [{"robots": n, "late_tick_fraction": 0.0,
-             "per_agent": [{"neighbours": n - 1, "neighbours_in_range": 1.0,
-                            "cpu_ms_per_tick": 5.0 + 0.5 * (n - 1)}] * n} for n in (2, 4, 8)]
+             "per_process": [{"neighbours": n - 1, "neighbours_in_range": 1.0,
+                              "cpu_ms_per_tick": 5.0 + 0.5 * (n - 1)}] * n} for n in (2, 4, 8)]
     starved = {"robots": 16, "late_tick_fraction": 0.5,
-               "per_agent": [{"neighbours": 15, "neighbours_in_range": 3.0, "cpu_ms_per_tick": 1.0}] * 16}
+               "per_process": [{"neighbours": 15, "neighbours_in_range": 3.0, "cpu_ms_per_tick": 1.0}] * 16}
     fit = cpu_vs_neighbours([*rows, starved])
-    assert fit["agents"] == 14 and fit["fit_sizes"] == [2, 4, 8]
+    assert fit["processes"] == 14 and fit["fit_sizes"] == [2, 4, 8]
     assert len(fit["by_size"]) == 4
     assert fit["fit_neighbours"]["ms_per_tick_per_neighbour"] == pytest.approx(0.5)
     assert fit["fit_neighbours"]["ms_per_tick_at_zero"] == pytest.approx(5.0)
