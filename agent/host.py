@@ -22,12 +22,21 @@ from swarmlink.lifecycle import stop_on_signals
 log = logging.getLogger(__name__)
 
 
-def run_agent(agent: Agent) -> None:
-    """One agent's loop (lockstep or real time), as its own process would run it."""
+def run_agent(agent: Agent, phase_s: float = 0.0) -> None:
+    """One agent's loop (lockstep or real time, its first tick ``phase_s`` s from now), as
+    its own process would run it."""
     if agent.config.lockstep:
         agent.run_lockstep()
     else:
-        agent.run_realtime()
+        agent.run_realtime(phase_s)
+
+
+def tick_phases(agents: Sequence[Agent]) -> list[float]:
+    """Each real-time agent's first tick after its thread starts, s: spread evenly over
+    the control period. Started together, the agents of one process would all tick at
+    the same instant and queue for the GIL and the compute lock, the last one a whole
+    queue late; one process per robot starts at whatever phase its start-up gives."""
+    return [i * a.config.controller.dt / len(agents) for i, a in enumerate(agents)]
 
 
 def main(configs: Sequence[AgentConfig], stop: threading.Event | None = None) -> int:
@@ -47,15 +56,16 @@ def main(configs: Sequence[AgentConfig], stop: threading.Event | None = None) ->
             agents.append(Agent(config, stop, session=session, compute_lock=compute))
         log.info("hosting %d agents: %s", len(agents), ", ".join(a.robot_id for a in agents))
 
-        def loop(agent: Agent) -> None:
+        def loop(agent: Agent, phase_s: float) -> None:
             try:
-                run_agent(agent)
+                run_agent(agent, phase_s)
             except Exception:
                 log.exception("agent %s failed", agent.robot_id)
                 failed.append(agent.robot_id)
                 stop.set()  # a host with a dead agent is restarted whole, as its process would be
 
-        threads = [threading.Thread(target=loop, args=(a,), name=f"agent-{a.robot_id}", daemon=True) for a in agents]
+        threads = [threading.Thread(target=loop, args=(a, phase), name=f"agent-{a.robot_id}", daemon=True)
+                   for a, phase in zip(agents, tick_phases(agents))]
         for thread in threads:
             thread.start()
         while any(t.is_alive() for t in threads):

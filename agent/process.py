@@ -569,9 +569,13 @@ class Agent:
         radius = self.config.neighbour_range_m + 0.5 * self.config.neighbour_margin_m
         return {j for j, p in last.items() if self._in_scope(j, p, own, radius)}
 
-    def run_realtime(self) -> None:
+    def run_realtime(self, phase_s: float = 0.0) -> None:
+        """The real-time loop; its first tick ``phase_s`` s from now (agent.host spreads the
+        agents of one process over the period)."""
         dt = self.config.controller.dt
         self.timing = TickTiming(dt, self.clock)
+        if self.stop.wait(phase_s):
+            return
         next_t = self.clock()
         while not self.stop.is_set():
             own = self._own_state()

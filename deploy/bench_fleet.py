@@ -359,14 +359,19 @@ def _summarise(cfg: FleetBenchConfig, n: int, fleet: _BenchFleet, window: _Windo
             a_sched = ss[-1].scheduled_ticks - ss[0].scheduled_ticks
             late, scheduled = late + a_late, scheduled + a_sched
             stale += sum(s.robot_stale for s in ss[1:])
-            latencies += [s.command_latency_ms for s in ss[1:] if s.command_latency_ms is not None]
-            delays += [s.tick_delay_ms for s in ss[1:] if s.tick_delay_ms is not None]
+            a_latencies = [s.command_latency_ms for s in ss[1:] if s.command_latency_ms is not None]
+            a_delays = [s.tick_delay_ms for s in ss[1:] if s.tick_delay_ms is not None]
+            latencies += a_latencies
+            delays += a_delays
             steps += [s.control_step_ms for s in ss[1:] if not s.robot_stale]
             hosted.append({
                 "robot": rid, "process": name, "cpu": _round(cpu), "cpu_ms_per_tick": ms_per_tick,
                 "neighbours": _round(_mean([s.neighbours for s in ss]), 2),
                 "neighbours_in_range": _round(_mean(window.in_range.get(rid, [])), 2),
                 "late_ticks": a_late, "scheduled_ticks": a_sched, "statuses": len(ss),
+                # per robot: a hosted agent its siblings hold up shows here, not only in the sums
+                "tick_delay_ms_p99": _round(percentiles(a_delays, (99,))["p99"], 3),
+                "command_latency_ms_p99": _round(percentiles(a_latencies, (99,))["p99"], 3),
             })
         agents += hosted
         heard = [a for a in hosted if "neighbours" in a]
