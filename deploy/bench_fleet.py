@@ -374,15 +374,15 @@ def _summarise(cfg: FleetBenchConfig, n: int, fleet: _BenchFleet, window: _Windo
                 "command_latency_ms_p99": _round(percentiles(a_latencies, (99,))["p99"], 3),
             })
         agents += hosted
-        heard = [a for a in hosted if "neighbours" in a]
+        reporting = [a for a in hosted if "neighbours" in a]  # not silent
         processes.append({
             "process": name, "robots": list(rids), "cpu": _round(process_cpu), "cpu_per_agent": _round(cpu),
             "cpu_ms_per_tick": ms_per_tick,
-            "neighbours": _round(_mean([a["neighbours"] for a in heard]), 2),
+            "neighbours": _round(_mean([a["neighbours"] for a in reporting]), 2),
             "neighbours_in_range": _round(
-                _mean([a["neighbours_in_range"] for a in heard if a["neighbours_in_range"] is not None]), 2),
-            "late_ticks": sum(a["late_ticks"] for a in heard),
-            "scheduled_ticks": sum(a["scheduled_ticks"] for a in heard),
+                _mean([a["neighbours_in_range"] for a in reporting if a["neighbours_in_range"] is not None]), 2),
+            "late_ticks": sum(a["late_ticks"] for a in reporting),
+            "scheduled_ticks": sum(a["scheduled_ticks"] for a in reporting),
         })
     cpus = [a["cpu"] for a in agents if a["cpu"] is not None]
     per_tick = [a["cpu_ms_per_tick"] for a in agents if a.get("cpu_ms_per_tick") is not None]

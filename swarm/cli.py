@@ -64,7 +64,8 @@ def add_via_flag(parser: argparse.ArgumentParser) -> None:
 def add_layout_flags(parser: argparse.ArgumentParser) -> None:
     """How a local fleet is laid out in processes (deploy.launch.fleet_layout)."""
     parser.add_argument("--agents-per-process", type=int, metavar="K",
-                        help="host K robots' agents per process (default 1; 8 past 32 robots): each still its own agent")
+                        help="host K robots' agents per process (default 1; 8 past 32 robots): "
+                             "each still its own agent")
     parser.add_argument("--network", choices=("mesh", "router"),
                         help="mesh: every process a peer of the others (default, at any size); router: clients of "
                              "one swarm router")
