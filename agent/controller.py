@@ -25,7 +25,7 @@ from agent.nominal import Role, circular_mean, nominal_state, role_from_scenario
 from agent.perception import Obstacles
 from agent.reference import Reference, nearest_segment_heading
 from agent.passage import PassageGate, passage_gate
-from agent.rotary import rotary_waypoints
+from agent.rotary import rotary_route
 from agent.routes import formation_route, map_routes, planning_clearance
 from agent.filters import make_filter
 from agent.safety import Observation, braking_input, clearances, input_bounds
@@ -111,13 +111,16 @@ class Controller:
             self.role = replace(self.role, waypoints=path)
         self.reference: Reference | None = None
         self.gate: PassageGate | None = None
+        # Task time s before which the robot stands at its start (a later roundabout wave).
+        self.departure_s = 0.0
         if self.role.is_leader:
             routes = map_routes(scenario, config) if not self.role.formation else {}
             # A route round the map is not the straight line the roundabouts are laid on.
             detour = len(routes.get(robot_id, ())) > 1
-            rotary = None if detour else rotary_waypoints(scenario, robot_id, config)
+            rotary = None if detour else rotary_route(scenario, robot_id, config)
             if rotary:  # a roundabout route is conflict-free by construction: walk it near v_max
-                waypoints, cruise = rotary, config.rotary_cruise_speed
+                waypoints, cruise = rotary.waypoints, config.rotary_cruise_speed
+                self.departure_s = rotary.departure_s
             else:
                 waypoints, cruise = routes.get(robot_id, self.role.waypoints), self.role.cruise_speed
             self.reference = Reference(self.role.start, waypoints, cruise, config)
@@ -188,7 +191,10 @@ class Controller:
         valid = {k: neighbours[k] for k in sorted(neighbours) if k != self.robot_id and neighbours[k].is_finite()}
 
         futures = _Futures(valid, t, cfg)
-        xhat, reference_now, at_goal_ref = self._nominal(x, valid, futures, t)
+        if t < self.departure_s:  # its wave has not left: it stands, heading kept
+            xhat, reference_now, at_goal_ref = None, None, False
+        else:
+            xhat, reference_now, at_goal_ref = self._nominal(x, valid, futures, t)
         hold = xhat is None
         aside = None
         if hold:

@@ -14,7 +14,20 @@ as the MPC's pass bias) and tangent out to its goal. In the symmetric swap all r
 stay on a shrinking-then-growing regular polygon that never gets narrower than the
 spacing.
 
-World frame, m, rad.
+A ring has room for so many robots (it may come no nearer any start or goal than half a
+spacing). A group that does not fit on it at the spacing gets the ring that fits, at a
+smaller spacing, unless that spacing is under the MPC's avoidance radius of neighbours:
+a ring that tight is a standing jam (32 robots on a 4 m circle: 0.67 m chords). Then the
+group goes in two waves: every other member in the order of their starts round the
+centre, so each robot that waits stands between two that go, on the ring that seats half
+the group at the spacing. The second wave leaves at ``wave_period_s``, the time the
+slowest route of the first takes at the cruise speed plus a half turn in place, so the
+first has left the ring when the second enters it. A robot of a wave approaches along the line to the centre until half a spacing
+outside the ring, clear of the robots that wait beside its start, then merges tangent
+into it; it leaves the same way, radially to its goal between the robots standing there.
+One wave keeps the straight tangent legs.
+
+World frame, m, rad, s.
 """
 
 from __future__ import annotations
@@ -24,6 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.safety import clearances
+
+
+# The fewest robots on a ring worth a wave of its own. Groups of conflicting routes that
+# only touch in pairs (random goals) make rings of two that waves would only serialise.
+MIN_WAVE = 3
+
 
 @dataclass(frozen=True)
 class Rotary:
@@ -32,6 +52,14 @@ class Rotary:
     centre: tuple[float, float]
     radius: float
     members: tuple[str, ...]
+    waves: tuple[int, ...] = ()
+    """The wave of each member (aligned with ``members``); empty: one wave."""
+    wave_period_s: float = 0.0
+    """Wave w leaves at w x this, s."""
+
+    def departure_s(self, robot_id: str) -> float:
+        """When ``robot_id`` leaves its start, task time s."""
+        return self.waves[self.members.index(robot_id)] * self.wave_period_s if self.waves else 0.0
 
 
 def _positions(start: np.ndarray, goal: np.ndarray, speed: float, times: np.ndarray) -> np.ndarray:
@@ -49,13 +77,18 @@ def find_rotaries(
     speed: float,
     spacing: float,
     dt: float = 0.1,
+    turn_rate: float = 1.5,
+    min_chord: float = 0.0,
 ) -> list[Rotary]:
     """The roundabouts of robots with straight ``routes`` {id: (start, goal)} walked at
     ``speed`` m/s from t = 0; ``spacing`` is the centre distance kept on the ring, m.
 
     A pair conflicts when its closest approach is under ``spacing`` and the meeting point
     is more than ``spacing`` from all four ends (robots queueing at a start or goal are
-    not helped by a detour). Deterministic: every agent computes the same list.
+    not helped by a detour). ``turn_rate``: the robots' yaw-rate bound, rad/s (a wave's
+    period allows for a half turn in place). ``min_chord``: the closest a ring capped by
+    its room may seat its members, m; tighter, the group goes in waves. Deterministic: every agent computes the
+    same list.
     """
     ids = sorted(routes)
     ends = {i: (np.asarray(routes[i][0], float), np.asarray(routes[i][1], float)) for i in ids}
@@ -86,24 +119,60 @@ def find_rotaries(
         members = tuple(i for i in ids if root(i) == group)
         centre = np.mean([p for a, _, p in meets if root(a) == group], axis=0)
         n = len(members)
-        # The members sit on a regular n-gon when the ring is full: chord = spacing.
-        radius = spacing / (2.0 * math.sin(math.pi / n))
         # Leave room to turn into and out of the ring from every start and goal (half a
         # spacing: a full one caps the 16-robot swap's ring at 1.09 m chords, which the
         # legged robots' tracking errors close to stalls).
         room = min(float(np.linalg.norm(e - centre)) for i in members for e in ends[i]) - 0.5 * spacing
-        radius = min(radius, room)
-        if radius >= 0.5 * spacing:
-            rotaries.append(Rotary(centre=(float(centre[0]), float(centre[1])), radius=float(radius), members=members))
+        radius, k = _ring(n, spacing, room, min_chord)
+        if radius < 0.5 * spacing:
+            continue
+        waves: tuple[int, ...] = ()
+        period = 0.0
+        if k > 1:
+            order = sorted(members, key=lambda i: math.atan2(*(ends[i][0] - centre)[::-1]))
+            wave_of = {i: rank % k for rank, i in enumerate(order)}
+            waves = tuple(wave_of[i] for i in members)
+            rotary = Rotary((float(centre[0]), float(centre[1])), float(radius), members)
+            longest = max(_length(ends[i][0], route_round(*ends[i], rotary, approach=True, spacing=spacing))
+                          for i in members)
+            period = longest / speed + math.pi / turn_rate
+        rotaries.append(Rotary(centre=(float(centre[0]), float(centre[1])), radius=float(radius), members=members,
+                               waves=waves, wave_period_s=period))
     return rotaries
 
 
+def _ring(n: int, spacing: float, room: float, min_chord: float) -> tuple[float, int]:
+    """(radius m, waves) of a roundabout for n robots: the ring that seats them at
+    ``spacing`` if it fits in ``room`` m; else two waves if half of them (at least
+    ``MIN_WAVE`` robots) fit on a ring at ``spacing`` and a ring of radius ``room`` would
+    seat them all closer than ``min_chord`` m; else that capped ring."""
+    full = spacing / (2.0 * math.sin(math.pi / n)) if n > 1 else 0.0
+    if full <= room:
+        return full, 1
+    half = -(-n // 2)
+    if half >= MIN_WAVE and 2.0 * room * math.sin(math.pi / n) < min_chord:
+        radius = spacing / (2.0 * math.sin(math.pi / half))
+        if radius <= room:
+            return radius, 2
+    return room, 1
+
+
+def _length(start: np.ndarray, waypoints: tuple[tuple[float, float], ...]) -> float:
+    """Length of the polyline from ``start`` through ``waypoints``, m."""
+    points = np.vstack([start, np.asarray(waypoints, float)])
+    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
+
+
 def route_round(
-    start: tuple[float, float], goal: tuple[float, float], rotary: Rotary, arc_step_rad: float = math.radians(15.0)
+    start: tuple[float, float], goal: tuple[float, float], rotary: Rotary, arc_step_rad: float = math.radians(15.0),
+    approach: bool | None = None, spacing: float | None = None,
 ) -> tuple[tuple[float, float], ...]:
     """Waypoints (ending at ``goal``) from ``start`` tangent into the ring, counter-clockwise
     round it and tangent out to ``goal``; just ``(goal,)`` when the straight segment
-    does not enter the ring or an end lies inside it. World m."""
+    does not enter the ring or an end lies inside it. ``approach`` (default: the rotary
+    goes in waves): first along the line to the centre to ``spacing`` / 2 (default: the
+    ring's chord, for the members of one wave) outside the ring, and last from there out
+    to the goal. World m."""
     c = np.asarray(rotary.centre, float)
     p, g = np.asarray(start, float), np.asarray(goal, float)
     r = rotary.radius
@@ -112,6 +181,20 @@ def route_round(
     frac = float(np.clip(np.dot(c - p, seg) / max(float(seg @ seg), 1e-12), 0.0, 1.0))
     if dp <= r or dg <= r or float(np.linalg.norm(p + frac * seg - c)) >= r:
         return (tuple(goal),)
+    if approach is None:
+        approach = len(rotary.waves) > 0
+    if approach:
+        if spacing is None:
+            per_wave = -(-len(rotary.members) // (max(rotary.waves) + 1)) if rotary.waves else len(rotary.members)
+            spacing = 2.0 * r * math.sin(math.pi / max(per_wave, 2))  # the ring's chord
+        outside = r + 0.5 * spacing
+        entry = c + (p - c) * min(1.0, outside / dp)
+        leave = c + (g - c) * min(1.0, outside / dg)
+        inner = route_round(tuple(entry), tuple(leave), rotary, arc_step_rad, approach=False)
+        legs = [tuple(map(float, entry))] if dp > outside + 1e-9 else []
+        if inner == (tuple(leave),):  # the pulled-in ends no longer cross the ring
+            return (tuple(goal),)
+        return (*legs, *inner[:-1], *((tuple(map(float, leave)),) if dg > outside + 1e-9 else ()), tuple(goal))
     # Tangent points: entering counter-clockwise at phi_p + acos(r/dp), leaving at phi_g - acos(r/dg).
     phi_in = math.atan2(p[1] - c[1], p[0] - c[0]) + math.acos(r / dp)
     phi_out = math.atan2(g[1] - c[1], g[0] - c[0]) - math.acos(r / dg)
@@ -124,8 +207,17 @@ def route_round(
     return (*arc, tuple(goal))
 
 
-def rotary_waypoints(scenario, robot_id: str, config) -> tuple[tuple[float, float], ...] | None:
-    """The waypoints of ``robot_id`` round its roundabout, or None (not in a formation-free
+@dataclass(frozen=True)
+class RotaryRoute:
+    """A robot's way round its roundabout: ``waypoints`` (world m, the goal last) and
+    when it leaves its start (``departure_s``, task time s; later waves wait)."""
+
+    waypoints: tuple[tuple[float, float], ...]
+    departure_s: float
+
+
+def rotary_route(scenario, robot_id: str, config) -> RotaryRoute | None:
+    """The route of ``robot_id`` round its roundabout, or None (not in a formation-free
     conflict, or ``config.rotary`` / ``deadlock_resolution`` off). ``scenario``: a
     scenarios.model.Scenario; ``config``: an agent.config.ControllerConfig. Routes are the
     straight start -> goal of every robot with its own goal, walked at rotary_cruise_speed."""
@@ -140,7 +232,11 @@ def rotary_waypoints(scenario, robot_id: str, config) -> tuple[tuple[float, floa
             routes[spec.id] = (tuple(spec.start[:2]), tuple(spec.goal))
     if robot_id not in routes:
         return None
-    for rotary in find_rotaries(routes, config.rotary_cruise_speed, config.rotary_spacing_m, config.dt):
+    # A ring tighter than the MPC's avoidance radius of neighbours is a standing jam.
+    min_chord = clearances(config)[0] + config.mpc_avoid_buffer_m
+    for rotary in find_rotaries(routes, config.rotary_cruise_speed, config.rotary_spacing_m, config.dt,
+                                config.omega_max, min_chord):
         if robot_id in rotary.members:
-            return route_round(*routes[robot_id], rotary)
+            waypoints = route_round(*routes[robot_id], rotary, spacing=config.rotary_spacing_m)
+            return RotaryRoute(waypoints, rotary.departure_s(robot_id))
     return None

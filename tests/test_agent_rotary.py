@@ -6,7 +6,7 @@ import numpy as np
 
 from agent.config import ControllerConfig, config_for_scenario
 from agent.planning_sim import simulate
-from agent.rotary import find_rotaries, rotary_waypoints, route_round
+from agent.rotary import find_rotaries, rotary_route, route_round
 from scenarios.families import circle_swap
 from scenarios.scoring import ideal_makespan
 
@@ -44,7 +44,7 @@ def test_the_route_goes_counter_clockwise_round_the_ring_and_ends_at_the_goal():
     # Counter-clockwise about the centre: the angular momentum p x dp is positive throughout.
     d = np.diff(fine, axis=0)
     assert np.all(fine[:-1, 0] * d[:, 1] - fine[:-1, 1] * d[:, 0] >= -1e-9)
-    assert rotary_waypoints(sc, sc.robots[0].id, ControllerConfig(deadlock_resolution=False)) is None
+    assert rotary_route(sc, sc.robots[0].id, ControllerConfig(deadlock_resolution=False)) is None
 
 
 def test_eight_robot_circle_swap_flows_round_the_roundabout_without_a_jam():
