@@ -59,3 +59,48 @@ def test_eight_robot_circle_swap_flows_round_the_roundabout_without_a_jam():
     assert np.all(final <= sc.goal_tolerance_m)
     assert result.min_separation_m >= cfg.safety_distance_m
     assert sum(o.status.deadlocks_detected for o in result.outputs[-1].values()) == 0
+
+
+def test_a_group_too_big_for_its_ring_goes_in_two_alternating_waves():
+    # 32 robots on a 4 m circle: one ring within the room (3.4 m) would seat them 0.67 m
+    # apart, under the 0.85 m avoidance radius; half of them fit at the spacing.
+    sc = circle_swap(robots=32)
+    cfg = config_for_scenario(sc)
+    (rotary,) = find_rotaries(_routes(sc), 0.7, 1.2, cfg.dt, cfg.omega_max, min_chord=0.85)
+    assert len(rotary.members) == 32 and sorted(set(rotary.waves)) == [0, 1]
+    assert math.isclose(2 * rotary.radius * math.sin(math.pi / 16), 1.2, rel_tol=1e-6)
+    # Every other robot round the circle: each one that waits stands between two that go.
+    by_angle = sorted(sc.robots, key=lambda r: math.atan2(r.start[1], r.start[0]))
+    waves = [rotary.waves[rotary.members.index(r.id)] for r in by_angle]
+    assert all(a != b for a, b in zip(waves, waves[1:] + waves[:1]))
+    # The second leaves once the first has walked its route (about 12 m at 0.7 m/s).
+    second = next(r.id for r in sc.robots if rotary.waves[rotary.members.index(r.id)] == 1)
+    assert 15.0 < rotary.departure_s(second) < 25.0
+    # Groups that fit stay one wave: 16 on the same circle.
+    (small,) = find_rotaries(_routes(circle_swap(robots=16)), 0.7, 1.2, cfg.dt, cfg.omega_max, min_chord=0.85)
+    assert small.waves == () and small.departure_s(small.members[0]) == 0.0
+
+
+def test_a_wave_approaches_along_the_line_to_the_centre_then_merges_and_leaves_the_same_way():
+    sc = circle_swap(robots=32)
+    (rotary,) = find_rotaries(_routes(sc), 0.7, 1.2, min_chord=0.85)
+    start, goal = np.array(sc.robots[0].start[:2]), np.array(sc.robots[0].goal)
+    route = np.array([start, *route_round(tuple(start), tuple(goal), rotary, spacing=1.2)])
+    entry, leave = route[1], route[-2]
+    # The first leg is radial, to half a spacing outside the ring; the last the same, outwards.
+    assert np.isclose(np.linalg.norm(entry), rotary.radius + 0.6) and np.isclose(np.cross(start, entry), 0.0)
+    assert np.isclose(np.linalg.norm(leave), rotary.radius + 0.6) and np.isclose(np.cross(goal, leave), 0.0)
+    assert np.allclose(route[-1], goal)
+    fine = np.concatenate([np.linspace(a, b, 50) for a, b in zip(route[:-1], route[1:])])
+    assert np.min(np.linalg.norm(fine, axis=1)) >= 0.99 * rotary.radius
+
+
+def test_the_second_wave_stands_at_its_start_while_the_first_goes():
+    sc = circle_swap(robots=32)
+    cfg = config_for_scenario(sc)
+    result = simulate(sc, cfg, 3.0)
+    moved = np.linalg.norm(result.states[-1, :, :2] - result.states[0, :, :2], axis=1)
+    turned = np.abs(result.states[-1, :, 2] - result.states[0, :, 2])
+    waiting = moved < 0.01
+    assert waiting.sum() == 16 and np.all(moved[~waiting] > 0.5)
+    assert np.all(turned[waiting] < 1e-6)  # heading held: no turning beside its neighbours
