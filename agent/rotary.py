@@ -22,10 +22,10 @@ group goes in two waves: every other member in the order of their starts round t
 centre, so each robot that waits stands between two that go, on the ring that seats half
 the group at the spacing. The second wave leaves at ``wave_period_s``, the time the
 slowest route of the first takes at the cruise speed plus a half turn in place, so the
-first has left the ring when the second enters it. A robot of a wave approaches along the line to the centre until half a spacing
-outside the ring, clear of the robots that wait beside its start, then merges tangent
-into it; it leaves the same way, radially to its goal between the robots standing there.
-One wave keeps the straight tangent legs.
+first has left the ring when the second enters it. A robot of a wave approaches along
+the line to the centre until half a spacing outside the ring, clear of the robots that
+wait beside its start, then merges tangent into it; it leaves the same way, radially to
+its goal between the robots standing there. One wave keeps the straight tangent legs.
 
 World frame, m, rad, s.
 """
@@ -87,8 +87,8 @@ def find_rotaries(
     is more than ``spacing`` from all four ends (robots queueing at a start or goal are
     not helped by a detour). ``turn_rate``: the robots' yaw-rate bound, rad/s (a wave's
     period allows for a half turn in place). ``min_chord``: the closest a ring capped by
-    its room may seat its members, m; tighter, the group goes in waves. Deterministic: every agent computes the
-    same list.
+    its room may seat its members, m; tighter, the group goes in waves. Deterministic:
+    every agent computes the same list.
     """
     ids = sorted(routes)
     ends = {i: (np.asarray(routes[i][0], float), np.asarray(routes[i][1], float)) for i in ids}
