@@ -7,6 +7,7 @@ last published state.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -72,28 +73,55 @@ def predict(info: NeighbourInfo, t: float, dt: float, steps: int, plan_max_age_s
     Uses the plan (linear interpolation, heading unwrapped; constant velocity past its end)
     when it is at most ``plan_max_age_s`` old, else constant velocity from ``state``.
     """
-    times = t + dt * np.arange(steps + 1)
+    times = t + dt * _counts(steps + 1)
     plan = None if info.plan is None else np.asarray(info.plan, dtype=float)
     usable = (
         plan is not None
         and plan.ndim == 2
         and plan.shape[0] >= 2
         and plan.shape[1] == 4
-        and np.all(np.isfinite(plan))
         and info.plan_dt > 0
         and 0.0 <= t - info.plan_time_s <= plan_max_age_s
+        and bool(np.isfinite(plan).all())
     )
     if not usable:
         return constant_velocity(info.state, info.world_velocity(), times - info.time_s)
-    plan = plan.copy()
-    plan[:, 2] = np.unwrap(plan[:, 2])
-    plan_times = info.plan_time_s + info.plan_dt * np.arange(len(plan))
+    heading = _unwrapped(plan[:, 2])
+    plan_times = info.plan_time_s + info.plan_dt * _counts(len(plan))
     out = np.empty((steps + 1, 4))
-    for col in range(4):
-        out[:, col] = np.interp(times, plan_times, plan[:, col])
-    beyond = times > plan_times[-1]
-    if np.any(beyond):
-        last = plan[-1]
-        out[beyond] = constant_velocity(last, velocity(last), times[beyond] - plan_times[-1])
+    out[:, 0] = np.interp(times, plan_times, plan[:, 0])
+    out[:, 1] = np.interp(times, plan_times, plan[:, 1])
+    out[:, 2] = np.interp(times, plan_times, heading)
+    out[:, 3] = np.interp(times, plan_times, plan[:, 3])
+    end = float(plan_times[-1])
+    # times rise: the samples past the plan's end are a suffix (constant velocity from its
+    # last state, heading unwrapped). Plain floats: a few numbers.
+    first = int(np.searchsorted(times, end, side="right"))
+    if first <= steps:
+        px, py, _, speed = plan[-1].tolist()
+        theta = float(heading[-1])
+        since = times[first:] - end
+        out[first:, 0] = px + since * (speed * math.cos(theta))
+        out[first:, 1] = py + since * (speed * math.sin(theta))
+        out[first:, 2] = theta
+        out[first:, 3] = speed
     out[:, 2] = wrap_angle(out[:, 2])
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _counts(n: int) -> np.ndarray:
+    """0.0, 1.0, ..., n - 1 (read-only): the sample indices of a horizon or a plan."""
+    out = np.arange(n, dtype=float)
+    out.flags.writeable = False
+    return out
+
+
+def _unwrapped(heading: np.ndarray) -> np.ndarray:
+    """np.unwrap(heading) (rad), without its cost when no step reaches pi (a plan's
+    usual case): then it only adds +0.0 after the first sample, which this does too."""
+    if float(np.abs(heading[1:] - heading[:-1]).max(initial=0.0)) < math.pi:
+        out = heading.copy()
+        out[1:] += 0.0
+        return out
+    return np.unwrap(heading)
