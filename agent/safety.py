@@ -33,7 +33,7 @@ import functools
 import logging
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -223,6 +223,46 @@ class Others:
     body: np.ndarray
     robot_body: np.ndarray
     theta: np.ndarray
+    # What every barrier of these others shares (their paths by elapsed time, the rows of
+    # each body barrier): a filter evaluates many candidate inputs against the same others.
+    # The arrays above are not changed after construction.
+    _memo: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def path(self, elapsed: float, tau: np.ndarray, decel: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """(x, y) (N, K) world m of each other at ``elapsed + tau`` s (K,) from the
+        observation, keeping its velocity or, cooperating, braking at ``decel`` m/s^2; and
+        the first sample from which none of them moves any more (K if one keeps moving)."""
+        key = ("path", elapsed, len(tau), float(tau[-1]), decel)
+        out = self._memo.get(key)
+        if out is None:
+            t_abs = elapsed + tau  # (K,)
+            coop = self.cooperative
+            moving = ~coop & np.any(self.vel != 0.0, axis=1)
+            if np.any(coop):
+                o_speed = np.hypot(self.vel[:, 0], self.vel[:, 1])[:, None]
+                braked = _braking_distance(o_speed, t_abs, decel) / np.maximum(o_speed, 1e-9)  # time-equivalent
+                move = np.where(coop[:, None], braked, t_abs[None, :])  # (N,K) s
+                # A braking one stands from min(t_abs, speed / decel) = speed / decel on.
+                still = int(np.searchsorted(t_abs, np.max(o_speed[coop, 0] / decel)))
+            else:
+                move = np.broadcast_to(t_abs, (len(self.D), len(tau)))
+                still = 0
+            if np.any(moving):
+                still = len(tau)
+            out = (self.pos[:, 0:1] + move * self.vel[:, 0:1], self.pos[:, 1:2] + move * self.vel[:, 1:2], still)
+            self._memo[key] = out
+        return out
+
+    def rows(self, name: str) -> slice | np.ndarray:
+        """The rows where the mask ``name`` (``body`` or ``robot_body``) holds: a slice when
+        they are one run (robots come first, then points), which indexes without a copy."""
+        out = self._memo.get(name)
+        if out is None:
+            mask = getattr(self, name)
+            idx = np.flatnonzero(mask)
+            out = slice(int(idx[0]), int(idx[-1]) + 1) if len(idx) and idx[-1] - idx[0] + 1 == len(idx) else mask
+            self._memo[name] = out
+        return out
 
 
 def gather_others(obs: Observation, config: ControllerConfig, neighbour_centres: bool = True) -> Others:
@@ -288,10 +328,19 @@ def rectangle_distance(
     """Signed distance (m, negative inside) from points at (ahead, aside), in a body frame
     (m), to the rectangle from ``rear`` behind to ``front`` ahead of its origin and
     ``half_width`` to each side."""
-    qx = np.abs(ahead - 0.5 * (front - rear)) - 0.5 * (front + rear)
-    qy = np.abs(aside) - half_width
-    outside = np.hypot(np.maximum(qx, 0.0), np.maximum(qy, 0.0))
-    return outside + np.minimum(np.maximum(qx, qy), 0.0)
+    # In place where the arrays are new: the barriers call this on thousands of samples.
+    qx = ahead - 0.5 * (front - rear)
+    np.abs(qx, out=qx)
+    qx -= 0.5 * (front + rear)
+    qy = np.abs(aside)
+    qy -= half_width
+    inside = np.maximum(qx, qy)
+    np.minimum(inside, 0.0, out=inside)
+    np.maximum(qx, 0.0, out=qx)
+    np.maximum(qy, 0.0, out=qy)
+    outside = np.hypot(qx, qy)
+    outside += inside
+    return outside
 
 
 def footprint_distance(
@@ -349,21 +398,62 @@ def footprints_distance(
     theirs = _outline(config.neighbour_footprint_front_m, config.neighbour_footprint_rear_m,
                       config.neighbour_footprint_half_width_m)
     theta = np.asarray(theta)
-    theta = theta[:, None, None, None] if theta.ndim == 1 else theta[:, None, :, None]  # (C,1,1|K,1)
+    theta = theta[:, None, None] if theta.ndim == 1 else theta[:, None, :]  # (C,1,1|K)
     c, s = np.cos(theta), np.sin(theta)
-    co, so = np.cos(theta_other)[None, :, None, None], np.sin(theta_other)[None, :, None, None]  # (1,N,1,1)
-    ex, ey = dx[..., None], dy[..., None]  # (C,N,K,1)
-    # Their outline, relative to the robot's centre, in the robot's body frame.
-    tx = -ex + co * theirs[:, 0] - so * theirs[:, 1]
-    ty = -ey + so * theirs[:, 0] + co * theirs[:, 1]
-    to_mine = rectangle_distance(tx * c + ty * s, ty * c - tx * s, front, config.footprint_rear_m,
-                                 config.footprint_half_width_m)
-    # The robot's outline, relative to their centre, in their body frame.
-    mx = ex + c * mine[:, 0] - s * mine[:, 1]
-    my = ey + s * mine[:, 0] + c * mine[:, 1]
-    to_theirs = rectangle_distance(mx * co + my * so, my * co - mx * so, config.neighbour_footprint_front_m,
-                                   config.neighbour_footprint_rear_m, config.neighbour_footprint_half_width_m)
-    return np.minimum(to_mine.min(axis=3), to_theirs.min(axis=3))
+    co, so = np.cos(theta_other)[:, None], np.sin(theta_other)[:, None]  # (N,1)
+    # Both directions in one stack, corners before samples (numpy's per-call cost
+    # dominates at this size, and long inner rows are fast): [0] their outline, relative
+    # to the robot's centre, in the robot's body frame, against the robot's rectangle;
+    # [1] the robot's outline, relative to their centre, in their body frame, against
+    # theirs. The same operations, in the same order, as one direction at a time.
+    shape = (2, 1) + np.broadcast_shapes(c.shape, co.shape)  # (2,1,C,N,1|K)
+    rot_c, rot_s = np.empty(shape), np.empty(shape)
+    rot_c[0, 0], rot_c[1, 0], rot_s[0, 0], rot_s[1, 0] = c, co, s, so
+    corners = (2, 5) + shape[2:]
+    off_x0, off_x1, off_y0, off_y1 = (np.empty(corners) for _ in range(4))
+    t0, t1 = theirs[:, 0, None, None, None], theirs[:, 1, None, None, None]  # (5,1,1,1)
+    m0, m1 = mine[:, 0, None, None, None], mine[:, 1, None, None, None]
+    np.multiply(co, t0, out=off_x0[0])
+    np.multiply(c, m0, out=off_x0[1])
+    np.multiply(so, t1, out=off_x1[0])
+    np.multiply(s, m1, out=off_x1[1])
+    np.multiply(so, t0, out=off_y0[0])
+    np.multiply(s, m0, out=off_y0[1])
+    np.multiply(co, t1, out=off_y1[0])
+    np.multiply(c, m1, out=off_y1[1])
+    # x = ±e + off_x0 - off_x1, y = ±e + off_y0 + off_y1 (-e: their corners from the robot)
+    x = np.add(_TOWARDS * dx, off_x0)
+    x -= off_x1
+    y = np.add(_TOWARDS * dy, off_y0)
+    y += off_y1
+    ahead = x * rot_c
+    ahead += y * rot_s
+    aside = y * rot_c
+    aside -= x * rot_s
+    dist = rectangle_distance(ahead, aside, *_pair_box(front, config))
+    return dist.min(axis=(0, 1))
+
+
+# The sign of (robot centre - other centre) in footprints_distance's two directions.
+_TOWARDS = np.array([-1.0, 1.0]).reshape(2, 1, 1, 1, 1)
+_TOWARDS.flags.writeable = False
+
+
+def _pair_box(front: float, config: ControllerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(front, rear, half width) (2,1,1,1,1) m of the rectangles of footprints_distance's
+    two directions: the robot's (front lengthened by turn_room), then the neighbour's."""
+    return _box_pair(front, config.footprint_rear_m, config.footprint_half_width_m,
+                     config.neighbour_footprint_front_m, config.neighbour_footprint_rear_m,
+                     config.neighbour_footprint_half_width_m)
+
+
+@functools.lru_cache(maxsize=16)
+def _box_pair(*sides: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(front, rear, half width) (2,1,1,1,1) of two rectangles given as (front, rear,
+    half width) of each in turn, m (read-only)."""
+    out = np.array(sides, dtype=float).reshape(2, 3).T.reshape(3, 2, 1, 1, 1, 1)
+    out.flags.writeable = False
+    return out[0], out[1], out[2]
 
 
 def _braking_distance(speed: np.ndarray, tau: np.ndarray, decel: float) -> np.ndarray:
@@ -397,8 +487,8 @@ def backup_barrier(
     smallest distance margin while the robot brakes at ``cbf_brake_decel`` along its
     heading (its backup manoeuvre); others keep their velocity, except cooperating robots
     when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far
-    the others have moved since the observation (0 now, dt for the next step).
-    ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint then
+    the others have moved since the observation (0 now, dt for the next step), or (C,) one
+    per robot state. ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint then
     turns on while that rate slews to zero (``turn_profile``: the heading at each time
     sample), against obstacle points. Against other robots' footprints the heading is
     held: both robots keep that barrier, each from its own side. None: the heading is
@@ -408,37 +498,47 @@ def backup_barrier(
     """
     b = config.cbf_brake_decel
     tau = _tau(config.cbf_lookahead_s, config.cbf_samples)  # (K,)
+    if np.ndim(elapsed) == 0:
+        o_x, o_y, others_still = others.path(float(elapsed), tau, b)
+        o_x, o_y = o_x[None], o_y[None]  # (1,N,K)
+    else:  # one elapsed time per robot state (C,)
+        paths = [others.path(e, tau, b) for e in np.asarray(elapsed, dtype=float).tolist()]
+        o_x, o_y = np.stack([q[0] for q in paths]), np.stack([q[1] for q in paths])  # (C,N,K)
+        others_still = max(q[2] for q in paths)
+    turning = omega is not None and config.turn_sweep_accel_rad_s2 > 0 and np.any(omega != 0.0)
+    # Once the robot has stopped (and stopped turning) and the others stand too, every
+    # later sample repeats the last, bit for bit (each is min(tau, stop time) there): only
+    # the samples up to the first such one are computed, and the minima over them are the
+    # minima over all.
+    stop = np.abs(v) / b  # as _braking_distance computes it
+    still = max(others_still, int(np.searchsorted(tau, np.max(stop, initial=0.0))))
+    if turning:
+        still = max(still, int(np.searchsorted(tau, np.max(np.abs(omega) / config.turn_sweep_accel_rad_s2))))
+    if still + 1 < len(tau):
+        tau, o_x, o_y = tau[:still + 1], o_x[..., :still + 1], o_y[..., :still + 1]
     s_me = np.sign(v)[:, None] * _braking_distance(np.abs(v)[:, None], tau, b)  # (C,K)
     me_x = p[:, 0:1] + s_me * np.cos(theta)[:, None]
     me_y = p[:, 1:2] + s_me * np.sin(theta)[:, None]
-    t_abs = elapsed + tau  # (K,)
-    if np.any(others.cooperative):
-        o_speed = np.hypot(others.vel[:, 0], others.vel[:, 1])[:, None]
-        braked = _braking_distance(o_speed, t_abs, b) / np.maximum(o_speed, 1e-9)  # time-equivalent
-        move = np.where(others.cooperative[:, None], braked, t_abs[None, :])  # (N,K) s
-    else:
-        move = np.broadcast_to(t_abs, (len(others.D), len(tau)))
-    o_x = others.pos[:, 0:1] + move * others.vel[:, 0:1]
-    o_y = others.pos[:, 1:2] + move * others.vel[:, 1:2]
-    dx = me_x[:, None, :] - o_x[None, :, :]  # (C,N,K)
-    dy = me_y[:, None, :] - o_y[None, :, :]
+    dx = me_x[:, None, :] - o_x  # (C,N,K)
+    dy = me_y[:, None, :] - o_y
     h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
     # The backup manoeuvre brakes straight: the heading holds, or turns on while the
     # robot's yaw rate slews to zero.
     heading = theta
-    if omega is not None and config.turn_sweep_accel_rad_s2 > 0 and np.any(omega != 0.0):
+    if turning:
         heading = theta[:, None] + turn_profile(omega, tau, config)  # (C,K)
     body = np.full_like(h, np.inf) if with_body else None
-    points = others.body
-    if points.any():
+    if others.body.any():
+        points = others.rows("body")
         th = heading if heading.ndim == 1 else heading[:, None, :]
-        rect = np.min(footprint_distance(-dx[:, points], -dy[:, points], th, config), axis=2) \
-            - footprint_clearance(config)
+        # point - robot: -dx exactly
+        rect = np.min(footprint_distance(o_x[:, points] - me_x[:, None, :], o_y[:, points] - me_y[:, None, :],
+                                         th, config), axis=2) - footprint_clearance(config)
         h[:, points] = np.minimum(h[:, points], rect)
         if body is not None:
             body[:, points] = rect
-    robots = others.robot_body
-    if robots.any():
+    if others.robot_body.any():
+        robots = others.rows("robot_body")
         rects = np.min(footprints_distance(dx[:, robots], dy[:, robots], theta, others.theta[robots], config),
                        axis=2) - footprint_clearance(config)
         h[:, robots] = np.minimum(h[:, robots], rects)
@@ -467,6 +567,15 @@ def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: 
     the robot reaches towards omega in one step at its slew, clip(omega, yaw_rate -+
     alpha dt) (``turn_profile``). None: no sweep. ``with_body``: also the footprint
     barriers alone (``backup_barrier``)."""
+    p_next, theta_next, v_next, omega = _next_states(state, inputs, config, yaw_rate)
+    return backup_barrier(p_next, theta_next, v_next, others, config.dt, config, omega, with_body)
+
+
+def _next_states(state: np.ndarray, inputs: np.ndarray, config: ControllerConfig, yaw_rate: float | None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """barrier_next's robot states one step ahead under inputs (C, 2): positions (C, 2) m,
+    headings (C,) rad, speeds (C,) m/s, and the yaw rates (C,) rad/s the backup starts
+    from (None: no sweep)."""
     dt = config.dt
     a, w = inputs[:, 0], inputs[:, 1]
     omega = None
@@ -477,7 +586,26 @@ def barrier_next(state: np.ndarray, inputs: np.ndarray, others: Others, config: 
     v_next = state[3] + dt * a
     step_len = dt * 0.5 * (state[3] + v_next)
     p_next = np.stack([state[0] + step_len * np.cos(theta_mid), state[1] + step_len * np.sin(theta_mid)], axis=1)
-    return backup_barrier(p_next, state[2] + dt * w, v_next, others, dt, config, omega, with_body)
+    return p_next, state[2] + dt * w, v_next, omega
+
+
+def barrier_now_and_next(obs: Observation, inputs: np.ndarray, others: Others, config: ControllerConfig
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """(barrier_now's h (N,), barrier_next's h (C, N) for inputs (C, 2)) against
+    ``others`` (gather_others of obs), in one evaluation: the same numbers, computed
+    row by row alike, for about half the numpy calls."""
+    state = np.asarray(obs.state, dtype=float)
+    p_next, theta_next, v_next, omega_next = _next_states(state, inputs, config, obs.yaw_rate)
+    omega = None
+    if obs.yaw_rate is not None:
+        # Now: the yaw rate itself; ahead: as barrier_next (no sweep without the slew,
+        # where backup_barrier does not read omega either).
+        omega_ahead = omega_next if omega_next is not None else np.zeros(len(inputs))
+        omega = np.concatenate([[float(obs.yaw_rate)], omega_ahead])
+    elapsed = np.concatenate([[0.0], np.full(len(inputs), config.dt)])
+    h = backup_barrier(np.vstack([state[None, :2], p_next]), np.concatenate([state[2:3], theta_next]),
+                       np.concatenate([state[3:4], v_next]), others, elapsed, config, omega)
+    return h[0], h[1:]
 
 
 def _neutral_h(config: ControllerConfig) -> float:
@@ -550,19 +678,24 @@ class AnalyticFilter(SafetyFilter):
         u_in = sanitised_input(u_nom, state, cfg)
         lo, hi = input_bounds(state, cfg, obs.yaw_rate_command)
         u_box = np.clip(u_in, lo, hi)
-        h, others = barrier_now(obs, cfg, self.neighbour_centres)
-        h_min = float(np.min(h)) if h.size else _neutral_h(cfg)
-        if h.size == 0:
-            return FilterResult(u=u_box, h=h_min, active=False, correction=float(np.linalg.norm(u_box - u_in)), braking=False)
+        others = gather_others(obs, cfg, self.neighbour_centres)
+        if len(others.D) == 0:
+            return FilterResult(u=u_box, h=_neutral_h(cfg), active=False,
+                                correction=float(np.linalg.norm(u_box - u_in)), braking=False)
+        # h now and the first linearisation's h ahead at once (barrier_now, barrier_next).
+        cand = np.vstack([u_box, u_box + self._EPS])
+        h, hn = barrier_now_and_next(obs, cand, others, cfg)
+        h_min = float(np.min(h))
         # Inside the unsafe set a robot may be unable to recover at once (nonholonomic):
         # there the condition only forbids getting worse.
         target = np.where(h >= 0.0, (1.0 - cfg.cbf_alpha * cfg.dt) * h, h)
         tol = cfg.filter_tolerance_m
         u = u_box
         solved, verified = True, False
-        for _ in range(cfg.filter_iterations):
-            cand = np.vstack([u, u + self._EPS])
-            hn = barrier_next(state, cand, others, cfg, obs.yaw_rate)
+        for iteration in range(cfg.filter_iterations):
+            if iteration > 0:
+                cand = np.vstack([u, u + self._EPS])
+                hn = barrier_next(state, cand, others, cfg, obs.yaw_rate)
             margin = hn[0] - target
             if np.all(margin >= -tol):
                 verified = True
