@@ -12,6 +12,7 @@ start -> goal. World frame; x_r = (px m, py m, theta rad, v m/s).
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -44,6 +45,12 @@ class Reference:
         self.seg_heading = np.arctan2(seg[:, 1], seg[:, 0]) if len(seg) else np.array([])
         self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
         self.length = float(self.cum[-1])
+        # The same numbers as plain floats: the reference is evaluated some 15 times a tick,
+        # where numpy's per-call cost dominates.
+        self._cum = self.cum.tolist()
+        self._seg = [(a[0], a[1], b[0] - a[0], b[1] - a[1], length, heading) for a, b, length, heading in
+                     zip(self.points[:-1].tolist(), self.points[1:].tolist(), self.seg_len.tolist(),
+                         self.seg_heading.tolist())]
         self.start_heading = float(start[2])
         self.s = 0.0
         self.speed = 0.0
@@ -63,20 +70,26 @@ class Reference:
 
     def _point(self, s: float) -> tuple[np.ndarray, float]:
         """Position (2,) and path heading at arc length s."""
+        x, y, heading = self._pose(s)
+        return np.array([x, y]), heading
+
+    def _pose(self, s: float) -> tuple[float, float, float]:
+        """(x m, y m, path heading rad) at arc length s, plain floats."""
         if self.length <= 0.0:
-            return self.points[0].copy(), self.start_heading
+            x, y = self.points[0].tolist()
+            return x, y, self.start_heading
         s = min(max(s, 0.0), self.length)
-        i = int(np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.seg_len) - 1))
-        frac = (s - self.cum[i]) / self.seg_len[i]
-        p = self.points[i] + frac * (self.points[i + 1] - self.points[i])
-        return p, float(self.seg_heading[i])
+        i = min(max(bisect.bisect_right(self._cum, s) - 1, 0), len(self._seg) - 1)
+        x0, y0, dx, dy, length, heading = self._seg[i]
+        frac = (s - self._cum[i]) / length
+        return x0 + frac * dx, y0 + frac * dy, heading
 
     def _profile_speed(self, s: float, lag_m: float) -> float:
         """Reference speed m/s at arc length s when the tracker lags lag_m behind."""
         remaining = max(min(self.length, self.hold_s) - s, 0.0)
         slow = math.sqrt(min(1.0, remaining / self.config.goal_slowdown_m))
         lead = self.config.reference_max_lead_m
-        governor = float(np.clip(2.0 * (lead - lag_m) / lead, 0.0, 1.0))
+        governor = min(max(2.0 * (lead - lag_m) / lead, 0.0), 1.0)  # as np.clip, NaN and -0.0 alike
         return self.cruise_speed * slow * governor
 
     def _advance(self, s: float, lag_m: float, duration: float) -> tuple[float, float]:
@@ -109,8 +122,19 @@ class Reference:
 
     def state(self) -> np.ndarray:
         """Current x_r (4,)."""
-        p, heading = self._point(self.s)
-        return np.array([p[0], p[1], heading, self.speed])
+        x, y, heading = self._pose(self.s)
+        return np.array([x, y, heading, self.speed])
+
+    def _lag(self, tracker_position: np.ndarray | None) -> float:
+        """Distance (m) from the reference now to ``tracker_position`` (0 without one)."""
+        if tracker_position is None:
+            return 0.0
+        position = np.asarray(tracker_position, dtype=float).reshape(-1).tolist()
+        if not all(map(math.isfinite, position)):
+            return 0.0
+        tx, ty = position[:2]
+        x, y, _ = self._pose(self.s)
+        return float(np.linalg.norm(np.array([x - tx, y - ty])))
 
     def update(self, t: float, tracker_position: np.ndarray | None = None) -> np.ndarray:
         """Advance to time t s (the first call only anchors time) and return x_r (4,).
@@ -118,9 +142,7 @@ class Reference:
         ``tracker_position``: the position (world m) of the robot tracking the reference;
         the reference waits when it is too far ahead of it.
         """
-        lag = 0.0
-        if tracker_position is not None and np.all(np.isfinite(tracker_position)):
-            lag = float(np.linalg.norm(self._point(self.s)[0] - np.asarray(tracker_position)[:2]))
+        lag = self._lag(tracker_position)
         if self.t_last is not None:
             # Bound the catch-up after a pause so a long gap does not teleport the reference.
             elapsed = float(np.clip(t - self.t_last, 0.0, 5.0 * self.config.dt))
@@ -132,17 +154,15 @@ class Reference:
 
     def predict(self, steps: int, dt: float, tracker_position: np.ndarray | None = None) -> np.ndarray:
         """x_r at t + k*dt, k = 0..steps (steps+1, 4), assuming the lag stays as now."""
-        lag = 0.0
-        if tracker_position is not None and np.all(np.isfinite(tracker_position)):
-            lag = float(np.linalg.norm(self._point(self.s)[0] - np.asarray(tracker_position)[:2]))
-        out = np.empty((steps + 1, 4))
+        lag = self._lag(tracker_position)
+        rows = []
         s, speed = self.s, self.speed
-        for k in range(steps + 1):
-            p, heading = self._point(s)
-            out[k] = (p[0], p[1], heading, speed)
+        for _ in range(steps + 1):
+            x, y, heading = self._pose(s)
+            rows.append((x, y, heading, speed))
             speed = self._profile_speed(s, lag)
             s = max(s, min(self.length, self.hold_s, s + speed * dt))
-        return out
+        return np.array(rows, dtype=float)
 
 
 def nearest_segment_heading(points: np.ndarray, position: np.ndarray) -> float | None:
