@@ -394,12 +394,15 @@ class Controller:
             op = np.asarray(obstacles.points, dtype=float).reshape(-1, 2)
             ov = np.asarray(obstacles.velocities, dtype=float).reshape(-1, 2)
             dist = np.linalg.norm(op - x[:2], axis=1)
+            # Plain floats for the spacing test: numpy's per-call cost dominates here.
+            spacing, rows, reach = cfg.mpc_avoid_spacing_m, op.tolist(), dist.tolist()
             chosen: list[int] = []
-            for i in np.argsort(dist):
-                if dist[i] > cfg.mpc_avoid_range_m or len(chosen) >= cfg.mpc_avoid_points:
+            for i in np.argsort(dist).tolist():
+                if reach[i] > cfg.mpc_avoid_range_m or len(chosen) >= cfg.mpc_avoid_points:
                     break
-                if all(np.linalg.norm(op[i] - op[j]) >= cfg.mpc_avoid_spacing_m for j in chosen):
-                    chosen.append(int(i))
+                xi, yi = rows[i]
+                if all(_distance(xi - rows[j][0], yi - rows[j][1], spacing) >= spacing for j in chosen):
+                    chosen.append(i)
             pts, vel = op[chosen], ov[chosen]
         pt_radius = d_ob + cfg.mpc_avoid_buffer_m
         return AvoidSet(
@@ -516,13 +519,19 @@ _NO_POINTS.flags.writeable = False
 
 
 def _within(dx: float, dy: float, radius: float) -> bool:
-    """|(dx, dy)| <= radius (m), decided as np.linalg.norm decides: plain floats (numpy's
-    per-call cost dominates for a few neighbours), and within a hair of the radius by
-    np.linalg.norm itself (a BLAS dot, which may round the last bit differently)."""
+    """|(dx, dy)| <= radius (m), decided as np.linalg.norm decides (``_distance``)."""
+    return _distance(dx, dy, radius) <= radius
+
+
+def _distance(dx: float, dy: float, threshold: float) -> float:
+    """|(dx, dy)| (m) for a comparison with ``threshold`` (m) that decides as
+    np.linalg.norm would: plain floats (numpy's per-call cost dominates for a few
+    vectors), and within a hair of the threshold np.linalg.norm itself (a BLAS dot, which
+    may round the last bit differently)."""
     dist = math.sqrt(dx * dx + dy * dy)
-    if abs(dist - radius) <= 1e-9 * radius:
+    if abs(dist - threshold) <= 1e-9 * threshold:
         dist = float(np.linalg.norm(np.array([dx, dy])))
-    return dist <= radius
+    return dist
 
 
 def _standing(px: float, py: float, heading: float, horizon: int) -> np.ndarray:

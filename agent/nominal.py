@@ -87,7 +87,9 @@ def role_from_scenario(scenario: Scenario, robot_id: str, config: ControllerConf
 def rotation(psi: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 2, 2) from formation frame to world for headings psi rad."""
     c, s = np.cos(psi), np.sin(psi)
-    return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    out = np.empty(np.shape(c) + (2, 2))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    return out
 
 
 def circular_mean(angles: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -141,11 +143,13 @@ def nominal_state(
     cos_sum = np.zeros(T)
     v_sum = np.zeros(T)
     total = 0.0
+    # Every neighbour's sines and cosines at once; the sums in the same order as one by one.
+    sines, cosines = np.sin(neighbour_states[:, :, 2]), np.cos(neighbour_states[:, :, 2])
     for k in range(K):
         xj = neighbour_states[k]
         pos_sum += weights[k] * (xj[:, 0:2] + R @ neighbour_offsets[k])
-        sin_sum += weights[k] * np.sin(xj[:, 2])
-        cos_sum += weights[k] * np.cos(xj[:, 2])
+        sin_sum += weights[k] * sines[k]
+        cos_sum += weights[k] * cosines[k]
         v_sum += weights[k] * xj[:, 3]
         total += weights[k]
     if use_ref:
