@@ -237,19 +237,35 @@ class Others:
         if out is None:
             t_abs = elapsed + tau  # (K,)
             coop = self.cooperative
-            moving = ~coop & np.any(self.vel != 0.0, axis=1)
-            if np.any(coop):
-                o_speed = np.hypot(self.vel[:, 0], self.vel[:, 1])[:, None]
+            o_speed, stop, moving = self._speeds(decel)
+            if o_speed is not None:
                 braked = _braking_distance(o_speed, t_abs, decel) / np.maximum(o_speed, 1e-9)  # time-equivalent
                 move = np.where(coop[:, None], braked, t_abs[None, :])  # (N,K) s
                 # A braking one stands from min(t_abs, speed / decel) = speed / decel on.
-                still = int(np.searchsorted(t_abs, np.max(o_speed[coop, 0] / decel)))
+                still = int(np.searchsorted(t_abs, stop))
             else:
                 move = np.broadcast_to(t_abs, (len(self.D), len(tau)))
                 still = 0
-            if np.any(moving):
+            if moving:
                 still = len(tau)
             out = (self.pos[:, 0:1] + move * self.vel[:, 0:1], self.pos[:, 1:2] + move * self.vel[:, 1:2], still)
+            self._memo[key] = out
+        return out
+
+    def _speeds(self, decel: float) -> tuple[np.ndarray | None, float, bool]:
+        """(speeds (N, 1) m/s, None without a cooperating other; the time by which the
+        cooperating ones have braked to a stop at ``decel``, s; whether one that does not
+        brake moves)."""
+        key = ("speeds", decel)
+        out = self._memo.get(key)
+        if out is None:
+            coop = self.cooperative
+            moving = bool(np.any(~coop & np.any(self.vel != 0.0, axis=1)))
+            if np.any(coop):
+                o_speed = np.hypot(self.vel[:, 0], self.vel[:, 1])[:, None]
+                out = (o_speed, float(np.max(o_speed[coop, 0] / decel)), moving)
+            else:
+                out = (None, 0.0, moving)
             self._memo[key] = out
         return out
 
@@ -288,7 +304,7 @@ def gather_others(obs: Observation, config: ControllerConfig, neighbour_centres:
     pos = np.concatenate([nb[:, :2]] * copies + [op])
     vel = np.concatenate([nv] * copies + [ov])
     theta = np.zeros(len(pos))
-    theta[:robots] = np.tile(nb[:, 2], copies)
+    theta[:robots] = nb[:, 2] if copies == 1 else np.tile(nb[:, 2], copies)
     body = np.zeros(len(pos), dtype=bool)
     robot_body = np.zeros(len(pos), dtype=bool)
     if config.footprint_barrier:
