@@ -134,24 +134,35 @@ def solve_filter_qp(
     constraint line, or a vertex of two lines; enumerate and keep the best feasible one.
     """
     scale = np.array([1.0, np.sqrt(weight_omega)])  # z = scale*u makes the cost Euclidean
-    box_G = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
     box_c = np.array([lo[0], -hi[0], lo[1], -hi[1]])
-    A = np.vstack([G.reshape(-1, 2), box_G]) / scale  # rows in z coordinates
+    A = np.vstack([G.reshape(-1, 2), _BOX_G]) / scale  # rows in z coordinates
     b = np.concatenate([c.reshape(-1), box_c])
     z_nom = u_nom * scale
     norms = np.einsum("ij,ij->i", A, A)
     ok = norms > 1e-12
-    A, b, norms = A[ok], b[ok], norms[ok]
-    candidates = [z_nom[None, :]]
-    candidates.append(z_nom + ((b - A @ z_nom) / norms)[:, None] * A)
-    i, j = np.triu_indices(len(b), k=1)
-    det = A[i, 0] * A[j, 1] - A[i, 1] * A[j, 0]
+    if not ok.all():
+        A, b, norms = A[ok], b[ok], norms[ok]
+    n = len(b)
+    Z = np.empty((1 + n + n * (n - 1) // 2, 2))
+    Z[0] = z_nom
+    Z[1:n + 1] = z_nom + ((b - A @ z_nom) / norms)[:, None] * A
+    # Every pair of lines (i < j) crosses at the vertex v = (b_i A_j1 - b_j A_i1,
+    # A_i0 b_j - A_j0 b_i) / det: each product once, as outer products, then the pairs'
+    # entries (the same numbers as pair by pair, fewer numpy calls).
+    pairs = _pairs(n)  # flat indices i * n + j
+    a0, a1 = A[:, 0], A[:, 1]
+    a0_a1 = np.multiply.outer(a0, a1)  # [i, j] = A_i0 A_j1
+    b_a1 = np.multiply.outer(b, a1)  # [i, j] = b_i A_j1
+    a0_b = np.multiply.outer(a0, b)  # [i, j] = A_i0 b_j
+    det = (a0_a1 - a0_a1.T).take(pairs)  # A_i0 A_j1 - A_i1 A_j0
     good = np.abs(det) > 1e-12
-    i, j, det = i[good], j[good], det[good]
-    vx = (b[i] * A[j, 1] - b[j] * A[i, 1]) / det
-    vy = (A[i, 0] * b[j] - A[j, 0] * b[i]) / det
-    candidates.append(np.stack([vx, vy], axis=1))
-    Z = np.vstack(candidates)
+    vx = (b_a1 - b_a1.T).take(pairs)  # b_i A_j1 - b_j A_i1
+    vy = (a0_b - a0_b.T).take(pairs)  # A_i0 b_j - A_j0 b_i
+    if not good.all():
+        det, vx, vy = det[good], vx[good], vy[good]
+        Z = Z[:n + 1 + len(det)]
+    Z[n + 1:, 0] = vx / det
+    Z[n + 1:, 1] = vy / det
     slack = Z @ A.T - b  # (n_cand, n_rows)
     scale_tol = tol * (1.0 + np.abs(b))
     feasible = np.all(slack >= -scale_tol, axis=1)
@@ -160,6 +171,21 @@ def solve_filter_qp(
     Zf = Z[feasible]
     best = Zf[np.argmin(np.sum((Zf - z_nom) ** 2, axis=1))]
     return np.clip(best / scale, lo, hi)
+
+
+# solve_filter_qp's box rows: a >= lo_a, -a >= -hi_a, omega >= lo_w, -omega >= -hi_w.
+_BOX_G = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+_BOX_G.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=32)
+def _pairs(n: int) -> np.ndarray:
+    """Flat indices i * n + j of the pairs i < j of n rows, in np.triu_indices' order
+    (read-only)."""
+    i, j = np.triu_indices(n, k=1)
+    out = i * n + j
+    out.flags.writeable = False
+    return out
 
 
 def clearances(config: ControllerConfig) -> tuple[float, float]:
