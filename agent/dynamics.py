@@ -85,6 +85,15 @@ def step_jacobian(x: Any, u: Any, dt: float) -> np.ndarray:
 
 def rollout(x0: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarray:
     """States (N+1, 4) from x0 under inputs (N, 2), numpy."""
+    start = np.asarray(x0, dtype=float).reshape(STATE_DIM).tolist()
+    steps = np.asarray(inputs, dtype=float).reshape(-1, INPUT_DIM).tolist()
+    if all(map(math.isfinite, start)) and all(math.isfinite(a) and math.isfinite(w) for a, w in steps):
+        # Plain floats: the same arithmetic (math's cos and sin are numpy's), without
+        # numpy's per-call cost on every scalar. math.cos raises on inf, numpy does not.
+        rows = [tuple(start)]
+        for u in steps:
+            rows.append(step(rows[-1], u, dt, xp=math))
+        return np.array(rows, dtype=float)
     states = np.empty((len(inputs) + 1, STATE_DIM))
     states[0] = x0
     for k, u in enumerate(inputs):

@@ -138,20 +138,20 @@ def nominal_state(
     else:
         psi = circular_mean(neighbour_states[:, :, 2], weights)
     R = rotation(psi)  # (T, 2, 2)
-    pos_sum = np.zeros((T, 2))
-    sin_sum = np.zeros(T)
-    cos_sum = np.zeros(T)
-    v_sum = np.zeros(T)
+    # Every neighbour's terms at once (numpy's per-call cost dominates), summed in the
+    # order of the neighbours from zero, as one by one.
+    if K:
+        w = weights[:, None]
+        rotated = np.array([R @ neighbour_offsets[k] for k in range(K)])  # (K, T, 2)
+        pos_sum = _in_order(w[:, :, None] * (neighbour_states[:, :, 0:2] + rotated), (T, 2))
+        sin_sum = _in_order(w * np.sin(neighbour_states[:, :, 2]), (T,))
+        cos_sum = _in_order(w * np.cos(neighbour_states[:, :, 2]), (T,))
+        v_sum = _in_order(w * neighbour_states[:, :, 3], (T,))
+    else:
+        pos_sum, sin_sum, cos_sum, v_sum = np.zeros((T, 2)), np.zeros(T), np.zeros(T), np.zeros(T)
     total = 0.0
-    # Every neighbour's sines and cosines at once; the sums in the same order as one by one.
-    sines, cosines = np.sin(neighbour_states[:, :, 2]), np.cos(neighbour_states[:, :, 2])
-    for k in range(K):
-        xj = neighbour_states[k]
-        pos_sum += weights[k] * (xj[:, 0:2] + R @ neighbour_offsets[k])
-        sin_sum += weights[k] * sines[k]
-        cos_sum += weights[k] * cosines[k]
-        v_sum += weights[k] * xj[:, 3]
-        total += weights[k]
+    for weight in weights.tolist():
+        total += weight
     if use_ref:
         pos_sum += reference_weight * (reference[:, 0:2] + R @ reference_offset)
         sin_sum += reference_weight * np.sin(reference[:, 2])
@@ -163,3 +163,11 @@ def nominal_state(
     out[:, 2] = psi if formation_heading else np.arctan2(sin_sum, cos_sum)
     out[:, 3] = v_sum / total
     return out
+
+
+def _in_order(terms: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """0 + terms[0] + terms[1] + ... of ``shape`` (each term broadcast to it), added in
+    that order (a reduction over the leading axis runs row by row)."""
+    if terms.shape[1:] != shape:
+        terms = np.broadcast_to(terms, (len(terms),) + shape)
+    return np.add.reduce(np.concatenate([np.zeros((1,) + shape), terms]), axis=0)
