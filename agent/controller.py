@@ -28,7 +28,7 @@ from agent.passage import PassageGate, passage_gate
 from agent.rotary import rotary_waypoints
 from agent.routes import formation_route, map_routes, planning_clearance
 from agent.filters import make_filter
-from agent.safety import Observation, braking_input, clearances, input_bounds
+from agent.safety import Observation, braking_input, clearances, input_limits
 from agent.settle import Settler
 from agent.slots import FreeSlots
 from agent.yielding import Yielder
@@ -217,8 +217,8 @@ class Controller:
             u = braking_input(x, cfg, self._w_cmd)
         # The robot slews omega whatever we send: command what it will do (a filter that
         # ignores Observation.yaw_rate_command is clipped here).
-        lo, hi = input_bounds(x, cfg, self._w_cmd)
-        u = np.array([u[0], float(np.clip(u[1], lo[1], hi[1]))])
+        _, w_lo, _, w_hi = input_limits(x, cfg, self._w_cmd)
+        u = np.array([u[0], _clip(float(u[1]), w_lo, w_hi)])
         forward_speed, yaw_rate = self._command(x, u)
         self._v_cmd, self._w_cmd = forward_speed, yaw_rate
         self._w_robot = self._slewed_yaw_rate(yaw_rate)
@@ -254,8 +254,8 @@ class Controller:
             forward_speed=forward_speed,
             yaw_rate=yaw_rate,
             u=u,
-            u_nominal=np.nan_to_num(plan.u),
-            plan=np.nan_to_num(states),
+            u_nominal=_finite_copy(plan.u),
+            plan=_finite_copy(states),
             reference=reference_now,
             status=status,
         )
@@ -269,11 +269,11 @@ class Controller:
         cfg = self.config
         # A measured speed outside the planning model's range (a legged robot's speed
         # estimate is noisy, and it may step backwards) would make the MPC infeasible.
-        v_meas = float(np.clip(v_meas, cfg.v_min, cfg.v_max))
+        v_meas = _clip(float(v_meas), cfg.v_min, cfg.v_max)
         if self._v_cmd is None or abs(v_meas - self._v_cmd) > cfg.speed_reset_error_m_s:
             return v_meas
         v = self._v_cmd + cfg.speed_feedback_gain * (v_meas - self._v_cmd)
-        return float(np.clip(v, cfg.v_min, cfg.v_max))
+        return _clip(v, cfg.v_min, cfg.v_max)
 
     def _follower_frame(self, neighbours: Mapping[str, NeighbourInfo]) -> float | None:
         """Formation heading psi (rad) of a follower that does not hear the leader, from the
@@ -445,8 +445,8 @@ class Controller:
         cfg = self.config
         # Below v_min only where the filter's fallback backs the robot away.
         v_lo = min(cfg.v_min, -cfg.reverse_speed_m_s)
-        v_cmd = float(np.clip(x[3] + u[0] * cfg.dt, v_lo, cfg.v_max))
-        w_cmd = float(np.clip(u[1], -cfg.omega_max, cfg.omega_max))
+        v_cmd = _clip(float(x[3] + u[0] * cfg.dt), v_lo, cfg.v_max)
+        w_cmd = _clip(float(u[1]), -cfg.omega_max, cfg.omega_max)
         return _finite(v_cmd), _finite(w_cmd)
 
     def _slewed_yaw_rate(self, command: float) -> float:
@@ -541,4 +541,15 @@ def _standing(px: float, py: float, heading: float, horizon: int) -> np.ndarray:
 
 def _finite(value: float, default: float = 0.0) -> float:
     value = float(value)
-    return value if np.isfinite(value) else default
+    return value if math.isfinite(value) else default
+
+
+def _clip(value: float, lo: float, hi: float) -> float:
+    """np.clip for one float (NaN and signed zeros alike), without numpy's per-call cost."""
+    return min(max(value, lo), hi)
+
+
+def _finite_copy(values: np.ndarray) -> np.ndarray:
+    """np.nan_to_num(values): a copy, and only where something is not finite the slower
+    call."""
+    return values.copy() if np.isfinite(values).all() else np.nan_to_num(values)
