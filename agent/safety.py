@@ -386,7 +386,8 @@ def rectangle_distance(
 
 
 def footprint_distance(
-    rel_x: np.ndarray, rel_y: np.ndarray, theta: np.ndarray, config: ControllerConfig
+    rel_x: np.ndarray, rel_y: np.ndarray, theta: np.ndarray, config: ControllerConfig,
+    trig: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Signed distance (m, negative inside) from points to the robot's footprint rectangle.
 
@@ -394,12 +395,13 @@ def footprint_distance(
     axis matches ``theta`` (C,), heading rad; or ``theta`` already broadcastable to them,
     e.g. (C, 1, K) for a heading per time sample). The rectangle spans
     ``footprint_rear_m`` behind to ``footprint_front_m`` ahead and
-    ``footprint_half_width_m`` to each side.
+    ``footprint_half_width_m`` to each side. ``trig``: (cos, sin) of ``theta`` where the
+    caller has them.
     """
     theta = np.asarray(theta)
+    c, s = (np.cos(theta), np.sin(theta)) if trig is None else trig
     if theta.ndim == 1:
-        theta = theta.reshape((-1,) + (1,) * (rel_x.ndim - 1))
-    c, s = np.cos(theta), np.sin(theta)
+        c, s = (a.reshape((-1,) + (1,) * (rel_x.ndim - 1)) for a in (c, s))
     return rectangle_distance(rel_x * c + rel_y * s, rel_y * c - rel_x * s,
                               config.footprint_front_m, config.footprint_rear_m, config.footprint_half_width_m)
 
@@ -423,7 +425,8 @@ def _outline(front: float, rear: float, half_width: float) -> np.ndarray:
 
 
 def footprints_distance(
-    dx: np.ndarray, dy: np.ndarray, theta: np.ndarray, theta_other: np.ndarray, config: ControllerConfig
+    dx: np.ndarray, dy: np.ndarray, theta: np.ndarray, theta_other: np.ndarray, config: ControllerConfig,
+    trig: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Distance (m; <= 0 when they overlap) between the robot's footprint, its front
     lengthened by ``turn_room``, and other robots' footprints.
@@ -433,15 +436,16 @@ def footprints_distance(
     others', rad. Two disjoint convex
     polygons are closest at a corner of one, so the smallest distance of either's corners
     to the other's rectangle is exact; each centre is checked too, so that crossed
-    rectangles (no corner inside) still read as overlapping.
+    rectangles (no corner inside) still read as overlapping. ``trig``: (cos, sin) of
+    ``theta`` where the caller has them.
     """
     front = config.footprint_front_m + turn_room(config)
     mine = _outline(front, config.footprint_rear_m, config.footprint_half_width_m)
     theirs = _outline(config.neighbour_footprint_front_m, config.neighbour_footprint_rear_m,
                       config.neighbour_footprint_half_width_m)
     theta = np.asarray(theta)
-    theta = theta[:, None, None] if theta.ndim == 1 else theta[:, None, :]  # (C,1,1|K)
-    c, s = np.cos(theta), np.sin(theta)
+    c, s = (np.cos(theta), np.sin(theta)) if trig is None else trig
+    c, s = (c[:, None, None], s[:, None, None]) if theta.ndim == 1 else (c[:, None, :], s[:, None, :])  # (C,1,1|K)
     co, so = np.cos(theta_other)[:, None], np.sin(theta_other)[:, None]  # (N,1)
     # Both directions in one stack, corners before samples (numpy's per-call cost
     # dominates at this size, and long inner rows are fast): [0] their outline, relative
@@ -552,15 +556,17 @@ def backup_barrier(
     # later sample repeats the last, bit for bit (each is min(tau, stop time) there): only
     # the samples up to the first such one are computed, and the minima over them are the
     # minima over all.
-    stop = np.abs(v) / b  # as _braking_distance computes it
+    speed = np.abs(v)
+    stop = speed / b  # as _braking_distance computes it
     still = max(others_still, int(np.searchsorted(tau, np.max(stop, initial=0.0))))
     if turning:
         still = max(still, int(np.searchsorted(tau, np.max(np.abs(omega) / config.turn_sweep_accel_rad_s2))))
     if still + 1 < len(tau):
         tau, o_x, o_y = tau[:still + 1], o_x[..., :still + 1], o_y[..., :still + 1]
-    s_me = np.sign(v)[:, None] * _braking_distance(np.abs(v)[:, None], tau, b)  # (C,K)
-    me_x = p[:, 0:1] + s_me * np.cos(theta)[:, None]
-    me_y = p[:, 1:2] + s_me * np.sin(theta)[:, None]
+    s_me = np.sign(v)[:, None] * _braking_distance(speed[:, None], tau, b)  # (C,K)
+    trig = np.cos(theta), np.sin(theta)
+    me_x = p[:, 0:1] + s_me * trig[0][:, None]
+    me_y = p[:, 1:2] + s_me * trig[1][:, None]
     dx = me_x[:, None, :] - o_x  # (C,N,K)
     dy = me_y[:, None, :] - o_y
     h = np.sqrt(np.min(dx * dx + dy * dy, axis=2)) - others.D[None, :]
@@ -570,19 +576,20 @@ def backup_barrier(
     if turning:
         heading = theta[:, None] + turn_profile(omega, tau, config)  # (C,K)
     body = np.full_like(h, np.inf) if with_body else None
+    clearance = footprint_clearance(config)
     if others.body.any():
         points = others.rows("body")
         th = heading if heading.ndim == 1 else heading[:, None, :]
         # point - robot: -dx exactly
         rect = np.min(footprint_distance(o_x[:, points] - me_x[:, None, :], o_y[:, points] - me_y[:, None, :],
-                                         th, config), axis=2) - footprint_clearance(config)
+                                         th, config, None if turning else trig), axis=2) - clearance
         h[:, points] = np.minimum(h[:, points], rect)
         if body is not None:
             body[:, points] = rect
     if others.robot_body.any():
         robots = others.rows("robot_body")
-        rects = np.min(footprints_distance(dx[:, robots], dy[:, robots], theta, others.theta[robots], config),
-                       axis=2) - footprint_clearance(config)
+        rects = np.min(footprints_distance(dx[:, robots], dy[:, robots], theta, others.theta[robots], config, trig),
+                       axis=2) - clearance
         h[:, robots] = np.minimum(h[:, robots], rects)
         if body is not None:
             body[:, robots] = rects
