@@ -38,16 +38,20 @@ class FreeSlots:
         where no point on the way is free). Headings and speeds are left as they are."""
         if not self.obstacles or len(self.route) == 0:
             return xhat
+        # One field evaluation for the whole horizon, and one for every blocked slot's
+        # candidates together: this runs every tick.
         blocked = np.flatnonzero(clearance_field(self.obstacles, xhat[:, :2]) < self.clearance_m)
-        out = xhat
-        for k in blocked:  # one field evaluation for the whole horizon: this runs every tick
-            p = xhat[k, :2]
-            candidates = p + STEPS[:, None] * (nearest_on_polyline(self.route, p) - p)
-            free = np.flatnonzero(clearance_field(self.obstacles, candidates) >= self.clearance_m)
-            if len(free):
-                if out is xhat:
-                    out = xhat.copy()
-                out[k, :2] = candidates[free[0]]
+        if not len(blocked):
+            return xhat
+        p = xhat[blocked, :2]  # (B, 2)
+        towards = np.array([nearest_on_polyline(self.route, q) for q in p]) - p
+        candidates = p[:, None, :] + STEPS[None, :, None] * towards[:, None, :]  # (B, steps, 2)
+        free = clearance_field(self.obstacles, candidates) >= self.clearance_m
+        found = free.any(axis=1)
+        if not found.any():
+            return xhat
+        out = xhat.copy()
+        out[blocked[found], :2] = candidates[found, free.argmax(axis=1)[found]]
         return out
 
 
