@@ -534,9 +534,9 @@ def backup_barrier(
     heading (its backup manoeuvre); others keep their velocity, except cooperating robots
     when ``cbf_neighbour_braking`` (then they brake the same way). ``elapsed`` s: how far
     the others have moved since the observation (0 now, dt for the next step), or (C,) one
-    per robot state. ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its footprint then
-    turns on while that rate slews to zero (``turn_profile``: the heading at each time
-    sample), against obstacle points. Against other robots' footprints the heading is
+    per robot state. ``omega`` (C,): the robot's yaw rate as the backup starts, rad/s; its
+    footprint then turns on while that rate slews to zero (``turn_profile``: the heading
+    at each time sample), against obstacle points. Against other robots' footprints the heading is
     held: both robots keep that barrier, each from its own side. None: the heading is
     held.
     ``with_body``: also return the footprint barriers alone (C, N), m (+inf for others
@@ -580,7 +580,7 @@ def backup_barrier(
     if others.body.any():
         points = others.rows("body")
         th = heading if heading.ndim == 1 else heading[:, None, :]
-        # point - robot: -dx exactly
+        # point - robot: -dx (but for the sign of a zero, which the distance does not see)
         rect = np.min(footprint_distance(o_x[:, points] - me_x[:, None, :], o_y[:, points] - me_y[:, None, :],
                                          th, config, None if turning else trig), axis=2) - clearance
         h[:, points] = np.minimum(h[:, points], rect)

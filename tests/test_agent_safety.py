@@ -366,3 +366,63 @@ def test_the_fallback_backs_away_only_when_enabled_and_only_where_the_way_back_i
     boxed = _obs([0.0, 0.0, 0.0, 0.0], points=_wall(0.36) + _wall(-0.40))
     assert AnalyticFilter(config).filter(boxed, np.array([0.5, 0.0])).u[0] == 0.0
 
+
+
+def _random_scene(rng):
+    """An observation with neighbours (some standing) and obstacle points (sometimes
+    moving) around a robot that may be turning."""
+    state = np.array([*rng.normal(0, 1, 2), rng.uniform(-3.5, 3.5), rng.choice([0.0, rng.uniform(-0.2, 1.2)])])
+    n_nb, n_ob = int(rng.integers(0, 5)), int(rng.integers(0, 25))
+    nb = np.hstack([state[:2] + rng.uniform(-2.5, 2.5, (n_nb, 2)), rng.uniform(-3, 3, (n_nb, 1)),
+                    rng.uniform(0, 1, (n_nb, 1))])
+    nv = rng.normal(0, 0.5, (n_nb, 2)) * (rng.random((n_nb, 1)) < 0.7)
+    op = state[:2] + rng.uniform(-2.5, 2.5, (n_ob, 2))
+    ov = np.zeros((n_ob, 2)) if rng.random() < 0.7 else rng.normal(0, 0.5, (n_ob, 2))
+    yaw = None if rng.random() < 0.2 else float(rng.uniform(-1.5, 1.5))
+    return Observation(state, nb, nv, op, ov, yaw_rate_command=yaw, yaw_rate=yaw)
+
+
+@pytest.mark.parametrize("config", [CFG, CFG.replace(turn_sweep_accel_rad_s2=2.5),
+                                    CFG.replace(cbf_neighbour_either=False, cbf_neighbour_braking=True)])
+def test_backup_barrier_past_the_stop_matches_every_sample_bit_for_bit(config):
+    # backup_barrier leaves out the samples after everything has stopped (they repeat the
+    # last one). A far point that keeps moving makes it compute every sample; the
+    # others' barriers must not change by a bit.
+    from agent.safety import Others, backup_barrier, barrier_next, gather_others
+
+    rng = np.random.default_rng(21)
+    for _ in range(150):
+        for centres in (True, False):
+            obs = _random_scene(rng)
+            o = gather_others(obs, config, centres)
+            extra = (np.array([[50.0, 50.0]]), np.array([[0.3, 0.0]]), np.array([0.4]), np.zeros(1, bool),
+                     np.zeros(1, bool), np.zeros(1, bool), np.zeros(1))
+            fields = (o.pos, o.vel, o.D, o.cooperative, o.body, o.robot_body, o.theta)
+            far = Others(*(np.concatenate([a, e]) for a, e in zip(fields, extra)))
+            n = len(o.D)
+            omega = None if obs.yaw_rate is None else np.array([obs.yaw_rate])
+            state = obs.state
+            for elapsed in (0.0, config.dt):
+                got = backup_barrier(state[None, :2], state[2:3], state[3:4], o, elapsed, config, omega, with_body=True)
+                full = backup_barrier(state[None, :2], state[2:3], state[3:4], far, elapsed, config, omega,
+                                      with_body=True)
+                for g, f in zip(got, full):
+                    assert np.array_equal(g, f[:, :n])
+            inputs = rng.uniform(-1.5, 1.5, (4, 2))
+            assert np.array_equal(barrier_next(state, inputs, o, config, obs.yaw_rate),
+                                  barrier_next(state, inputs, far, config, obs.yaw_rate)[:, :n])
+
+
+def test_barriers_now_and_next_at_once_match_them_one_by_one_bit_for_bit():
+    from agent.safety import barrier_next, barrier_now_and_next, gather_others
+
+    rng = np.random.default_rng(22)
+    for config in (CFG, CFG.replace(turn_sweep_accel_rad_s2=2.5)):
+        for _ in range(150):
+            centres = bool(rng.random() < 0.5)
+            obs = _random_scene(rng)
+            inputs = rng.uniform(-1.5, 1.5, (3, 2))
+            h_now, others = barrier_now(obs, config, centres)
+            h, hn = barrier_now_and_next(obs, inputs, gather_others(obs, config, centres), config)
+            assert np.array_equal(h, h_now)
+            assert np.array_equal(hn, barrier_next(obs.state, inputs, others, config, obs.yaw_rate))
