@@ -44,7 +44,7 @@ class FreeSlots:
         if not len(blocked):
             return xhat
         p = xhat[blocked, :2]  # (B, 2)
-        towards = np.array([nearest_on_polyline(self.route, q) for q in p]) - p
+        towards = nearest_on_polyline(self.route, p) - p
         candidates = p[:, None, :] + STEPS[None, :, None] * towards[:, None, :]  # (B, steps, 2)
         free = clearance_field(self.obstacles, candidates) >= self.clearance_m
         found = free.any(axis=1)
@@ -56,12 +56,23 @@ class FreeSlots:
 
 
 def nearest_on_polyline(points: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """The point (2,) of the polyline ``points`` (n, 2) nearest ``position`` (2,), m."""
+    """The point (2,) of the polyline ``points`` (n, 2) nearest ``position`` (2,), m; for
+    positions (B, 2), each one's (B, 2)."""
+    position = np.asarray(position, dtype=float)
+    many = position.reshape(-1, 2)
     if len(points) == 1:
-        return points[0].copy()
+        out = np.repeat(points[:1], len(many), axis=0)
+        return out if position.ndim > 1 else out[0]
     a, b = points[:-1], points[1:]
     ab = b - a
     length2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-    s = np.clip(np.einsum("ij,ij->i", position - a, ab) / length2, 0.0, 1.0)
-    foot = a + s[:, None] * ab
-    return foot[int(np.argmin(np.linalg.norm(foot - position, axis=1)))]
+    # Every position against every segment as rows of one (B * segments, 2) array: each
+    # row computed as one position alone computes it.
+    rows = len(many) * len(ab)
+    rel = (many[:, None, :] - a[None, :, :]).reshape(rows, 2)
+    ab_rows = np.tile(ab, (len(many), 1))
+    s = np.clip(np.einsum("ij,ij->i", rel, ab_rows) / np.tile(length2, len(many)), 0.0, 1.0)
+    foot = np.tile(a, (len(many), 1)) + s[:, None] * ab_rows
+    gap = np.linalg.norm(foot - np.repeat(many, len(ab), axis=0), axis=1).reshape(len(many), len(ab))
+    out = foot.reshape(len(many), len(ab), 2)[np.arange(len(many)), np.argmin(gap, axis=1)]
+    return out if position.ndim > 1 else out[0]
