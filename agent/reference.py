@@ -68,11 +68,6 @@ class Reference:
     def finished(self) -> bool:
         return self.s >= self.length - 1e-9
 
-    def _point(self, s: float) -> tuple[np.ndarray, float]:
-        """Position (2,) and path heading at arc length s."""
-        x, y, heading = self._pose(s)
-        return np.array([x, y]), heading
-
     def _pose(self, s: float) -> tuple[float, float, float]:
         """(x m, y m, path heading rad) at arc length s, plain floats."""
         if self.length <= 0.0:
