@@ -28,7 +28,7 @@ from agent.passage import PassageGate, passage_gate
 from agent.rotary import rotary_route
 from agent.routes import formation_route, map_routes, planning_clearance
 from agent.filters import make_filter
-from agent.safety import Observation, braking_input, clearances, input_bounds
+from agent.safety import Observation, braking_input, clearances, input_limits
 from agent.settle import Settler
 from agent.slots import FreeSlots
 from agent.yielding import Yielder
@@ -223,8 +223,8 @@ class Controller:
             u = braking_input(x, cfg, self._w_cmd)
         # The robot slews omega whatever we send: command what it will do (a filter that
         # ignores Observation.yaw_rate_command is clipped here).
-        lo, hi = input_bounds(x, cfg, self._w_cmd)
-        u = np.array([u[0], float(np.clip(u[1], lo[1], hi[1]))])
+        _, w_lo, _, w_hi = input_limits(x, cfg, self._w_cmd)
+        u = np.array([u[0], _clip(float(u[1]), w_lo, w_hi)])
         forward_speed, yaw_rate = self._command(x, u)
         self._v_cmd, self._w_cmd = forward_speed, yaw_rate
         self._w_robot = self._slewed_yaw_rate(yaw_rate)
@@ -260,8 +260,8 @@ class Controller:
             forward_speed=forward_speed,
             yaw_rate=yaw_rate,
             u=u,
-            u_nominal=np.nan_to_num(plan.u),
-            plan=np.nan_to_num(states),
+            u_nominal=_finite_copy(plan.u),
+            plan=_finite_copy(states),
             reference=reference_now,
             status=status,
         )
@@ -275,11 +275,11 @@ class Controller:
         cfg = self.config
         # A measured speed outside the planning model's range (a legged robot's speed
         # estimate is noisy, and it may step backwards) would make the MPC infeasible.
-        v_meas = float(np.clip(v_meas, cfg.v_min, cfg.v_max))
+        v_meas = _clip(float(v_meas), cfg.v_min, cfg.v_max)
         if self._v_cmd is None or abs(v_meas - self._v_cmd) > cfg.speed_reset_error_m_s:
             return v_meas
         v = self._v_cmd + cfg.speed_feedback_gain * (v_meas - self._v_cmd)
-        return float(np.clip(v, cfg.v_min, cfg.v_max))
+        return _clip(v, cfg.v_min, cfg.v_max)
 
     def _follower_frame(self, neighbours: Mapping[str, NeighbourInfo]) -> float | None:
         """Formation heading psi (rad) of a follower that does not hear the leader, from the
@@ -400,12 +400,15 @@ class Controller:
             op = np.asarray(obstacles.points, dtype=float).reshape(-1, 2)
             ov = np.asarray(obstacles.velocities, dtype=float).reshape(-1, 2)
             dist = np.linalg.norm(op - x[:2], axis=1)
+            # Plain floats for the spacing test: numpy's per-call cost dominates here.
+            spacing, rows, reach = cfg.mpc_avoid_spacing_m, op.tolist(), dist.tolist()
             chosen: list[int] = []
-            for i in np.argsort(dist):
-                if dist[i] > cfg.mpc_avoid_range_m or len(chosen) >= cfg.mpc_avoid_points:
+            for i in np.argsort(dist).tolist():
+                if reach[i] > cfg.mpc_avoid_range_m or len(chosen) >= cfg.mpc_avoid_points:
                     break
-                if all(np.linalg.norm(op[i] - op[j]) >= cfg.mpc_avoid_spacing_m for j in chosen):
-                    chosen.append(int(i))
+                xi, yi = rows[i]
+                if all(_distance(xi - rows[j][0], yi - rows[j][1], spacing) >= spacing for j in chosen):
+                    chosen.append(i)
             pts, vel = op[chosen], ov[chosen]
         pt_radius = d_ob + cfg.mpc_avoid_buffer_m
         return AvoidSet(
@@ -448,8 +451,8 @@ class Controller:
         cfg = self.config
         # Below v_min only where the filter's fallback backs the robot away.
         v_lo = min(cfg.v_min, -cfg.reverse_speed_m_s)
-        v_cmd = float(np.clip(x[3] + u[0] * cfg.dt, v_lo, cfg.v_max))
-        w_cmd = float(np.clip(u[1], -cfg.omega_max, cfg.omega_max))
+        v_cmd = _clip(float(x[3] + u[0] * cfg.dt), v_lo, cfg.v_max)
+        w_cmd = _clip(float(u[1]), -cfg.omega_max, cfg.omega_max)
         return _finite(v_cmd), _finite(w_cmd)
 
     def _slewed_yaw_rate(self, command: float) -> float:
@@ -522,13 +525,19 @@ _NO_POINTS.flags.writeable = False
 
 
 def _within(dx: float, dy: float, radius: float) -> bool:
-    """|(dx, dy)| <= radius (m), decided as np.linalg.norm decides: plain floats (numpy's
-    per-call cost dominates for a few neighbours), and within a hair of the radius by
-    np.linalg.norm itself (a BLAS dot, which may round the last bit differently)."""
+    """|(dx, dy)| <= radius (m), decided as np.linalg.norm decides (``_distance``)."""
+    return _distance(dx, dy, radius) <= radius
+
+
+def _distance(dx: float, dy: float, threshold: float) -> float:
+    """|(dx, dy)| (m) for a comparison with ``threshold`` (m) that decides as
+    np.linalg.norm would: plain floats (numpy's per-call cost dominates for a few
+    vectors), and within a hair of the threshold np.linalg.norm itself (a BLAS dot, which
+    may round the last bit differently)."""
     dist = math.sqrt(dx * dx + dy * dy)
-    if abs(dist - radius) <= 1e-9 * radius:
+    if abs(dist - threshold) <= 1e-9 * threshold:
         dist = float(np.linalg.norm(np.array([dx, dy])))
-    return dist <= radius
+    return dist
 
 
 def _standing(px: float, py: float, heading: float, horizon: int) -> np.ndarray:
@@ -538,4 +547,15 @@ def _standing(px: float, py: float, heading: float, horizon: int) -> np.ndarray:
 
 def _finite(value: float, default: float = 0.0) -> float:
     value = float(value)
-    return value if np.isfinite(value) else default
+    return value if math.isfinite(value) else default
+
+
+def _clip(value: float, lo: float, hi: float) -> float:
+    """np.clip for one float (NaN and signed zeros alike), without numpy's per-call cost."""
+    return min(max(value, lo), hi)
+
+
+def _finite_copy(values: np.ndarray) -> np.ndarray:
+    """np.nan_to_num(values): a copy, and only where something is not finite the slower
+    call."""
+    return values.copy() if np.isfinite(values).all() else np.nan_to_num(values)
