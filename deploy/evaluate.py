@@ -47,12 +47,23 @@ class EvalError(RuntimeError):
     """There is nothing to report: the simulator never reported a tick."""
 
 
+# Wall s per robot and simulated s a lockstep run may take: 0.26 and 0.43 were measured
+# here (circle-swap 32 and 64, load 13-50), so this leaves room for a busier machine.
+WALL_S_PER_ROBOT_SECOND = 0.75
+
+
+def default_wall_timeout_s(scenario) -> float:
+    """The wall-clock limit of a run of ``scenario`` (a scenarios.model.Scenario), s."""
+    return max(1800.0, WALL_S_PER_ROBOT_SECOND * len(scenario.robots) * scenario.time_limit_s)
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """One evaluation run. ``controller`` None: the scenario's/default filter.
     ``overrides``: typed controller values for every agent (``--set KEY=VALUE``).
     ``wall_timeout_s``: wall time for the whole run before it is cut off (s; None: 30 min,
-    or 30 s per robot for more than 60 robots: a lockstep run's wall time grows with them).
+    or ``WALL_S_PER_ROBOT_SECOND`` per robot and simulated second of the time limit if that
+    is longer: a lockstep run's wall time grows with both).
     ``protective_stop``: every robot driver's own protective stop on (default off: the
     controller's own safety is what the benchmarks report). ``kills``, ``chaos``:
     processes to SIGKILL at simulated times; ``restart``: how crashed agents are restarted.
@@ -130,7 +141,7 @@ def main(config: EvalConfig) -> dict:
         with FleetRun(spec, "eval", config.kills, config.chaos) as run:
             run.session.subscribe(run.session.keys.all_agents("status"), AgentStatus, collector)
             with recording(run.session, config.record, scenario):
-                outcome = run.run(config.wall_timeout_s or max(1800.0, 30.0 * len(scenario.robots)),
+                outcome = run.run(config.wall_timeout_s or default_wall_timeout_s(scenario),
                                   on_poll=_every(MEMORY_SAMPLE_S, run.fleet.sample_memory))
         wall = time.monotonic() - started
         sim = run.results()

@@ -36,6 +36,7 @@ from agent.filters import FILTER_NAMES
 from agent.sapie.metadata import ModelMetadataError, check_model
 from deploy.chaos import kill_plan, parse_chaos, parse_kill
 from deploy.command_line import format_override
+from deploy.evaluate import default_wall_timeout_s
 from deploy.processes import POLL_S, ProcessGroup
 from scenarios.errors import ScenarioError, read_toml
 from scenarios.registry import ScenarioRef
@@ -45,7 +46,9 @@ log = logging.getLogger(__name__)
 
 SUITE_FORMAT_VERSION = 1
 _SHIPPED_DIR = "suites"
-RUN_TIMEOUT_S = 7200.0  # wall-clock limit of one run, s (a 128-robot lockstep run takes ~30 min here)
+RUN_TIMEOUT_S = 7200.0  # wall-clock limit of one run by default, s, at least (see run_limit_s)
+# A run's own wall-clock limit ends it with a partial record; the suite kills it this much later.
+EVAL_GRACE_S = 300.0
 
 
 class SuiteError(ScenarioError):
@@ -372,8 +375,8 @@ def _base_record(run: Run) -> dict:
 class _Running:
     """One run's ``swarm eval`` process and where it writes."""
 
-    def __init__(self, run: Run, out: Path, group: ProcessGroup) -> None:
-        self.run, self.out = run, out
+    def __init__(self, run: Run, out: Path, group: ProcessGroup, limit_s: float) -> None:
+        self.run, self.out, self.limit_s = run, out, limit_s
         self.json_out = out / "runs" / f"{run.slug}.eval.json"
         self.log_dir = out / "logs" / run.slug
         self.log_path = self.log_dir / "eval.log"
@@ -400,10 +403,19 @@ class _Running:
         return record
 
 
-def run_all(runs: list[Run], out: Path, jobs: int, timeout_s: float,
+def run_limit_s(run: Run) -> float:
+    """How long the suite lets ``run`` go by default, s: ``RUN_TIMEOUT_S``, or the run's own
+    wall-clock limit (deploy.evaluate.default_wall_timeout_s: it grows with the robots and
+    the scenario's time limit) plus ``EVAL_GRACE_S`` for its partial record if that is
+    longer."""
+    return max(RUN_TIMEOUT_S, default_wall_timeout_s(run.ref.load()) + EVAL_GRACE_S)
+
+
+def run_all(runs: list[Run], out: Path, jobs: int, timeout_s: float | None,
             on_record: Callable[[Run, dict], None]) -> None:
-    """Run ``runs``, ``jobs`` at a time, each in its own ``swarm eval`` process; every
-    record goes to ``on_record`` as its run ends. Ctrl-C stops every run in progress
+    """Run ``runs``, ``jobs`` at a time, each in its own ``swarm eval`` process, each for
+    at most ``timeout_s`` (None: ``run_limit_s``); every record goes to ``on_record`` as its
+    run ends. Ctrl-C stops every run in progress
     (none of them is recorded) and re-raises."""
     pending = list(runs)
     running: dict[str, _Running] = {}
@@ -411,10 +423,10 @@ def run_all(runs: list[Run], out: Path, jobs: int, timeout_s: float,
         while pending or running:
             while pending and len(running) < jobs:
                 run = pending.pop(0)
-                running[run.slug] = _Running(run, out, group)
+                running[run.slug] = _Running(run, out, group, run_limit_s(run) if timeout_s is None else timeout_s)
             for slug, current in list(running.items()):
                 code = current.proc.poll()
-                timed_out = code is None and time.monotonic() - current.started > timeout_s
+                timed_out = code is None and time.monotonic() - current.started > current.limit_s
                 if timed_out:
                     code = group.kill(slug)
                 if code is not None:
@@ -579,7 +591,8 @@ class SuiteConfig:
     """``suite``: a shipped suite's name or a file. ``controllers`` None: the suite's own.
     ``jobs``: runs at once. ``retry_failed``: rerun stored failures when resuming.
     ``protective_stop``: every run with the drivers' protective stop on. ``overrides``:
-    controller settings for every run (``--set``, for example another ``sapie_model``)."""
+    controller settings for every run (``--set``, for example another ``sapie_model``).
+    ``run_timeout_s``: wall-clock limit of every run, s (None: ``run_limit_s`` of each)."""
 
     suite: str
     out_dir: Path
@@ -589,7 +602,7 @@ class SuiteConfig:
     protective_stop: bool = False
     overrides: tuple[tuple[str, Any], ...] = ()
     progress: bool = True
-    run_timeout_s: float = RUN_TIMEOUT_S
+    run_timeout_s: float | None = None
 
 
 def _progress(enabled: bool, total: int):

@@ -209,3 +209,15 @@ def test_the_smoke_suite_runs_from_the_command_line(tmp_path):
     assert rows[("sapie", "all")]["runs"] == len(runs) // len(OURS)
     assert rows[("sapie", "all")]["safe_rate"] == 1.0  # the learned filter keeps the smoke scenes contact-free
     assert "| sapie | **all** |" in (out / "results.md").read_text()
+
+
+def test_a_run_s_wall_clock_limit_grows_with_its_robots_and_time_limit():
+    from deploy.evaluate import default_wall_timeout_s
+    from deploy.suites import EVAL_GRACE_S, RUN_TIMEOUT_S, run_limit_s
+    runs = {r.slug: r for r in expand(load_suite("scale"), ("sapie",))}
+    small, big = runs["circle-swap-8-s0-sapie"], runs["circle-swap-128-s0-sapie"]
+    assert default_wall_timeout_s(small.ref.load()) == 1800.0 and run_limit_s(small) == RUN_TIMEOUT_S
+    # 128 robots for 210 s of simulated time: hours of wall time in lockstep here, and the
+    # suite waits for the run's own partial record before it kills it.
+    limit = default_wall_timeout_s(big.ref.load())
+    assert limit > RUN_TIMEOUT_S and run_limit_s(big) == limit + EVAL_GRACE_S
