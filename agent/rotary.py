@@ -216,27 +216,32 @@ class RotaryRoute:
     departure_s: float
 
 
-def rotary_route(scenario, robot_id: str, config) -> RotaryRoute | None:
-    """The route of ``robot_id`` round its roundabout, or None (not in a formation-free
-    conflict, or ``config.rotary`` / ``deadlock_resolution`` off). ``scenario``: a
-    scenarios.model.Scenario; ``config``: an agent.config.ControllerConfig. Routes are the
-    straight start -> goal of every robot with its own goal, walked at rotary_cruise_speed."""
+def scenario_rotaries(scenario, config) -> list[Rotary]:
+    """The roundabouts of ``scenario`` (a scenarios.model.Scenario) under ``config`` (an
+    agent.config.ControllerConfig): none with ``config.rotary`` or ``deadlock_resolution``
+    off. Routes are the straight start -> goal of every robot with its own goal, walked at
+    rotary_cruise_speed."""
     from agent.nominal import role_from_scenario  # here: agent.nominal imports the scenario types
 
     if not (config.rotary and config.deadlock_resolution):
-        return None
+        return []
     routes = {}
     for spec in scenario.robots:
         role = role_from_scenario(scenario, spec.id, config)
         if not role.formation and spec.goal is not None:
             routes[spec.id] = (tuple(spec.start[:2]), tuple(spec.goal))
-    if robot_id not in routes:
-        return None
     # A ring tighter than the MPC's avoidance radius of neighbours is a standing jam.
     min_chord = clearances(config)[0] + config.mpc_avoid_buffer_m
-    for rotary in find_rotaries(routes, config.rotary_cruise_speed, config.rotary_spacing_m, config.dt,
-                                config.omega_max, min_chord):
+    return find_rotaries(routes, config.rotary_cruise_speed, config.rotary_spacing_m, config.dt,
+                         config.omega_max, min_chord) if routes else []
+
+
+def rotary_route(scenario, robot_id: str, config) -> RotaryRoute | None:
+    """The route of ``robot_id`` round its roundabout (``scenario_rotaries``), or None (not
+    in a formation-free conflict, or roundabouts off)."""
+    for rotary in scenario_rotaries(scenario, config):
         if robot_id in rotary.members:
-            waypoints = route_round(*routes[robot_id], rotary, spacing=config.rotary_spacing_m)
+            spec = scenario.robot(robot_id)
+            waypoints = route_round(tuple(spec.start[:2]), tuple(spec.goal), rotary, spacing=config.rotary_spacing_m)
             return RotaryRoute(waypoints, rotary.departure_s(robot_id))
     return None

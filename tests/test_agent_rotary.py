@@ -88,8 +88,8 @@ def test_a_wave_approaches_along_the_line_to_the_centre_then_merges_and_leaves_t
     route = np.array([start, *route_round(tuple(start), tuple(goal), rotary, spacing=1.2)])
     entry, leave = route[1], route[-2]
     # The first leg is radial, to half a spacing outside the ring; the last the same, outwards.
-    assert np.isclose(np.linalg.norm(entry), rotary.radius + 0.6) and np.isclose(np.cross(start, entry), 0.0)
-    assert np.isclose(np.linalg.norm(leave), rotary.radius + 0.6) and np.isclose(np.cross(goal, leave), 0.0)
+    assert np.isclose(np.linalg.norm(entry), rotary.radius + 0.6) and np.isclose(start[0] * entry[1] - start[1] * entry[0], 0.0)
+    assert np.isclose(np.linalg.norm(leave), rotary.radius + 0.6) and np.isclose(goal[0] * leave[1] - goal[1] * leave[0], 0.0)
     assert np.allclose(route[-1], goal)
     fine = np.concatenate([np.linspace(a, b, 50) for a, b in zip(route[:-1], route[1:])])
     assert np.min(np.linalg.norm(fine, axis=1)) >= 0.99 * rotary.radius
@@ -104,3 +104,17 @@ def test_the_second_wave_stands_at_its_start_while_the_first_goes():
     waiting = moved < 0.01
     assert waiting.sum() == 16 and np.all(moved[~waiting] > 0.5)
     assert np.all(turned[waiting] < 1e-6)  # heading held: no turning beside its neighbours
+
+
+def test_only_the_large_circle_swaps_of_the_shipped_suites_go_in_waves():
+    from agent.rotary import scenario_rotaries
+    from deploy.suites import load_suite, scenario_ref
+    waved = set()
+    for name in ("smoke", "standard", "robustness", "scale"):
+        suite = load_suite(name)
+        for entry in suite.entries:
+            for seed in entry.seeds:
+                sc = scenario_ref(suite, entry, seed).load()
+                if any(r.waves for r in scenario_rotaries(sc, config_for_scenario(sc))):
+                    waved.add((name, entry.label))
+    assert waved == {("scale", f"circle-swap-{n}") for n in (32, 64, 128)}
