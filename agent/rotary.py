@@ -33,7 +33,7 @@ World frame, m, rad, s.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -52,6 +52,8 @@ class Rotary:
     centre: tuple[float, float]
     radius: float
     members: tuple[str, ...]
+    spacing: float = 0.0
+    """Centre distance the ring seats its members (of one wave) at, m."""
     waves: tuple[int, ...] = ()
     """The wave of each member (aligned with ``members``); empty: one wave."""
     wave_period_s: float = 0.0
@@ -127,17 +129,15 @@ def find_rotaries(
         if radius < 0.5 * spacing:
             continue
         waves: tuple[int, ...] = ()
-        period = 0.0
         if k > 1:
             order = sorted(members, key=lambda i: math.atan2(*(ends[i][0] - centre)[::-1]))
             wave_of = {i: rank % k for rank, i in enumerate(order)}
             waves = tuple(wave_of[i] for i in members)
-            rotary = Rotary((float(centre[0]), float(centre[1])), float(radius), members)
-            longest = max(_length(ends[i][0], route_round(*ends[i], rotary, approach=True, spacing=spacing))
-                          for i in members)
-            period = longest / speed + math.pi / turn_rate
-        rotaries.append(Rotary(centre=(float(centre[0]), float(centre[1])), radius=float(radius), members=members,
-                               waves=waves, wave_period_s=period))
+        rotary = Rotary((float(centre[0]), float(centre[1])), float(radius), members, spacing, waves)
+        if waves:
+            longest = max(_length(ends[i][0], route_round(*ends[i], rotary)) for i in members)
+            rotary = replace(rotary, wave_period_s=longest / speed + math.pi / turn_rate)
+        rotaries.append(rotary)
     return rotaries
 
 
@@ -165,14 +165,33 @@ def _length(start: np.ndarray, waypoints: tuple[tuple[float, float], ...]) -> fl
 
 def route_round(
     start: tuple[float, float], goal: tuple[float, float], rotary: Rotary, arc_step_rad: float = math.radians(15.0),
-    approach: bool | None = None, spacing: float | None = None,
 ) -> tuple[tuple[float, float], ...]:
     """Waypoints (ending at ``goal``) from ``start`` tangent into the ring, counter-clockwise
     round it and tangent out to ``goal``; just ``(goal,)`` when the straight segment
-    does not enter the ring or an end lies inside it. ``approach`` (default: the rotary
-    goes in waves): first along the line to the centre to ``spacing`` / 2 (default: the
-    ring's chord, for the members of one wave) outside the ring, and last from there out
-    to the goal. World m."""
+    does not enter the ring or an end lies inside it. A rotary in waves: first along the
+    line to the centre to half its spacing outside the ring, and last from there out to
+    the goal. World m."""
+    direct = _tangent_route(start, goal, rotary, arc_step_rad)
+    if not rotary.waves or direct == (tuple(goal),):
+        return direct
+    c = np.asarray(rotary.centre, float)
+    p, g = np.asarray(start, float), np.asarray(goal, float)
+    dp, dg = float(np.linalg.norm(p - c)), float(np.linalg.norm(g - c))
+    outside = rotary.radius + 0.5 * rotary.spacing
+    entry = tuple(map(float, c + (p - c) * min(1.0, outside / dp)))
+    leave = tuple(map(float, c + (g - c) * min(1.0, outside / dg)))
+    inner = _tangent_route(entry, leave, rotary, arc_step_rad)
+    if inner == (leave,):  # the pulled-in ends no longer cross the ring
+        return (tuple(goal),)
+    legs = (entry,) if dp > outside + 1e-9 else ()
+    exit_leg = (leave,) if dg > outside + 1e-9 else ()
+    return (*legs, *inner[:-1], *exit_leg, tuple(goal))
+
+
+def _tangent_route(
+    start: tuple[float, float], goal: tuple[float, float], rotary: Rotary, arc_step_rad: float,
+) -> tuple[tuple[float, float], ...]:
+    """``route_round`` with straight tangent legs from ``start`` and to ``goal``."""
     c = np.asarray(rotary.centre, float)
     p, g = np.asarray(start, float), np.asarray(goal, float)
     r = rotary.radius
@@ -181,20 +200,6 @@ def route_round(
     frac = float(np.clip(np.dot(c - p, seg) / max(float(seg @ seg), 1e-12), 0.0, 1.0))
     if dp <= r or dg <= r or float(np.linalg.norm(p + frac * seg - c)) >= r:
         return (tuple(goal),)
-    if approach is None:
-        approach = len(rotary.waves) > 0
-    if approach:
-        if spacing is None:
-            per_wave = -(-len(rotary.members) // (max(rotary.waves) + 1)) if rotary.waves else len(rotary.members)
-            spacing = 2.0 * r * math.sin(math.pi / max(per_wave, 2))  # the ring's chord
-        outside = r + 0.5 * spacing
-        entry = c + (p - c) * min(1.0, outside / dp)
-        leave = c + (g - c) * min(1.0, outside / dg)
-        inner = route_round(tuple(entry), tuple(leave), rotary, arc_step_rad, approach=False)
-        legs = [tuple(map(float, entry))] if dp > outside + 1e-9 else []
-        if inner == (tuple(leave),):  # the pulled-in ends no longer cross the ring
-            return (tuple(goal),)
-        return (*legs, *inner[:-1], *((tuple(map(float, leave)),) if dg > outside + 1e-9 else ()), tuple(goal))
     # Tangent points: entering counter-clockwise at phi_p + acos(r/dp), leaving at phi_g - acos(r/dg).
     phi_in = math.atan2(p[1] - c[1], p[0] - c[0]) + math.acos(r / dp)
     phi_out = math.atan2(g[1] - c[1], g[0] - c[0]) - math.acos(r / dg)
@@ -242,6 +247,6 @@ def rotary_route(scenario, robot_id: str, config) -> RotaryRoute | None:
     for rotary in scenario_rotaries(scenario, config):
         if robot_id in rotary.members:
             spec = scenario.robot(robot_id)
-            waypoints = route_round(tuple(spec.start[:2]), tuple(spec.goal), rotary, spacing=config.rotary_spacing_m)
+            waypoints = route_round(tuple(spec.start[:2]), tuple(spec.goal), rotary)
             return RotaryRoute(waypoints, rotary.departure_s(robot_id))
     return None

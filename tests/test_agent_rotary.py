@@ -85,7 +85,7 @@ def test_a_wave_approaches_along_the_line_to_the_centre_then_merges_and_leaves_t
     sc = circle_swap(robots=32)
     (rotary,) = find_rotaries(_routes(sc), 0.7, 1.2, min_chord=0.85)
     start, goal = np.array(sc.robots[0].start[:2]), np.array(sc.robots[0].goal)
-    route = np.array([start, *route_round(tuple(start), tuple(goal), rotary, spacing=1.2)])
+    route = np.array([start, *route_round(tuple(start), tuple(goal), rotary)])
     entry, leave = route[1], route[-2]
     # The first leg is radial, to half a spacing outside the ring; the last the same, outwards.
     assert np.isclose(np.linalg.norm(entry), rotary.radius + 0.6) and np.isclose(start[0] * entry[1] - start[1] * entry[0], 0.0)
