@@ -40,6 +40,11 @@ import numpy as np
 
 from agent.config import ControllerConfig
 
+try:  # the compiled backup barrier (agent/_barrier.c, built by setup.py)
+    from agent import _barrier as _kernel
+except ImportError:  # installed without a C compiler: the numpy reference, same numbers
+    _kernel = None
+
 log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
@@ -295,6 +300,16 @@ class Others:
             self._memo[key] = out
         return out
 
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """pos, vel, cooperative, D, body, robot_body, theta as contiguous float arrays
+        (the masks 1.0 where set), in the compiled kernel's order."""
+        out = self._memo.get("kernel_arrays")
+        if out is None:
+            out = self._memo["kernel_arrays"] = tuple(
+                np.ascontiguousarray(a, dtype=float)
+                for a in (self.pos, self.vel, self.cooperative, self.D, self.body, self.robot_body, self.theta))
+        return out
+
     def rows(self, name: str) -> slice | np.ndarray:
         """The rows where the mask ``name`` (``body`` or ``robot_body``) holds: a slice when
         they are one run (robots come first, then points), which indexes without a copy."""
@@ -524,6 +539,48 @@ def turn_profile(omega: np.ndarray, tau: np.ndarray, config: ControllerConfig) -
 
 
 def backup_barrier(
+    p: np.ndarray, theta: np.ndarray, v: np.ndarray, others: Others, elapsed: float, config: ControllerConfig,
+    omega: np.ndarray | None = None, with_body: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """h (C, N) for C robot states against N others (see ``backup_barrier_reference``,
+    whose numbers these are): by the compiled kernel where it is built."""
+    if _kernel is None or len(others.D) == 0:
+        return backup_barrier_reference(p, theta, v, others, elapsed, config, omega, with_body)
+    tau = _tau(config.cbf_lookahead_s, config.cbf_samples)
+    p = np.ascontiguousarray(p, dtype=float)
+    C, N = len(p), len(others.D)
+    elapsed = np.full(C, float(elapsed)) if np.ndim(elapsed) == 0 else np.ascontiguousarray(elapsed, dtype=float)
+    h = np.empty((C, N))
+    body = np.empty_like(h) if with_body else None
+    _kernel.backup_barrier(
+        C, N, len(tau), _kernel_params(config),
+        p, np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(v, dtype=float),
+        None if omega is None else np.ascontiguousarray(omega, dtype=float), elapsed,
+        *others.kernel_arrays(), tau, h, body)
+    return (h, body) if with_body else h
+
+
+def _kernel_params(config: ControllerConfig) -> tuple[float, ...]:
+    """The kernel's scalars, in agent/_barrier.c's order (P_DECEL ... P_N_HALF); kept per
+    config object (hashing a config costs more than the kernel's call)."""
+    held = _KERNEL_PARAMS.get(id(config))
+    if held is not None and held[0] is config:
+        return held[1]
+    params = (float(config.cbf_brake_decel), float(config.turn_sweep_accel_rad_s2), footprint_clearance(config),
+              config.footprint_front_m, config.footprint_rear_m, config.footprint_half_width_m,
+              config.footprint_front_m + turn_room(config),
+              config.neighbour_footprint_front_m, config.neighbour_footprint_rear_m,
+              config.neighbour_footprint_half_width_m)
+    if len(_KERNEL_PARAMS) > 64:
+        _KERNEL_PARAMS.clear()
+    _KERNEL_PARAMS[id(config)] = (config, params)
+    return params
+
+
+_KERNEL_PARAMS: dict[int, tuple[ControllerConfig, tuple[float, ...]]] = {}
+
+
+def backup_barrier_reference(
     p: np.ndarray, theta: np.ndarray, v: np.ndarray, others: Others, elapsed: float, config: ControllerConfig,
     omega: np.ndarray | None = None, with_body: bool = False,
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
