@@ -335,6 +335,18 @@ def expand(suite: Suite, controllers: tuple[str, ...] | None = None, protective_
             for entry in suite.entries for seed in entry.seeds for c in chosen]
 
 
+def up_to(runs: list[Run], max_robots: int) -> list[Run]:
+    """The runs of at most ``max_robots`` robots (SuiteError if that leaves none)."""
+    if max_robots < 1:
+        raise SuiteError(f"--max-robots must be at least 1, got {max_robots}")
+    kept = [run for run in runs if len(run.ref.load().robots) <= max_robots]
+    if not kept:
+        raise SuiteError(f"no run of the suite has at most {max_robots} robots")
+    if len(kept) < len(runs):
+        log.info("--max-robots %d: %d of %d runs (the larger ones left out)", max_robots, len(kept), len(runs))
+    return kept
+
+
 def check_models(runs: list[Run]) -> None:
     """Every SAPIE-CBF model the ``sapie`` runs name exists and fits their settings, before
     any of them starts (SuiteError otherwise, naming the entry)."""
@@ -524,8 +536,11 @@ def _model_lines(records: list[dict]) -> list[str]:
             else "SAPIE-CBF model not recorded." for digest, path in models] + ([""] if models else [])
 
 
-def markdown(suite: Suite, records: list[dict], summary: list[dict], wall_s: float) -> str:
-    lines = [f"# Suite `{suite.name}`", "", suite.description, "",
+def markdown(suite: Suite, records: list[dict], summary: list[dict], wall_s: float,
+             max_robots: int | None = None) -> str:
+    bound = ([f"Only the runs of at most {max_robots} robots (`--max-robots {max_robots}`): the suite's "
+              "larger runs are not in these tables.", ""] if max_robots is not None else [])
+    lines = [f"# Suite `{suite.name}`", "", suite.description, "", *bound,
              f"{len(records)} runs, {wall_s / 60:.1f} min of wall time in this invocation "
              f"({_runs_wall_s(records) / 60:.1f} min summed over the runs, stored ones included).", "",
              *_model_lines(records),
@@ -563,12 +578,16 @@ CSV_KEYS = ("cell", "family", "seed", "controller", "protective_stop", "protecti
             "formation_rmse_m", "deadlocks_detected", "deadlocks_resolved", "wall_time_s", "error", "log")
 
 
-def write_results(out: Path, suite: Suite, records: list[dict], summary: list[dict], wall_s: float) -> None:
+def write_results(out: Path, suite: Suite, records: list[dict], summary: list[dict], wall_s: float,
+                  max_robots: int | None = None) -> None:
+    """results.{json,md,csv} and the plots; ``max_robots``: the bound the runs were chosen
+    by (None: every run of the suite)."""
     (out / "results.json").write_text(json.dumps({
         "suite": suite.name, "version": SUITE_FORMAT_VERSION, "description": suite.description,
+        "max_robots": max_robots,
         "wall_time_s": wall_s, "runs_wall_time_s": _runs_wall_s(records), "runs": records, "summary": summary,
     }, indent=2) + "\n")
-    (out / "results.md").write_text(markdown(suite, records, summary, wall_s))
+    (out / "results.md").write_text(markdown(suite, records, summary, wall_s, max_robots))
     with open(out / "results.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow([*CSV_KEYS, "params"])
@@ -592,7 +611,9 @@ class SuiteConfig:
     ``jobs``: runs at once. ``retry_failed``: rerun stored failures when resuming.
     ``protective_stop``: every run with the drivers' protective stop on. ``overrides``:
     controller settings for every run (``--set``, for example another ``sapie_model``).
-    ``run_timeout_s``: wall-clock limit of every run, s (None: ``run_limit_s`` of each)."""
+    ``run_timeout_s``: wall-clock limit of every run, s (None: ``run_limit_s`` of each).
+    ``max_robots``: only the runs of at most this many robots (a sweep's small sizes
+    first: the rest stay to run, and a later call with a larger bound resumes them)."""
 
     suite: str
     out_dir: Path
@@ -603,6 +624,7 @@ class SuiteConfig:
     overrides: tuple[tuple[str, Any], ...] = ()
     progress: bool = True
     run_timeout_s: float | None = None
+    max_robots: int | None = None
 
 
 def _progress(enabled: bool, total: int):
@@ -619,6 +641,8 @@ def main(config: SuiteConfig, on_record: Callable[[dict], None] | None = None) -
         raise ValueError(f"--jobs must be at least 1, got {config.jobs}")
     suite = load_suite(config.suite)
     runs = expand(suite, config.controllers, config.protective_stop, config.overrides)
+    if config.max_robots is not None:
+        runs = up_to(runs, config.max_robots)
     check_models(runs)
     out = Path(config.out_dir)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -652,7 +676,7 @@ def main(config: SuiteConfig, on_record: Callable[[dict], None] | None = None) -
             raise
     ordered = [records[k] for k in sorted(records)]
     summary = summarise(ordered)
-    write_results(out, suite, ordered, summary, time.monotonic() - started)
+    write_results(out, suite, ordered, summary, time.monotonic() - started, config.max_robots)
     return {"suite": suite.name, "runs": ordered, "summary": summary}
 
 

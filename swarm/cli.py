@@ -366,6 +366,7 @@ def _eval_suite(args: argparse.Namespace) -> int:
         suite=args.suite, out_dir=args.out, jobs=args.jobs, retry_failed=args.retry_failed,
         controllers=tuple(args.controllers.split(",")) if args.controllers else None,
         protective_stop=args.protective_stop, overrides=tuple(parse_set_items(args.set).items()),
+        max_robots=args.max_robots,
     ))
     print_summary(results)
     return 0 if all("error" not in r for r in results["runs"]) else 1
@@ -567,6 +568,8 @@ def _add_run_verbs(sub: argparse._SubParsersAction) -> None:
     suite.add_argument("--suite", metavar="NAME|FILE", help="a shipped suite (smoke, standard, robustness) or a suite file")
     suite.add_argument("--jobs", type=int, default=1, metavar="N", help="runs at once (default 1)")
     suite.add_argument("--retry-failed", action="store_true", help="rerun the stored runs that failed")
+    suite.add_argument("--max-robots", type=int, metavar="N",
+                       help="only the runs of at most N robots (a later call with a larger N resumes the rest)")
     ev.set_defaults(run=_eval)
 
 

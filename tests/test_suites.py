@@ -221,3 +221,25 @@ def test_a_run_s_wall_clock_limit_grows_with_its_robots_and_time_limit():
     # suite waits for the run's own partial record before it kills it.
     limit = default_wall_timeout_s(big.ref.load())
     assert limit > RUN_TIMEOUT_S and run_limit_s(big) == limit + EVAL_GRACE_S
+
+
+def test_a_sweep_can_run_its_small_sizes_first():
+    from deploy.suites import up_to
+    runs = expand(load_suite("scale"), ("sapie", "orca"))
+    small = up_to(runs, 32)
+    sizes = {len(r.ref.load().robots) for r in small}
+    assert sizes == {8, 16, 32} and len(small) == 2 * 7  # circle-swap 8/16/32, random-goals 16/32 at two densities
+    assert [r.key for r in small] == [r.key for r in runs if len(r.ref.load().robots) <= 32]  # same runs, same order
+    with pytest.raises(SuiteError, match="at most 4 robots"):
+        up_to(runs, 4)
+    with pytest.raises(SuiteError, match="at least 1"):
+        up_to(runs, 0)
+
+
+def test_results_say_which_runs_a_bounded_sweep_left_out(tmp_path):
+    from deploy.suites import markdown, write_results
+    suite = load_suite("scale")
+    assert "at most 32 robots" in markdown(suite, [], [], 0.0, 32)
+    assert "at most" not in markdown(suite, [], [], 0.0)
+    write_results(tmp_path, suite, [], [], 0.0, 32)
+    assert json.loads((tmp_path / "results.json").read_text())["max_robots"] == 32
