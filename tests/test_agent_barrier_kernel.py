@@ -95,3 +95,36 @@ def test_the_kernel_refuses_arrays_of_the_wrong_size():
     ints[4] = np.zeros((1, 2), dtype=np.int64)  # p as integers
     with pytest.raises(ValueError, match="p needs"):
         safety._kernel.backup_barrier(*ints)
+
+
+def _numpy_trig_is_libm() -> bool:
+    import math
+    x = np.linspace(-40.0, 40.0, 20001)
+    return np.array_equal(np.cos(x), [math.cos(v) for v in x]) and np.array_equal(np.sin(x), [math.sin(v) for v in x])
+
+
+@pytest.mark.skipif(safety._kernel is None, reason="agent._barrier not built")
+@pytest.mark.parametrize("scene, filter_name, solver, duration_s", [
+    ("bench", "sapie", "rti-daqp", 10.0),
+    ("doorway", "analytic", "sqp-daqp", 12.0),
+    ("random-goals", "sapie", "rti-daqp", 8.0),
+])
+def test_closed_loop_runs_are_the_same_with_and_without_the_kernel(monkeypatch, scene, filter_name, solver,
+                                                                   duration_s):
+    """Whole planning-model runs, bit for bit: the kernel changes the speed, not the robots."""
+    if not _numpy_trig_is_libm():
+        pytest.skip("numpy's sin/cos differ from libm's on this CPU: the two agree to rounding only")
+    from agent.bench import bench_scenario
+    from agent.config import config_for_scenario
+    from agent.planning_sim import simulate
+    from scenarios.families import build_family
+
+    scenario = bench_scenario() if scene == "bench" else build_family(
+        scene, {"robots": 12} if scene == "random-goals" else None, 0)
+    config = config_for_scenario(scenario, {"safety_filter": filter_name, "solver": solver})
+    compiled = simulate(scenario, config, duration_s)
+    monkeypatch.setattr(safety, "_kernel", None)
+    reference = simulate(scenario, config, duration_s)
+    np.testing.assert_array_equal(compiled.states, reference.states)
+    h = [[tick[r].status.h for r in compiled.robot_ids] for tick in compiled.outputs]
+    assert h == [[tick[r].status.h for r in reference.robot_ids] for tick in reference.outputs]
