@@ -544,9 +544,9 @@ def backup_barrier(
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """h (C, N) for C robot states against N others (see ``backup_barrier_reference``,
     whose numbers these are): by the compiled kernel where it is built."""
-    if _kernel is None or len(others.D) == 0:
-        return backup_barrier_reference(p, theta, v, others, elapsed, config, omega, with_body)
     tau = _tau(config.cbf_lookahead_s, config.cbf_samples)
+    if _kernel is None or not 0 < len(others.D) <= KERNEL_MAX_OTHERS or len(tau) > KERNEL_MAX_SAMPLES:
+        return backup_barrier_reference(p, theta, v, others, elapsed, config, omega, with_body)
     p = np.ascontiguousarray(p, dtype=float)
     C, N = len(p), len(others.D)
     elapsed = np.full(C, float(elapsed)) if np.ndim(elapsed) == 0 else np.ascontiguousarray(elapsed, dtype=float)
@@ -558,6 +558,10 @@ def backup_barrier(
         None if omega is None else np.ascontiguousarray(omega, dtype=float), elapsed,
         *others.kernel_arrays(), tau, h, body)
     return (h, body) if with_body else h
+
+
+# The kernel's fixed buffers (agent/_barrier.c); past them the reference runs.
+KERNEL_MAX_OTHERS, KERNEL_MAX_SAMPLES = 4096, 64
 
 
 def _kernel_params(config: ControllerConfig) -> tuple[float, ...]:

@@ -128,3 +128,11 @@ def test_closed_loop_runs_are_the_same_with_and_without_the_kernel(monkeypatch, 
     np.testing.assert_array_equal(compiled.states, reference.states)
     h = [[tick[r].status.h for r in compiled.robot_ids] for tick in compiled.outputs]
     assert h == [[tick[r].status.h for r in reference.robot_ids] for tick in reference.outputs]
+
+
+def test_past_the_kernel_s_buffers_the_reference_answers():
+    """More time samples than the kernel holds: the numpy reference runs, no error."""
+    config = CFG.replace(cbf_samples=safety.KERNEL_MAX_SAMPLES + 1)
+    others = _others(np.random.default_rng(11), 2, 5, False)
+    args = (np.zeros((1, 2)), np.zeros(1), np.full(1, 0.5), others, 0.0, config)
+    np.testing.assert_array_equal(backup_barrier(*args), backup_barrier_reference(*args))
