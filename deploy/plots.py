@@ -461,6 +461,7 @@ def size_sweep_plot(records: list[dict], path: Path, title: str = "suite") -> Pa
     if not series:
         return None
     families = list(dict.fromkeys(f for f, _ in series))
+    controllers = list(dict.fromkeys(c for _, c in series))
     fig, axes = plt.subplots(2, len(families), figsize=(4.2 * len(families), 6.5), squeeze=False, sharey=True)
     for col, family in enumerate(families):
         for (fam, controller), by_size in series.items():
@@ -470,12 +471,20 @@ def size_sweep_plot(records: list[dict], path: Path, title: str = "suite") -> Pa
             done = [[r for r in by_size[n] if "error" not in r] for n in sizes]
             safe = [sum(_contact_free(r) for r in d) / len(by_size[n]) for n, d in zip(sizes, done)]
             success = [sum(bool(r.get("success")) for r in d) / len(by_size[n]) for n, d in zip(sizes, done)]
-            axes[0][col].plot(sizes, safe, marker="o", label=controller)
-            axes[1][col].plot(sizes, success, marker="o", label=controller)
+            # Equal rates would hide one controller's line under another's: each a marker
+            # of its own and a small sideways shift (on the log axis).
+            k = controllers.index(controller)
+            shifted = [n * 2.0 ** (0.04 * (k - 0.5 * (len(controllers) - 1))) for n in sizes]
+            style = dict(marker="osD^v<>"[k % 7], label=controller, alpha=0.85)
+            axes[0][col].plot(shifted, safe, **style)
+            axes[1][col].plot(shifted, success, **style)
         axes[0][col].set_title(family, fontsize=9)
+        ticks = sorted({n for (fam, _), by_size in series.items() if fam == family for n in by_size})
         for row, label in ((0, "safe rate (no contact)"), (1, "success rate")):
             ax = axes[row][col]
             ax.set_xscale("log", base=2)
+            ax.set_xticks(ticks, [str(n) for n in ticks])
+            ax.minorticks_off()
             ax.set_ylim(-0.05, 1.05)
             ax.grid(alpha=0.3)
             if col == 0:
