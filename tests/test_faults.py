@@ -230,9 +230,11 @@ def add_loss(lab: NetnsLab, probability: float) -> None:
 @pytest.mark.integration
 def test_loss_rules_drop_segments_and_tcp_still_delivers_everything(tmp_path, lossy_lab_available):
     with NetnsLab(["h"]) as lab:
-        add_loss(lab, 0.3)
-        # Few round trips: at 30 % loss each one can wait out TCP's retransmission back-off.
-        result = echo_in(lab, tmp_path, count=10, timeout_s=30.0)
+        add_loss(lab, 0.2)
+        # Few round trips: at 20 % loss each one can wait out TCP's retransmission back-off
+        # (1 + 2 + 4 + 8 + 16 s after five losses of one segment in a row; at 30 % loss and a
+        # 30 s bound that failed a CI run once).
+        result = echo_in(lab, tmp_path, count=10, timeout_s=60.0)
         dropped = dropped_packets(lambda argv: lab.command("h", argv))
     assert result == {"ok": True, "bytes": 10 * 2000, "error": None}
     assert dropped > 0  # segments really were lost, and TCP retransmitted them
