@@ -1,6 +1,6 @@
 /* The backup barrier of agent.safety.backup_barrier, compiled.
  *
- * The same arithmetic as the numpy reference (agent.safety._backup_barrier_numpy), one
+ * The same arithmetic as the numpy reference (agent.safety.backup_barrier_reference), one
  * operation at a time in the same order, so on the same libm the numbers are the same bit
  * for bit: built with -ffp-contract=off (no fused multiply-adds), no fast-math. numpy's
  * minimum/maximum propagate NaN; so do nan_min/nan_max here.
@@ -26,11 +26,6 @@ static inline double nan_max(double a, double b) {
     if (a != a) return a;
     if (b != b) return b;
     return a > b ? a : b;
-}
-
-/* np.max's running maximum: the first value as it is, then NaN-propagating. */
-static inline double first_max(double acc, double x, int first) {
-    return first ? x : nan_max(acc, x);
 }
 
 static inline double sign_of(double x) {
@@ -112,8 +107,8 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
                           &objs[0], &objs[1], &objs[2], &objs[3], &objs[4], &objs[5], &objs[6], &objs[7],
                           &objs[8], &objs[9], &objs[10], &objs[11], &objs[12], &objs[13], &objs[14]))
         return NULL;
-    if (C < 0 || N < 0 || K < 1 || K > 64) {
-        PyErr_SetString(PyExc_ValueError, "backup_barrier kernel: bad sizes (1 to 64 time samples)");
+    if (C < 0 || N < 0 || N > 4096 || K < 1 || K > 64) {
+        PyErr_SetString(PyExc_ValueError, "backup_barrier kernel: bad sizes (at most 4096 others, 1 to 64 samples)");
         return NULL;
     }
     double prm[P_COUNT];
@@ -144,11 +139,6 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
     const double *D = bufs[B_D].buf.buf, *body = bufs[B_BODY].buf.buf, *robot_body = bufs[B_ROBOT].buf.buf;
     const double *theta_other = bufs[B_THETA_O].buf.buf, *tau = bufs[B_TAU].buf.buf;
     double *h_out = bufs[B_H].buf.buf, *body_out = has_body_out ? bufs[B_BODY_OUT].buf.buf : NULL;
-    if (N > 4096) {
-        release(bufs, B_COUNT);
-        PyErr_SetString(PyExc_ValueError, "backup_barrier kernel: at most 4096 others");
-        return NULL;
-    }
 
     const double decel = prm[P_DECEL], alpha = prm[P_ALPHA], clearance = prm[P_CLEARANCE];
     int turning = 0;
@@ -161,11 +151,11 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
      * repeats the last, so only the samples up to it are evaluated (as the reference). */
     double speed_o[4096];
     int any_coop = 0, moving = 0;
-    double stop_coop = 0.0;
+    double stop_coop = 0.0; /* speeds are >= 0: starting at 0 changes no maximum */
     for (Py_ssize_t n = 0; n < N; n++) {
         speed_o[n] = hypot(vel[2 * n], vel[2 * n + 1]);
         if (coop[n] != 0.0) {
-            stop_coop = first_max(stop_coop, speed_o[n] / decel, !any_coop);
+            stop_coop = nan_max(stop_coop, speed_o[n] / decel);
             any_coop = 1;
         } else if (vel[2 * n] != 0.0 || vel[2 * n + 1] != 0.0) {
             moving = 1;
@@ -188,7 +178,7 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
     Py_ssize_t s_me = search_left(tau, K, max_stop);
     if (s_me > still) still = s_me;
     if (turning) {
-        for (Py_ssize_t c = 0; c < C; c++) max_turn = first_max(max_turn, fabs(omega[c]) / alpha, c == 0);
+        for (Py_ssize_t c = 0; c < C; c++) max_turn = nan_max(max_turn, fabs(omega[c]) / alpha);
         Py_ssize_t s = search_left(tau, K, max_turn);
         if (s > still) still = s;
     }
@@ -238,13 +228,10 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
                 ox[k] = pos[2 * n] + move * vx;
                 oy[k] = pos[2 * n + 1] + move * vy;
             }
-            double d2 = INFINITY, rect = INFINITY;
-            int first = 1;
+            double d2 = INFINITY, rect = INFINITY; /* nan_min(inf, x) is x: no first sample apart */
             for (Py_ssize_t k = 0; k < Ke; k++) {
                 const double dx = me_x[k] - ox[k], dy = me_y[k] - oy[k];
-                const double q = dx * dx + dy * dy;
-                d2 = first ? q : nan_min(d2, q);
-                first = 0;
+                d2 = nan_min(d2, dx * dx + dy * dy);
             }
             double h = sqrt(d2) - D[n];
             double body_h = INFINITY;
@@ -255,7 +242,7 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
                     const double ahead = rx * cos_h[k] + ry * sin_h[k];
                     const double aside = ry * cos_h[k] - rx * sin_h[k];
                     const double d = rectangle_distance(ahead, aside, pt_offset, pt_half, half);
-                    rect = k == 0 ? d : nan_min(rect, d);
+                    rect = nan_min(rect, d);
                 }
                 body_h = rect - clearance;
                 h = nan_min(h, body_h);
@@ -270,7 +257,7 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
                         double x = (-dx + co * t0) - so * t1, y = (-dy + so * t0) + co * t1;
                         double d = rectangle_distance(x * ct + y * st, y * ct - x * st,
                                                       box_offset[0], box_half[0], box_width[0]);
-                        rect = (k == 0 && j == 0) ? d : nan_min(rect, d);
+                        rect = nan_min(rect, d);
                         const double m0 = mine[j][0], m1 = mine[j][1];
                         x = (dx + ct * m0) - st * m1;
                         y = (dy + st * m0) + ct * m1;
