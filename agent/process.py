@@ -175,6 +175,8 @@ class Agent:
         self.topology = self.controller.topology()
         # Where each other agent was last seen (x, y) world m; its start until it is heard.
         self._last_seen = {j: tuple(config.scenario.robot(j).start[:2]) for j in config.scenario.robot_ids if j != rid}
+        # Heard, then left our cells: where they were says nothing of where they are now.
+        self._forgotten: set[str] = set()
         self._cells: frozenset = frozenset()
         self._scope_at(np.array(config.scenario.robot(rid).start[:2], dtype=float), initial=True)
         self.poses = PoseHistory()  # before the subscription whose callback fills it
@@ -250,6 +252,7 @@ class Agent:
 
     def _forget(self, key: str) -> None:
         self.peer_states.forget(key)
+        self._forgotten.add(self.session.keys.parse_id(key))
         plan_key = self.session.keys.agent(self.session.keys.parse_id(key), "plan")
         with self._plans_lock:
             self._plans.pop(plan_key, None)
@@ -562,12 +565,18 @@ class Agent:
     def _may_be_near(self, own: np.ndarray) -> set[str]:
         """The agents last seen (or, never heard, starting) within range + half the
         margin of ``own`` (x, y) world m, and the topology: in lockstep one step moves no
-        robot anywhere near half the margin, so everyone within range now is among them."""
+        robot anywhere near half the margin, so everyone within range now is among them.
+        Not those forgotten (they left our cells): one that comes back walks into a cell
+        we hear, at least half a margin out, and is heard, so waited for, again before it
+        is in range; waiting for one at the spot it left would stall every tick we pass
+        that spot for the whole ``neighbour_wait_s``."""
         keys, last = self.session.keys, self._last_seen
         for key, received in self.peer_states.all_latest().items():
-            last[keys.parse_id(key)] = received.message.state[:2]  # forgotten ones keep their last
+            rid = keys.parse_id(key)
+            last[rid] = received.message.state[:2]
+            self._forgotten.discard(rid)
         radius = self.config.neighbour_range_m + 0.5 * self.config.neighbour_margin_m
-        return {j for j, p in last.items() if self._in_scope(j, p, own, radius)}
+        return {j for j, p in last.items() if j not in self._forgotten and self._in_scope(j, p, own, radius)}
 
     def run_realtime(self, phase_s: float = 0.0) -> None:
         """The real-time loop; its first tick ``phase_s`` s from now (agent.host spreads the
