@@ -170,6 +170,35 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
 
 
 @pytest.mark.integration
+def test_a_neighbour_that_left_our_cells_is_not_waited_for_where_it_went_until_heard_again(agent_and_link):
+    """Lockstep waits for the agents that may be in range (``_may_be_near``). One that walked
+    out of the cells this agent hears was last seen where it went; waiting for it there once
+    this agent comes by would stall each such tick for the whole ``neighbour_wait_s``."""
+    agent, link = agent_and_link
+    keys = link.keys
+    peer = link.cell_publisher("r2", "state", AgentState, STATE)
+    near, gone = (0.6, 0.0), (14.0, 0.0)  # r1 starts at (1.5, 0); 14 m is beyond range + 2 margins
+    here = np.array([1.5, 0.0])
+    _publish_until(agent.peer_states, keys.agent("r2", "state"),
+                   lambda: peer.publish(AgentState("r2", ROBOT_CLOCK_S, (*near, 0.0, 0.0), (0.0, 0.0)), position=near))
+    assert agent._may_be_near(here) == {"r2"}
+    # Its sample at the new cell also goes, once, to the old one: r1 hears where it went.
+    peer.publish(AgentState("r2", ROBOT_CLOCK_S + 0.1, (*gone, 0.0, 0.0), (0.0, 0.0)), position=gone)
+    assert wait_until(lambda: agent.peer_states.latest(keys.agent("r2", "state")).message.state[0] == gone[0], 5.0)
+    agent._scope_at(here)
+    assert agent.peer_states.latest(keys.agent("r2", "state")) is None  # forgotten: it left
+    assert agent._may_be_near(here) == set()
+    # r1 comes by where r2 went (r2 has long walked on): nobody to wait for.
+    assert agent._may_be_near(np.array([13.0, 0.0])) == set()
+    # Heard again (it walked back into a cell r1 hears): waited for once more.
+    agent._scope_at(np.array([13.0, 0.0]))
+    _publish_until(agent.peer_states, keys.agent("r2", "state"),
+                   lambda: peer.publish(AgentState("r2", ROBOT_CLOCK_S + 0.2, (*gone, 0.0, 0.0), (0.0, 0.0)),
+                                        position=gone))
+    assert agent._may_be_near(np.array([13.0, 0.0])) == {"r2"}
+
+
+@pytest.mark.integration
 def test_a_scan_is_placed_where_the_robot_stood_when_it_was_taken(agent_and_link):
     """The robot turned 0.15 rad after its scan was taken: the agent projects the scan from
     the pose of the scan's time (its robot's state history), not from the current pose."""
