@@ -52,9 +52,10 @@ class LinkConfig:
     ``fleet``: the namespace every key lives under. ``cell_m``: the side (m) of the cells
     neighbour data is published into (swarmlink.keys); 0: no cells, every agent hears the
     whole fleet. Every process of a fleet must use the same value. ``lossless``: every
-    publisher blocks instead of dropping when a link is congested (lockstep runs: one
-    dropped state or command stalls a tick and changes the run; bursts of many robots'
-    samples on one link, from a host of agents or through a router, do congest it).
+    publisher is reliable and blocks instead of dropping when a link is congested
+    (lockstep runs: one dropped state or command stalls a tick and changes the run; bursts
+    of many robots' samples on one link, from a host of agents or through a router, do
+    congest it; blocking alone still lost best-effort states in a 64-robot mesh).
     """
 
     mode: str | None = None

@@ -109,7 +109,8 @@ class Publisher(Generic[M]):
             congestion_control=_CONGESTION[congestion],
             priority=_PRIORITY[qos.priority],
             express=qos.express,
-            reliability=zenoh.Reliability.RELIABLE if qos.reliable else zenoh.Reliability.BEST_EFFORT,
+            reliability=(zenoh.Reliability.RELIABLE if qos.reliable or session.config.lossless
+                         else zenoh.Reliability.BEST_EFFORT),
         )
         self._encode = codec.encoder(self._schema, self._source, self._incarnation)
         self._zpub = self._declare(key) if key is not None else None

@@ -151,3 +151,27 @@ def test_link_config_precedence_and_validation(tmp_path):
         LinkConfig(fleet="a/b")
     with pytest.raises(LinkConfigError, match="not found"):
         LinkConfig(config_file=tmp_path / "missing.json5")
+
+
+def test_a_lossless_session_sends_even_state_samples_reliably_and_blocking(port, fleet):
+    """Lockstep links are lossless: best-effort states were lost in a 64-robot hosted mesh
+    even with publishers that block, and each lost state stalled a tick by the whole wait."""
+    import dataclasses
+
+    import zenoh
+
+    from swarmlink import COMMAND, STATE
+    from swarmlink.messages import Command
+
+    for lossless in (False, True):
+        config = dataclasses.replace(loopback(port, fleet=fleet), lossless=lossless)
+        with Session(config, "test") as session:
+            state = session.publisher(session.keys.agent("r1", "state"), AgentState, STATE)
+            cell = session.cell_publisher("r2", "state", AgentState, STATE)
+            command = session.publisher(session.keys.robot("r1", "cmd"), Command, COMMAND)
+            for pub in (state, cell):
+                assert pub._options["reliability"] == (
+                    zenoh.Reliability.RELIABLE if lossless else zenoh.Reliability.BEST_EFFORT)
+                assert pub._options["congestion_control"] == (
+                    zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP)
+            assert command._options["reliability"] == zenoh.Reliability.RELIABLE
