@@ -173,10 +173,9 @@ class Agent:
         keys = self.session.keys
         self.spatial = keys.spatial
         self.topology = self.controller.topology()
-        # Where each other agent was last seen (x, y) world m; its start until it is heard.
-        self._last_seen = {j: tuple(config.scenario.robot(j).start[:2]) for j in config.scenario.robot_ids if j != rid}
-        # Heard, then left our cells: where they were says nothing of where they are now.
-        self._forgotten: set[str] = set()
+        # Where the other agents start (x, y) world m: those to wait for before first hearing them.
+        self._starts = {j: tuple(config.scenario.robot(j).start[:2]) for j in config.scenario.robot_ids if j != rid}
+        self._first_wait = True
         self._cells: frozenset = frozenset()
         self._scope_at(np.array(config.scenario.robot(rid).start[:2], dtype=float), initial=True)
         self.poses = PoseHistory()  # before the subscription whose callback fills it
@@ -252,7 +251,6 @@ class Agent:
 
     def _forget(self, key: str) -> None:
         self.peer_states.forget(key)
-        self._forgotten.add(self.session.keys.parse_id(key))
         plan_key = self.session.keys.agent(self.session.keys.parse_id(key), "plan")
         with self._plans_lock:
             self._plans.pop(plan_key, None)
@@ -553,6 +551,7 @@ class Agent:
             # publishes no plans, and waiting for it would stall every tick.
             return all(planned[j] >= tick - 1 or planned[j] < tick - 2 for j in live if j in planned)
 
+        self._first_wait = False
         deadline = time.monotonic() + self.config.neighbour_wait_s
         with self._peer_cond:
             while not ready() and not self.stop.is_set():
@@ -563,20 +562,20 @@ class Agent:
                 self._peer_cond.wait(min(remaining, 0.05))
 
     def _may_be_near(self, own: np.ndarray) -> set[str]:
-        """The agents last seen (or, never heard, starting) within range + half the
-        margin of ``own`` (x, y) world m, and the topology: in lockstep one step moves no
-        robot anywhere near half the margin, so everyone within range now is among them.
-        Not those forgotten (they left our cells): one that comes back walks into a cell
-        we hear, at least half a margin out, and is heard, so waited for, again before it
-        is in range; waiting for one at the spot it left would stall every tick we pass
-        that spot for the whole ``neighbour_wait_s``."""
-        keys, last = self.session.keys, self._last_seen
-        for key, received in self.peer_states.all_latest().items():
-            rid = keys.parse_id(key)
-            last[rid] = received.message.state[:2]
-            self._forgotten.discard(rid)
+        """The agents that can be within range of ``own`` (x, y) world m this tick: those
+        heard (and not since forgotten) last seen within range + half the margin, and the
+        topology; at the first tick, also those not yet heard that start there. In lockstep
+        one step moves no robot anywhere near half the margin, so everyone within range now
+        is among them: any other walks into a cell this agent hears (range + margin) and
+        is heard ticks before it comes within range. Where an agent never heard starts, or
+        where one forgotten was last seen, says nothing of where it is later; waiting for it
+        there would stall each tick near that spot for the whole ``neighbour_wait_s``."""
+        keys = self.session.keys
         radius = self.config.neighbour_range_m + 0.5 * self.config.neighbour_margin_m
-        return {j for j, p in last.items() if j not in self._forgotten and self._in_scope(j, p, own, radius)}
+        seen = {keys.parse_id(k): r.message.state[:2] for k, r in self.peer_states.all_latest().items()}
+        if self._first_wait:
+            seen = {**{j: p for j, p in self._starts.items() if j not in seen}, **seen}
+        return {j for j, p in seen.items() if self._in_scope(j, p, own, radius)} | (self.topology - {self.robot_id})
 
     def run_realtime(self, phase_s: float = 0.0) -> None:
         """The real-time loop; its first tick ``phase_s`` s from now (agent.host spreads the

@@ -170,12 +170,18 @@ def test_lost_neighbour_stays_an_obstacle_and_is_used_again_when_heard(agent_and
 
 
 @pytest.mark.integration
-def test_a_neighbour_that_left_our_cells_is_not_waited_for_where_it_went_until_heard_again(agent_and_link):
-    """Lockstep waits for the agents that may be in range (``_may_be_near``). One that walked
-    out of the cells this agent hears was last seen where it went; waiting for it there once
-    this agent comes by would stall each such tick for the whole ``neighbour_wait_s``."""
+def test_lockstep_waits_only_for_neighbours_it_can_have_in_range(agent_and_link):
+    """Lockstep waits for the agents that may be in range (``_may_be_near``): at the first
+    tick those starting in range, later only those heard there. One never heard (it was
+    always far) or one that walked out of the cells this agent hears may be anywhere by
+    now; waiting for it where it started or went once this agent comes by would stall
+    each such tick for the whole ``neighbour_wait_s``."""
     agent, link = agent_and_link
     keys = link.keys
+    start = np.array(agent.config.scenario.robot("r2").start[:2])
+    assert agent._may_be_near(start) == {"r2"}  # first tick: not heard yet, starts here
+    agent._first_wait = False
+    assert agent._may_be_near(start) == set()  # never heard since: it is not here
     peer = link.cell_publisher("r2", "state", AgentState, STATE)
     near, gone = (0.6, 0.0), (14.0, 0.0)  # r1 starts at (1.5, 0); 14 m is beyond range + 2 margins
     here = np.array([1.5, 0.0])
