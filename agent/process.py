@@ -56,8 +56,10 @@ from swarmlink import COMMAND, EVENT, STATE, Keys, LinkConfig, Received, Session
 from swarmlink.config import lockstep_link
 from swarmlink.messages import ERROR_DRIVER, AgentState, AgentStatus, Command, Plan, RobotState, Scan, Tick
 from swarmlink.lifecycle import stop_on_signals
+from swarmlink.ratelog import RateLimitedLog
 
 log = logging.getLogger(__name__)
+_ratelog = RateLimitedLog(log)
 
 
 @dataclass(frozen=True)
@@ -200,6 +202,7 @@ class Agent:
         self._token = self.session.announce("agent", rid)
         self.ticks_done = 0
         self.stale_ticks = 0
+        self.neighbour_timeouts = 0  # lockstep ticks that went ahead without some neighbour
         self.lost: dict[str, float] = {}  # lost neighbour id -> age (s) at the last step
         self._resumed = not (config.resume_reference and self.controller.reference is not None)
 
@@ -462,7 +465,7 @@ class Agent:
             rejected=self.session.rejected() or None,
             late_ticks=tick.late_ticks if tick else 0, scheduled_ticks=tick.scheduled_ticks if tick else 0,
             command_latency_ms=tick.command_latency_ms if tick else None,
-            tick_delay_ms=tick.tick_delay_ms if tick else None,
+            tick_delay_ms=tick.tick_delay_ms if tick else None, neighbour_timeouts=self.neighbour_timeouts,
         ))
 
     # ------------------------------------------------ loops
@@ -557,7 +560,9 @@ class Agent:
             while not ready() and not self.stop.is_set():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    log.debug("tick %d: proceeding without some neighbours", tick)
+                    self.neighbour_timeouts += 1
+                    _ratelog.warning(f"{self.robot_id}:neighbours", "%s: tick %d went ahead without some "
+                                     "neighbours after %.1f s", self.robot_id, tick, self.config.neighbour_wait_s)
                     return
                 self._peer_cond.wait(min(remaining, 0.05))
 

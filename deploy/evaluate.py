@@ -244,6 +244,8 @@ def build_report(scenario, controller_config, sim: dict, collector: StatusCollec
         "contact_events": gt["contact_events"],  # one per collision: time_s, a, b, kind, position, part
         "late_ticks": sim["late_ticks"],
         "ticks_without_agent": sim["ticks_without_agent"],
+        # Lockstep ticks an agent went ahead without some neighbour's sample (its wait ran out).
+        "neighbour_timeouts": {rid: collector.last[rid].neighbour_timeouts for rid in sorted(collector.last)},
         "at_goal": sim["at_goal"],
         "final_poses": sim["final_poses"],
         "formation_series": sim["formation_series"],

@@ -154,7 +154,9 @@ class AgentStatus:
     control period after its scheduled time; skipped ticks count as late);
     ``command_latency_ms``: the age of the robot state this tick's command was computed
     from when the command was published (None: no robot state); ``tick_delay_ms``: the
-    command's publish time after the tick's scheduled time.
+    command's publish time after the tick's scheduled time. Lockstep only:
+    ``neighbour_timeouts``, the ticks so far that went ahead without some neighbour's
+    state or plan (the wait for them ran out, ``AgentConfig.neighbour_wait_s``).
     """
 
     SCHEMA = "swarm.AgentStatus"
@@ -184,6 +186,7 @@ class AgentStatus:
     scheduled_ticks: int = 0
     command_latency_ms: float | None = None
     tick_delay_ms: float | None = None
+    neighbour_timeouts: int = 0
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,8 @@ def test_eval_json_has_every_contract_key_with_sane_values(swap_report):
     assert 0.0 <= r["unsafe_fraction"] <= 1.0 and r["deadlock_resolution"] is True
     # a run without kills: nobody restarted, nothing missing, complete
     assert r["agent_restarts"] == {"r1": 0, "r2": 0} and r["agents_given_up"] == [] and r["kills"] == []
+    # every lockstep tick had its neighbours' samples in time: no wait ran out
+    assert r["neighbour_timeouts"] == {"r1": 0, "r2": 0}
     assert r["ticks_without_agent"] == {"r1": 0, "r2": 0} and r["supervision_events"] == []
     assert r["partial"] is False and r["partial_reason"] is None
     assert r["protective_stop"] is False and r["protective_stops"] == 0  # off unless asked for
@@ -100,6 +102,7 @@ def test_agents_hosted_several_per_process_run_and_without_cells_the_run_is_the_
     assert hosted["agents_per_process"] == 2 and hosted["network"] == "mesh"
     assert hosted["memory_mb"]["agent_processes"] == 1 and hosted["links"] == 3
     assert hosted["success"] and hosted["collisions"] == 0 and hosted["reached"] == 2
+    assert hosted["neighbour_timeouts"] == {"r1": 0, "r2": 0}
     assert "agents_per_process" not in swap_report  # one per process: the report as it always was
     assert swap_report["memory_mb"]["agent_processes"] == 2 and swap_report["memory_mb"]["per_robot"] > 20
     monkeypatch.setenv("SWARM_CELL_M", "0")  # the agent processes inherit it
