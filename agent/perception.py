@@ -187,6 +187,7 @@ class ObstacleTracker:
         velocities = np.zeros_like(points)
         tracks: list[_Track] = []
         unknown = self._off_map(points)
+        previous = np.array([tr.centroid for tr in self._tracks], dtype=float).reshape(-1, 2)
         for label in np.unique(labels[unknown]):
             members = (labels == label) & unknown
             cluster = points[members]
@@ -194,7 +195,7 @@ class ObstacleTracker:
             extent = float(np.linalg.norm(cluster.max(axis=0) - cluster.min(axis=0)))
             if extent > cfg.cluster_max_extent_m:
                 continue  # walls and large static structure
-            smoothed, reported = self._match(centroid, t)
+            smoothed, reported = self._match(centroid, t, previous)
             tracks.append(_Track(centroid, smoothed, t))
             velocities[members] = reported
         self._tracks = tracks
@@ -211,17 +212,18 @@ class ObstacleTracker:
             return np.ones(len(points), dtype=bool)
         return np.abs(clearance_field(self.static_map, points)) > self.config.map_static_tolerance_m
 
-    def _match(self, centroid: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    def _match(self, centroid: np.ndarray, t: float, previous: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(smoothed, reported) velocity (2,) m/s of the cluster at ``centroid``.
 
-        Matched to the nearest previous track; the smoothed estimate is kept in the track
-        so slow motion builds up, the reported one is zero below ``static_speed_m_s``.
+        Matched to the nearest previous track (``previous``: their centroids, (M, 2), in
+        the order of ``self._tracks``); the smoothed estimate is kept in the track so slow
+        motion builds up, the reported one is zero below ``static_speed_m_s``.
         """
         cfg = self.config
         zero = np.zeros(2)
         if not self._tracks:
             return zero, zero
-        dists = [float(np.linalg.norm(tr.centroid - centroid)) for tr in self._tracks]
+        dists = np.linalg.norm(previous - centroid, axis=1)  # one call: a scan has tens of clusters
         best = int(np.argmin(dists))
         track = self._tracks[best]
         elapsed = t - track.time_s
