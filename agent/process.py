@@ -580,7 +580,7 @@ class Agent:
         seen = {keys.parse_id(k): r.message.state[:2] for k, r in self.peer_states.all_latest().items()}
         if self._first_wait:
             seen = {**{j: p for j, p in self._starts.items() if j not in seen}, **seen}
-        return {j for j, p in seen.items() if self._in_scope(j, p, own, radius)} | (self.topology - {self.robot_id})
+        return {j for j, p in seen.items() if self._in_scope(j, p, own, radius)} | self.topology
 
     def run_realtime(self, phase_s: float = 0.0) -> None:
         """The real-time loop; its first tick ``phase_s`` s from now (agent.host spreads the

@@ -6,10 +6,12 @@ import signal
 import time
 
 import pytest
+import zenoh
 
 from link_worker import SAMPLES, hostile_payloads, key_for
-from swarmlink import LinkConfig, LinkConfigError, Session, loopback
-from swarmlink.messages import AgentState
+from swarmlink import COMMAND, STATE, LinkConfig, LinkConfigError, Session, loopback
+from swarmlink.config import lockstep_link
+from swarmlink.messages import AgentState, Command
 
 pytestmark = pytest.mark.integration
 
@@ -156,15 +158,8 @@ def test_link_config_precedence_and_validation(tmp_path):
 def test_a_lossless_session_sends_even_state_samples_reliably_and_blocking(port, fleet):
     """Lockstep links are lossless: best-effort states were lost in a 64-robot hosted mesh
     even with publishers that block, and each lost state stalled a tick by the whole wait."""
-    import dataclasses
-
-    import zenoh
-
-    from swarmlink import COMMAND, STATE
-    from swarmlink.messages import Command
-
     for lossless in (False, True):
-        config = dataclasses.replace(loopback(port, fleet=fleet), lossless=lossless)
+        config = lockstep_link(loopback(port, fleet=fleet)) if lossless else loopback(port, fleet=fleet)
         with Session(config, "test") as session:
             state = session.publisher(session.keys.agent("r1", "state"), AgentState, STATE)
             cell = session.cell_publisher("r2", "state", AgentState, STATE)
