@@ -16,7 +16,7 @@ from typing import Sequence
 
 from agent.process import Agent, AgentConfig
 from swarmlink import Session
-from swarmlink.config import lockstep_link
+from swarmlink.config import hosted_link, lockstep_link
 from swarmlink.lifecycle import stop_on_signals
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,7 @@ def main(configs: Sequence[AgentConfig], stop: threading.Event | None = None) ->
     failed: list[str] = []
     if len({c.link for c in configs}) != 1:
         raise ValueError("agents hosted in one process share its connection: give them the same link")
-    link = configs[0].link
+    link = hosted_link(configs[0].link) if len(configs) > 1 else configs[0].link
     session = Session(lockstep_link(link) if configs[0].lockstep else link,
                       f"agents-{configs[0].robot_id}-{configs[-1].robot_id}")
     try:

@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from scenarios.geometry import wrap_angle
 from scenarios.model import Scenario
 from scenarios.scoring import Scorer
@@ -140,7 +142,7 @@ class SimRobotReader:
     def scan(self) -> Scan:
         scan = self._world.scan(self.robot_id)
         increment = float(scan.angles[1] - scan.angles[0]) if len(scan.angles) > 1 else 2 * math.pi
-        ranges = tuple(float(min(max(r, 0.0), scan.range_max)) for r in scan.ranges)
+        ranges = tuple(np.clip(scan.ranges, 0.0, scan.range_max).tolist())
         return Scan(self.robot_id, scan.sim_time, float(scan.angles[0]), increment, float(scan.range_max), ranges)
 
 

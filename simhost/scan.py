@@ -1,5 +1,10 @@
 """2D LiDAR-like 360° scans by MuJoCo ray casting (one batched ``mj_multiRay`` per scan).
 
+The rays are cast in a scene of their own: a MuJoCo model of only the geoms a scan can
+see, posed from the world's data before each scan. ``mj_multiRay`` visits every geom of
+the model it is given, and a world of legged robots is mostly legs it must skip (549
+geoms for 32 robots, 42 of them seen); the scene gives the same ranges, bit for bit.
+
 The scan plane is horizontal (a levelled LiDAR) at the trunk centre height plus
 ``height_offset``. Rays see geom groups 0 (walls, boxes, cylinders, moving obstacles) and
 1 (robot trunks); the floor (group 3), every robot's legs (group 2) and the scanning
@@ -16,6 +21,15 @@ import mujoco
 import numpy as np
 
 from simhost.mjcf import GROUP_OBSTACLE, GROUP_TRUNK
+
+# Geom types the scan scene rebuilds: MJCF type name and how many size values it takes.
+_PRIMITIVES = {
+    mujoco.mjtGeom.mjGEOM_SPHERE: ("sphere", 1),
+    mujoco.mjtGeom.mjGEOM_CAPSULE: ("capsule", 2),
+    mujoco.mjtGeom.mjGEOM_ELLIPSOID: ("ellipsoid", 3),
+    mujoco.mjtGeom.mjGEOM_CYLINDER: ("cylinder", 2),
+    mujoco.mjtGeom.mjGEOM_BOX: ("box", 3),
+}
 
 
 @dataclass(frozen=True)
@@ -48,6 +62,46 @@ class Scan:
         return np.column_stack((r * np.cos(a), r * np.sin(a)))
 
 
+class ScanScene:
+    """The geoms of ``model`` in ``groups``, alone in a model of their own: each world
+    geom in the scene's world body, the others one scene body per source body (so a
+    robot's own trunk is excluded as in the source). ``pose`` copies their current world
+    poses from the source data. None from ``build`` when a seen geom is not a primitive
+    (a mesh, a height field, a plane): then rays go to the source model itself."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, body_of: dict[int, int]):
+        self.model, self.data = model, data
+        self._geoms = geoms
+        self._body_of = body_of
+
+    @classmethod
+    def build(cls, source: mujoco.MjModel, groups: np.ndarray) -> "ScanScene | None":
+        geoms = np.flatnonzero(groups[np.clip(source.geom_group, 0, len(groups) - 1)] != 0)
+        if any(int(source.geom_type[g]) not in _PRIMITIVES for g in geoms):
+            return None
+        world, bodies = [], {}
+        for g in geoms:
+            name, n = _PRIMITIVES[int(source.geom_type[g])]
+            size = " ".join(repr(float(v)) for v in source.geom_size[g][:n])
+            xml = f'<geom type="{name}" size="{size}" group="0" contype="0" conaffinity="0"/>'
+            body = int(source.geom_bodyid[g])
+            (world if body == 0 else bodies.setdefault(body, [])).append(xml)
+        xml = "".join(world) + "".join(f'<body name="b{b}">{"".join(gs)}</body>' for b, gs in bodies.items())
+        model = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{xml}</worldbody></mujoco>")
+        order = np.array([g for g in geoms if source.geom_bodyid[g] == 0]
+                         + [g for b in bodies for g in geoms if source.geom_bodyid[g] == b], dtype=int)
+        body_of = {b: k + 1 for k, b in enumerate(bodies)}
+        return cls(model, mujoco.MjData(model), order, body_of)
+
+    def pose(self, source: mujoco.MjData) -> None:
+        self.data.geom_xpos[:] = source.geom_xpos[self._geoms]
+        self.data.geom_xmat[:] = source.geom_xmat[self._geoms]
+
+    def body(self, source_body: int) -> int:
+        """The scene body of a source body (-1: it has no seen geom)."""
+        return self._body_of.get(source_body, -1)
+
+
 class Scanner:
     """Casts scans for the robots of one MuJoCo model."""
 
@@ -65,6 +119,10 @@ class Scanner:
         self._geomid = np.zeros(n, dtype=np.int32)
         self._dist = np.zeros(n, dtype=np.float64)
         self._rng = np.random.default_rng((world_seed, self.cfg.seed))  # noise only
+        self._scene = ScanScene.build(model, self._geomgroup)
+        if self._scene is not None:  # the scene's geoms are all in its group 0
+            self._scene_groups = np.zeros(6, dtype=np.uint8)
+            self._scene_groups[0] = 1
 
     def scan(self, i: int, sim_time: float) -> Scan:
         """Scan of robot i (index in the world) at the current physics state."""
@@ -76,8 +134,13 @@ class Scanner:
         pnt = np.array([pos[0], pos[1], pos[2] + cfg.height_offset])
         world = self.angles + yaw
         vec = np.column_stack((np.cos(world), np.sin(world), np.zeros_like(world))).ravel()
-        mujoco.mj_multiRay(self.model, d, pnt, vec, self._geomgroup, 1, body, self._geomid,
-                           self._dist, None, cfg.beams, cfg.range_max)
+        if self._scene is None:
+            mujoco.mj_multiRay(self.model, d, pnt, vec, self._geomgroup, 1, body, self._geomid,
+                               self._dist, None, cfg.beams, cfg.range_max)
+        else:
+            self._scene.pose(d)
+            mujoco.mj_multiRay(self._scene.model, self._scene.data, pnt, vec, self._scene_groups, 1,
+                               self._scene.body(body), self._geomid, self._dist, None, cfg.beams, cfg.range_max)
         dist = self._dist.copy()
         hit = (dist >= 0.0) & (dist <= cfg.range_max)
         if cfg.noise_std > 0.0:

@@ -158,6 +158,8 @@ class World:
         self._steps = 0
         self._contacts: np.ndarray | None = None
         self._contacts_at = -1
+        self._frames: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._frames_at = -1
         self._place_robots()
         self.gait.set_com_offset(self._standing_com())
         self._place_robots()
@@ -418,29 +420,37 @@ class World:
         i = self.index(robot_id)
         d = self.data
         a = self._root_qpos[i]
-        quat = d.qpos[a + 3 : a + 7].copy()
-        rot = quat_to_rot(quat[None])[0]
-        rpy = roll_pitch_yaw(rot[None])[0]
+        quat, rots, rpys = self._trunk_frames()
+        rot = rots[i]
         dof = self._root_dof[i]
         v_world = d.qvel[dof : dof + 3]
         omega = d.qvel[dof + 3 : dof + 6]
-        contacts = tuple(bool(c) for c in self._foot_contacts()[i])
         return RobotState(
             robot_id=robot_id,
             sim_time=self.time,
             mode=self.gait.mode_name(i),
             error=self.gait.error[i],
-            position=tuple(float(v) for v in d.qpos[a : a + 3]),
-            quaternion=tuple(float(v) for v in quat),
-            rpy=tuple(float(v) for v in rpy),
-            velocity=tuple(float(v) for v in rot.T @ v_world),
+            position=tuple(d.qpos[a : a + 3].tolist()),
+            quaternion=tuple(quat[i].tolist()),
+            rpy=tuple(rpys[i].tolist()),
+            velocity=tuple((rot.T @ v_world).tolist()),
             yaw_rate=float(rot[2] @ omega),
-            angular_velocity=tuple(float(v) for v in omega),
-            foot_contacts=contacts,
-            joint_positions=tuple(float(v) for v in d.qpos[self._joint_qpos[i]]),
-            joint_velocities=tuple(float(v) for v in d.qvel[self._joint_dof[i]]),
+            angular_velocity=tuple(omega.tolist()),
+            foot_contacts=tuple(self._foot_contacts()[i].tolist()),
+            joint_positions=tuple(d.qpos[self._joint_qpos[i]].tolist()),
+            joint_velocities=tuple(d.qvel[self._joint_dof[i]].tolist()),
             battery=self.battery.state(i),
         )
+
+    def _trunk_frames(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every trunk's unit quaternion (N,4), body→world rotation (N,3,3) and roll,
+        pitch, yaw (N,3) rad, from qpos: computed once per physics step for all robots."""
+        if self._frames_at != self._steps or self._frames is None:
+            quat = self.data.qpos[self._root_qpos[:, None] + np.arange(3, 7)]
+            rot = quat_to_rot(quat)
+            self._frames = (quat, rot, roll_pitch_yaw(rot))
+            self._frames_at = self._steps
+        return self._frames
 
     def _foot_contacts(self) -> np.ndarray:
         """(N,4) feet touching the floor now (cached per physics step)."""

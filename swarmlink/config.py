@@ -56,6 +56,11 @@ class LinkConfig:
     (lockstep runs: one dropped state or command stalls a tick and changes the run; bursts
     of many robots' samples on one link, from a host of agents or through a router, do
     congest it; blocking alone still lost best-effort states in a 64-robot mesh).
+    ``callback_threads``: each subscription's callbacks run on a Python thread of its own,
+    zenoh-python's default (the network thread hands a sample over and reads on: a busy
+    stream keeps its throughput); False: on Zenoh's network thread, no thread per
+    subscription (a process with hundreds of subscriptions, such as a host of agents,
+    spends more CPU on the hand-offs than on the samples).
     """
 
     mode: str | None = None
@@ -66,6 +71,7 @@ class LinkConfig:
     fleet: str = DEFAULT_FLEET
     cell_m: float = DEFAULT_CELL_M
     lossless: bool = False
+    callback_threads: bool = True
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -120,6 +126,12 @@ class LinkConfig:
         if self.multicast is not None:
             entries["scouting/multicast/enabled"] = json.dumps(self.multicast)
         return entries
+
+
+def hosted_link(config: LinkConfig) -> LinkConfig:
+    """The link of a process hosting several robots' agents: callbacks on Zenoh's network
+    thread (see ``LinkConfig.callback_threads``)."""
+    return replace(config, callback_threads=False)
 
 
 def lockstep_link(config: LinkConfig) -> LinkConfig:

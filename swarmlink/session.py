@@ -239,12 +239,13 @@ class Subscription(Generic[M]):
             self._on_sample(sample, index, fixed)
 
         z = self._session._z
+        handler = zenoh.handlers.Callback(on_sample, indirect=self._session.config.callback_threads)
         if self._history:
             zsub = zenoh.ext.declare_advanced_subscriber(
-                z, key_expr, on_sample, history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+                z, key_expr, handler, history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
             )
         else:
-            zsub = z.declare_subscriber(key_expr, on_sample)
+            zsub = z.declare_subscriber(key_expr, handler)
         return zsub
 
     def _on_sample(self, sample: zenoh.Sample, index: int = 0, fixed_key: str | None = None) -> None:

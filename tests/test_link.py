@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import threading
 import time
 
 import pytest
@@ -10,7 +11,7 @@ import zenoh
 
 from link_worker import SAMPLES, hostile_payloads, key_for
 from swarmlink import COMMAND, STATE, LinkConfig, LinkConfigError, Session, loopback
-from swarmlink.config import lockstep_link
+from swarmlink.config import hosted_link, lockstep_link
 from swarmlink.messages import AgentState, Command
 
 pytestmark = pytest.mark.integration
@@ -170,3 +171,35 @@ def test_a_lossless_session_sends_even_state_samples_reliably_and_blocking(port,
                 assert pub._options["congestion_control"] == (
                     zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP)
             assert command._options["reliability"] == zenoh.Reliability.RELIABLE
+
+
+def test_a_hosted_session_runs_callbacks_on_zenoh_threads_not_a_thread_per_subscription(workers, port, fleet):
+    """A host of agents declares hundreds of subscriptions: with ``callback_threads`` off
+    (swarmlink.config.hosted_link) they add no Python thread each, and samples still arrive."""
+    for threads in (True, False):
+        config = loopback(port, fleet=fleet) if threads else hosted_link(loopback(port, fleet=fleet))
+        assert config.callback_threads is threads
+        with Session(config, "test") as session:
+            heard: dict[str, str] = {}
+
+            def on_state(received, heard=heard):
+                heard[received.key] = threading.current_thread().name
+
+            before = threading.active_count()
+            subs = [session.subscribe(session.keys.agent(f"r{i}", "state"), AgentState, on_state)
+                    for i in range(1, 21)]
+            worker = workers.start("link_worker.py", "stream", 0, port, fleet, "r1", 3)
+            wait_ready(worker)
+            assert subs[0].wait_for(lambda latest: len(latest) > 0, 10.0)
+            deadline = time.monotonic() + 5.0
+            while not heard and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert list(heard) == [session.keys.agent("r1", "state")]
+            name = heard[session.keys.agent("r1", "state")]
+            if threads:  # zenoh-python's default: a Python thread per subscription
+                assert "pyo3-closure" in name
+                assert threading.active_count() - before >= 20
+            else:  # Zenoh's own network thread, seen from Python as a foreign ("dummy") thread
+                assert "pyo3-closure" not in name and name.startswith("Dummy")
+                assert threading.active_count() - before < 5
+            worker.wait(10)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -57,3 +58,39 @@ def test_scan_config_controls_beams_and_range():
         scan = w.scan("a")
     assert len(scan.ranges) == 90
     assert not scan.hit.any() and np.all(scan.ranges == 2.0)  # walls 3 m away, beyond range
+
+
+def test_scans_cast_in_the_scan_scene_equal_scans_cast_in_the_whole_world():
+    """The scene of seen geoms (simhost.scan.ScanScene) must give the whole model's ranges
+    bit for bit: walking robots, walls, boxes, cylinders and a moving obstacle."""
+    sc = Scenario(
+        "scan",
+        robots=tuple(RobotSpec(f"r{i}", start=(-2.0 + i, (-1.0) ** i * 0.8, 0.3 * i), goal=(2.0 - i, 1.5, 0.0))
+                     for i in range(4)),
+        world=Arena(size=(10.0, 10.0), walls=True, boxes=(Box((3.0, -2.0), (0.5, 0.4)),),
+                    cylinders=(Cylinder((-3.0, 2.0), 0.3),),
+                    moving=(MovingObstacle(((-3.0, -3.0), (3.0, -3.0)), speed=0.8, radius=0.25),)),
+    )
+    with World(sc) as w:
+        scanner = w.scanner
+        assert scanner._scene is not None and scanner._scene.model.ngeom < w.model.ngeom
+        hits = 0
+        for step in range(6):
+            for i, rid in enumerate(w.robot_ids):
+                w.set_command(rid, "walk", 0.4, 0.0, 0.3 * (-1) ** i)
+            w.step(0.4)
+            for i, rid in enumerate(w.robot_ids):
+                scan = w.scan(rid)
+                body = int(scanner.trunk_bodies[i])
+                pos, rot = w.data.xpos[body], w.data.xmat[body].reshape(3, 3)
+                angles = scanner.angles + np.arctan2(rot[1, 0], rot[0, 0])
+                vec = np.column_stack((np.cos(angles), np.sin(angles), np.zeros_like(angles))).ravel()
+                geomid, dist = np.zeros(len(angles), np.int32), np.zeros(len(angles))
+                mujoco.mj_multiRay(w.model, w.data, np.array(pos), vec, scanner._geomgroup, 1, body,
+                                   geomid, dist, None, len(angles), scanner.cfg.range_max)
+                whole = (dist >= 0.0) & (dist <= scanner.cfg.range_max)
+                np.testing.assert_array_equal(scan.hit, whole)
+                np.testing.assert_array_equal(scan.ranges[whole], np.clip(dist[whole], scanner.cfg.range_min,
+                                                                          scanner.cfg.range_max))
+                hits += int(whole.sum())
+    assert hits > 0
