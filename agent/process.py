@@ -169,6 +169,7 @@ class Agent:
         self._ticks: list[Tick] = []
         self._tick_cond = threading.Condition()
         self._peer_cond = threading.Condition()  # before the subscriptions whose callbacks use it
+        self._plan_keys: dict[str, str] = {}  # neighbour id -> its plan's key (without cells)
         self._own_session = session is None
         link = lockstep_link(config.link) if config.lockstep else config.link
         self.session = Session(link, f"agent-{rid}") if session is None else session
@@ -337,9 +338,6 @@ class Agent:
         of those in scope of ``own`` (x, y) world m (see the module's Scope)."""
         keys = self.session.keys
         own = np.zeros(2) if own is None else own
-        with self._plans_lock:
-            plan_keys = list(self._plans)
-        plans = {keys.parse_id(k): self._plan_for(k, tick) for k in plan_keys}
         out: dict[str, NeighbourInfo] = {}
         lost: dict[str, tuple[np.ndarray, float]] = {}
         for key, received in sorted(self.peer_states.all_latest().items()):  # arrival order is timing
@@ -353,7 +351,8 @@ class Agent:
             if age > self.config.neighbour_deadline_s:
                 lost[rid] = (np.array(msg.state[:2], dtype=float), age)
                 continue
-            plan_rx = plans.get(rid)
+            plan_key = self._plan_keys.get(rid) or self._plan_keys.setdefault(rid, keys.agent(rid, "plan"))
+            plan_rx = self._plan_for(plan_key, tick)
             plan = plan_rx.message if plan_rx is not None else None
             out[rid] = NeighbourInfo(
                 state=np.array(msg.state),

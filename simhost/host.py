@@ -42,7 +42,7 @@ from scenarios.scoring import Scorer
 from simhost.driver import DriverConfig, RobotDriver
 from simhost.world import World, WorldConfig
 from swarmlink import EVENT, LinkConfig, Session
-from swarmlink.config import lockstep_link
+from swarmlink.config import hosted_link, lockstep_link
 from swarmlink.messages import ERROR_FALLEN, ERROR_NONE, ContactEvent, RobotState, Scan, Tick, WorldStatus
 from swarmlink.lifecycle import stop_on_signals
 
@@ -178,7 +178,8 @@ class SimHost:
         self.config = config
         self.stop = stop or threading.Event()
         self.world = World(config.scenario, config.world)
-        self.session = Session(lockstep_link(config.link) if config.lockstep else config.link, "simhost")
+        link = hosted_link(config.link) if len(config.scenario.robots) > 1 else config.link
+        self.session = Session(lockstep_link(link) if config.lockstep else link, "simhost")
         keys = self.session.keys
         self._robots_resource = None
         if robots is not None:

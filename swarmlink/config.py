@@ -129,8 +129,8 @@ class LinkConfig:
 
 
 def hosted_link(config: LinkConfig) -> LinkConfig:
-    """The link of a process hosting several robots' agents: callbacks on Zenoh's network
-    thread (see ``LinkConfig.callback_threads``)."""
+    """The link of a process serving several robots (a host of agents, the simulator):
+    callbacks on Zenoh's network thread (see ``LinkConfig.callback_threads``)."""
     return replace(config, callback_threads=False)
 
 

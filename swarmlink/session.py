@@ -71,16 +71,20 @@ class Received(NamedTuple, Generic[M]):
 
 class Stats:
     """Counters of accepted and rejected samples by reason. ``accepted`` is written only by
-    its subscription, under the subscription's lock (one lock per sample, not two)."""
+    its subscription, under the subscription's lock (one lock per sample, not two).
+    ``total``: a session's Stats that every rejection also counts in."""
 
-    def __init__(self) -> None:
+    def __init__(self, total: "Stats | None" = None) -> None:
         self._lock = threading.Lock()
         self.accepted = 0
         self.rejected: Counter[str] = Counter()
+        self._total = total
 
     def reject(self, reason: str) -> None:
         with self._lock:
             self.rejected[reason] += 1
+        if self._total is not None:
+            self._total.reject(reason)
 
     @property
     def rejected_total(self) -> int:
@@ -197,6 +201,7 @@ class Subscription(Generic[M]):
         history: bool,
         deadline_s: float | None,
     ) -> None:
+        self._type = message_type
         self._schema = schema_of(message_type)
         self._decode = self._schema.decode
         self._callback = callback
@@ -211,7 +216,7 @@ class Subscription(Generic[M]):
         self._zsubs: dict[str, Any] = {}  # key expression -> zenoh subscriber
         self._next_index = itertools.count()
         self.deadline_s = deadline_s
-        self.stats = Stats()
+        self.stats = Stats(session._rejections)
         self._closed = False
         self.key_expr = key_expr if isinstance(key_expr, str) else ""
         self.set_key_exprs([key_expr] if isinstance(key_expr, str) else key_expr)
@@ -233,20 +238,18 @@ class Subscription(Generic[M]):
 
     def _declare(self, key_expr: str):
         index = next(self._next_index)
+        if not self._history:
+            return self._session._join_fanout(key_expr, self._type, self, index)
         fixed = None if "*" in key_expr else key_expr  # no wildcard: every sample's key
 
         def on_sample(sample: zenoh.Sample) -> None:
             self._on_sample(sample, index, fixed)
 
-        z = self._session._z
         handler = zenoh.handlers.Callback(on_sample, indirect=self._session.config.callback_threads)
-        if self._history:
-            zsub = zenoh.ext.declare_advanced_subscriber(
-                z, key_expr, handler, history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
-            )
-        else:
-            zsub = z.declare_subscriber(key_expr, handler)
-        return zsub
+        return zenoh.ext.declare_advanced_subscriber(
+            self._session._z, key_expr, handler,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+        )
 
     def _on_sample(self, sample: zenoh.Sample, index: int = 0, fixed_key: str | None = None) -> None:
         # Runs on a Zenoh thread: nothing may escape, zenoh would swallow it silently.
@@ -257,13 +260,22 @@ class Subscription(Generic[M]):
             self.stats.reject("handler_error")
 
     def _handle(self, key: str, payload: bytes, index: int = 0) -> None:
-        if self._closed:
-            return
         try:
             header, message = self._decode(payload)
         except codec.DecodeError as exc:
-            self.stats.reject(exc.reason)
-            _ratelog.warning(f"{self.key_expr}:{exc.reason}", "dropped sample on %s: %s", key, exc)
+            self._reject_payload(key, exc)
+            return
+        self._accept(key, header, message, index)
+
+    def _reject_payload(self, key: str, exc: codec.DecodeError) -> None:
+        if self._closed:
+            return
+        self.stats.reject(exc.reason)
+        _ratelog.warning(f"{self.key_expr}:{exc.reason}", "dropped sample on %s: %s", key, exc)
+
+    def _accept(self, key: str, header: codec.Header, message: M, index: int) -> None:
+        """A decoded sample heard through expression ``index``: keep it unless replayed."""
+        if self._closed:
             return
         entity = Keys.entity(key)
         stream = (entity, header.source, header.incarnation)
@@ -338,6 +350,73 @@ class Subscription(Generic[M]):
         zsubs, self._zsubs = self._zsubs, {}
         for zsub in zsubs.values():
             _undeclare(zsub)
+
+
+class _Fanout:
+    """One Zenoh subscriber on one key expression for every Subscription of a session that
+    hears it with one message type: a sample comes up from Zenoh once per process and is
+    decoded once, however many subscriptions take it (a host of agents: each cell is heard
+    by several of its agents). Each subscription keeps its own bookkeeping, in the order
+    they joined. ``join`` returns the handle ``_undeclare`` leaves by; the Zenoh subscriber
+    goes with the last one."""
+
+    def __init__(self, session: "Session", key_expr: str, message_type: type) -> None:
+        self._session = session
+        self.key_expr = key_expr
+        self._type = message_type
+        self._decode = schema_of(message_type).decode
+        self._fixed = None if "*" in key_expr else key_expr  # no wildcard: every sample's key
+        self._members: tuple[tuple[Subscription, int], ...] = ()  # replaced, never changed: read lock-free
+        self._lock = threading.Lock()
+        self._zsub = session._z.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(self._on_sample, indirect=session.config.callback_threads))
+
+    def join(self, subscription: Subscription, index: int) -> "_Membership":
+        with self._lock:
+            self._members += ((subscription, index),)
+        return _Membership(self, subscription)
+
+    def leave(self, subscription: Subscription) -> None:
+        with self._lock:
+            self._members = tuple(m for m in self._members if m[0] is not subscription)
+            last = not self._members
+        if last and self._session._drop_fanout(self):
+            _undeclare(self._zsub)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs on a Zenoh thread: nothing may escape, zenoh would swallow it silently.
+        members = self._members
+        try:
+            key = self._fixed or str(sample.key_expr)
+            try:
+                header, message = self._decode(sample.payload.to_bytes())
+            except codec.DecodeError as exc:
+                for subscription, _ in members:
+                    subscription._reject_payload(key, exc)
+                return
+        except Exception:
+            log.exception("unexpected error handling a sample on %s", self.key_expr)
+            for subscription, _ in members:
+                subscription.stats.reject("handler_error")
+            return
+        for subscription, index in members:
+            try:
+                subscription._accept(key, header, message, index)
+            except Exception:
+                log.exception("unexpected error handling a sample on %s", self.key_expr)
+                subscription.stats.reject("handler_error")
+
+
+class _Membership:
+    """A subscription's place in a ``_Fanout`` (undeclared like a Zenoh subscriber)."""
+
+    def __init__(self, fanout: _Fanout, subscription: Subscription) -> None:
+        self._fanout, self._subscription = fanout, subscription
+
+    def undeclare(self) -> None:
+        fanout, self._fanout = self._fanout, None
+        if fanout is not None:
+            fanout.leave(self._subscription)
 
 
 def _undeclare(entity) -> None:
@@ -436,6 +515,8 @@ class Session:
         self.keys = Keys(config.fleet, float(config.cell_m))
         self._entities: list[Any] = []
         self._lock = threading.Lock()
+        self._fanouts: dict[tuple[str, type], _Fanout] = {}
+        self._rejections = Stats()  # every subscription's rejections, counted as they happen
         self._closed = False
         self._z = zenoh.open(zenoh_config(config))
         _OPEN_SESSIONS.add(self)
@@ -482,6 +563,25 @@ class Session:
         self._check_open()
         return self._track(Subscription(self, key_expr, message_type, callback, history, deadline_s))
 
+    def _join_fanout(self, key_expr: str, message_type: type, subscription: Subscription,
+                     index: int) -> "_Membership":
+        """Join ``subscription`` to the session's one Zenoh subscriber on ``key_expr`` for
+        ``message_type`` (declared by the first to join)."""
+        with self._lock:
+            fanout = self._fanouts.get((key_expr, message_type))
+            if fanout is None:
+                fanout = self._fanouts[(key_expr, message_type)] = _Fanout(self, key_expr, message_type)
+            return fanout.join(subscription, index)
+
+    def _drop_fanout(self, fanout: _Fanout) -> bool:
+        """Forget ``fanout`` if no subscription joined it again meanwhile; True if it went."""
+        with self._lock:
+            with fanout._lock:
+                if fanout._members or self._fanouts.get((fanout.key_expr, fanout._type)) is not fanout:
+                    return False
+                del self._fanouts[(fanout.key_expr, fanout._type)]
+                return True
+
     def announce(self, role: str, member_id: str) -> "Token":
         """Declare this process alive as ``role``/``member_id`` until closed."""
         check_name("id", member_id)
@@ -503,14 +603,9 @@ class Session:
         self._z.put(key, payload)
 
     def rejected(self) -> dict[str, int]:
-        """Rejected-sample counts by reason over all subscriptions of this session."""
-        total: Counter[str] = Counter()
-        with self._lock:
-            entities = list(self._entities)
-        for entity in entities:
-            if isinstance(entity, Subscription):
-                total.update(entity.stats.snapshot())
-        return dict(total)
+        """Rejected-sample counts by reason over all subscriptions of this session (an
+        agent publishes them every tick: kept as they happen, not summed per call)."""
+        return self._rejections.snapshot()
 
     @property
     def closed(self) -> bool:
