@@ -35,9 +35,12 @@ static inline double sign_of(double x) {
 }
 
 /* rectangle_distance: signed distance of a point at (ahead, aside), body frame, to the
- * rectangle from rear behind to front ahead and half_width to each side. */
+ * rectangle from rear behind to front ahead and half_width to each side; or, for a point
+ * beyond a corner (both offsets positive) farther than ``below`` along either axis, that
+ * offset: hypot(x, y) >= max(x, y) (hypot is faithfully rounded), so the caller's running
+ * minimum ``below`` is kept either way, and hypot, the kernel's dearest call, is skipped. */
 static inline double rectangle_distance(double ahead, double aside, double centre_offset,
-                                        double half_length, double half_width) {
+                                        double half_length, double half_width, double below) {
     double qx = fabs(ahead - centre_offset) - half_length;
     double qy = fabs(aside) - half_width;
     double inside = nan_min(nan_max(qx, qy), 0.0);
@@ -46,6 +49,8 @@ static inline double rectangle_distance(double ahead, double aside, double centr
     /* hypot(x, +-0) is |x| exactly (C99 F.10.4.3): most samples lie beside an edge. */
     if (qy == 0.0) return qx + inside;
     if (qx == 0.0) return qy + inside;
+    if (qx > below) return qx;
+    if (qy > below) return qy;
     return hypot(qx, qy) + inside;
 }
 
@@ -241,7 +246,7 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
                     const double rx = ox[k] - me_x[k], ry = oy[k] - me_y[k];
                     const double ahead = rx * cos_h[k] + ry * sin_h[k];
                     const double aside = ry * cos_h[k] - rx * sin_h[k];
-                    const double d = rectangle_distance(ahead, aside, pt_offset, pt_half, half);
+                    const double d = rectangle_distance(ahead, aside, pt_offset, pt_half, half, rect);
                     rect = nan_min(rect, d);
                 }
                 body_h = rect - clearance;
@@ -256,13 +261,13 @@ static PyObject *backup_barrier(PyObject *self, PyObject *args) {
                         const double t0 = theirs[j][0], t1 = theirs[j][1];
                         double x = (-dx + co * t0) - so * t1, y = (-dy + so * t0) + co * t1;
                         double d = rectangle_distance(x * ct + y * st, y * ct - x * st,
-                                                      box_offset[0], box_half[0], box_width[0]);
+                                                      box_offset[0], box_half[0], box_width[0], rect);
                         rect = nan_min(rect, d);
                         const double m0 = mine[j][0], m1 = mine[j][1];
                         x = (dx + ct * m0) - st * m1;
                         y = (dy + st * m0) + ct * m1;
                         d = rectangle_distance(x * co + y * so, y * co - x * so,
-                                               box_offset[1], box_half[1], box_width[1]);
+                                               box_offset[1], box_half[1], box_width[1], rect);
                         rect = nan_min(rect, d);
                     }
                 }

@@ -407,8 +407,8 @@ class Agent:
         self._scope_at(x[:2])
         reference = self.controller.reference.state() if self.controller.reference is not None else None
         self._state_pub.publish(AgentState(
-            self.robot_id, t, tuple(float(v) for v in x), tuple(float(v) for v in vel),
-            tuple(float(v) for v in reference) if reference is not None else None, False, tick,
+            self.robot_id, t, tuple(np.asarray(x, dtype=float).tolist()), tuple(np.asarray(vel, dtype=float).tolist()),
+            tuple(np.asarray(reference, dtype=float).tolist()) if reference is not None else None, False, tick,
         ), position=(x[0], x[1]))
         return x, own.message
 
@@ -425,7 +425,7 @@ class Agent:
             out = self.controller.step(x, neighbours, obstacles, t)
         if len(out.plan):
             self._plan_pub.publish(Plan(self.robot_id, t, self.config.controller.dt,
-                                        tuple(tuple(float(v) for v in s) for s in out.plan), tick),
+                                        tuple(map(tuple, np.asarray(out.plan, dtype=float).tolist())), tick),
                                    position=(x[0], x[1]))
         stand = self.config.stand_at_goal and out.status.at_goal and abs(out.forward_speed) < 0.05
         self._cmd_pub.publish(Command(self.robot_id, "stand" if stand else "walk",

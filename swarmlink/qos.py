@@ -32,7 +32,10 @@ class QoS:
     keep_last: bool
 
 
-STATE = QoS("state", reliable=False, congestion=Congestion.DROP, priority=Priority.DATA, express=True, keep_last=True)
+# States are batched: a simulator sends every robot's state each period and the agents of
+# a host send theirs; one write per sample per link cost the receivers (syscalls, wake-ups)
+# more than the samples (swarm bench fleet: fewer late ticks, a cheaper simulator).
+STATE = QoS("state", reliable=False, congestion=Congestion.DROP, priority=Priority.DATA, express=False, keep_last=True)
 COMMAND = QoS(
     "command", reliable=True, congestion=Congestion.DROP, priority=Priority.REAL_TIME, express=True, keep_last=False
 )
