@@ -169,6 +169,7 @@ class Agent:
         self._ticks: list[Tick] = []
         self._tick_cond = threading.Condition()
         self._peer_cond = threading.Condition()  # before the subscriptions whose callbacks use it
+        self._peer_waiting = False  # a lockstep tick waits on _peer_cond
         self._plan_keys: dict[str, str] = {}  # neighbour id -> its plan's key (without cells)
         self._own_session = session is None
         link = lockstep_link(config.link) if config.lockstep else config.link
@@ -287,16 +288,21 @@ class Agent:
         self.poses.add(state.sim_time_s, (state.position[0], state.position[1], state.rpy[2]))
 
     def _on_peer_state(self, _received: Received[AgentState]) -> None:
-        with self._peer_cond:
-            self._peer_cond.notify_all()
+        self._notify_peers()
 
     def _on_plan(self, received: Received[Plan]) -> None:
         with self._plans_lock:
             key = Keys.entity(received.key)
             last = self._plans.get(key)
             self._plans[key] = (last[1] if last else None, received)
-        with self._peer_cond:
-            self._peer_cond.notify_all()
+        self._notify_peers()
+
+    def _notify_peers(self) -> None:
+        # Only a lockstep tick waits, and it sets the flag under the condition's lock
+        # before it first looks: a sample stored before that is seen, one after wakes it.
+        if self._peer_waiting:
+            with self._peer_cond:
+                self._peer_cond.notify_all()
 
     def _plan_for(self, key: str, tick: int) -> Received[Plan] | None:
         """A neighbour's newest plan from before ``tick``. In lockstep a faster neighbour may
@@ -556,14 +562,18 @@ class Agent:
         self._first_wait = False
         deadline = time.monotonic() + self.config.neighbour_wait_s
         with self._peer_cond:
-            while not ready() and not self.stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    self.neighbour_timeouts += 1
-                    _ratelog.warning(f"{self.robot_id}:neighbours", "%s: tick %d went ahead without some "
-                                     "neighbours after %.1f s", self.robot_id, tick, self.config.neighbour_wait_s)
-                    return
-                self._peer_cond.wait(min(remaining, 0.05))
+            self._peer_waiting = True
+            try:
+                while not ready() and not self.stop.is_set():
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        self.neighbour_timeouts += 1
+                        _ratelog.warning(f"{self.robot_id}:neighbours", "%s: tick %d went ahead without some "
+                                         "neighbours after %.1f s", self.robot_id, tick, self.config.neighbour_wait_s)
+                        return
+                    self._peer_cond.wait(min(remaining, 0.05))
+            finally:
+                self._peer_waiting = False
 
     def _may_be_near(self, own: np.ndarray) -> set[str]:
         """The agents that can be within range of ``own`` (x, y) world m this tick: those

@@ -265,7 +265,7 @@ class Subscription(Generic[M]):
         except codec.DecodeError as exc:
             self._reject_payload(key, exc)
             return
-        self._accept(key, header, message, index)
+        self._accept(key, Keys.entity(key), header, message, index, _monotonic())
 
     def _reject_payload(self, key: str, exc: codec.DecodeError) -> None:
         if self._closed:
@@ -273,11 +273,11 @@ class Subscription(Generic[M]):
         self.stats.reject(exc.reason)
         _ratelog.warning(f"{self.key_expr}:{exc.reason}", "dropped sample on %s: %s", key, exc)
 
-    def _accept(self, key: str, header: codec.Header, message: M, index: int) -> None:
-        """A decoded sample heard through expression ``index``: keep it unless replayed."""
+    def _accept(self, key: str, entity: str, header: codec.Header, message: M, index: int, arrived: float) -> None:
+        """A decoded sample on ``key`` (``entity``: without its cell) heard through
+        expression ``index`` at ``arrived`` (monotonic s): keep it unless replayed."""
         if self._closed:
             return
-        entity = Keys.entity(key)
         stream = (entity, header.source, header.incarnation)
         duplicate = False
         with self._lock:
@@ -287,7 +287,7 @@ class Subscription(Generic[M]):
                 duplicate = True  # the same sample through another cell or expression
             if not replayed:
                 self._last_seq[stream] = (header.seq, key, index)
-                received = _new_tuple(Received, (key, message, header, _monotonic()))
+                received = _new_tuple(Received, (key, message, header, arrived))
                 self._latest[entity] = received
                 self.stats.accepted += 1
                 if self._waiters:
@@ -307,7 +307,7 @@ class Subscription(Generic[M]):
 
     def latest(self, key: str | None = None) -> Received[M] | None:
         """The newest sample on ``key`` (its entity: any cell; or on any key, if None)."""
-        with self._cond:
+        with self._lock:  # the condition's own lock, without its Python-level __enter__
             if key is not None:
                 return self._latest.get(Keys.entity(key))
             if not self._latest:
@@ -316,7 +316,7 @@ class Subscription(Generic[M]):
 
     def all_latest(self) -> dict[str, Received[M]]:
         """The newest sample by entity key (without cells)."""
-        with self._cond:
+        with self._lock:
             return dict(self._latest)
 
     def is_stale(self, key: str, now: float | None = None) -> bool:
@@ -327,7 +327,7 @@ class Subscription(Generic[M]):
         return self.deadline_s is not None and received.age(now) > self.deadline_s
 
     def forget(self, key: str) -> None:
-        with self._cond:
+        with self._lock:
             self._latest.pop(Keys.entity(key), None)
 
     def wait_for(self, predicate: Callable[[dict[str, Received[M]]], bool], timeout_s: float) -> bool:
@@ -399,9 +399,10 @@ class _Fanout:
             for subscription, _ in members:
                 subscription.stats.reject("handler_error")
             return
+        entity, arrived = Keys.entity(key), _monotonic()
         for subscription, index in members:
             try:
-                subscription._accept(key, header, message, index)
+                subscription._accept(key, entity, header, message, index, arrived)
             except Exception:
                 log.exception("unexpected error handling a sample on %s", self.key_expr)
                 subscription.stats.reject("handler_error")
