@@ -2,8 +2,8 @@
 
 The rays are cast in a scene of their own: a MuJoCo model of only the geoms a scan can
 see, posed from the world's data before each scan. ``mj_multiRay`` visits every geom of
-the model it is given, and a world of legged robots is mostly legs it must skip (549
-geoms for 32 robots, 42 of them seen); the scene gives the same ranges, bit for bit.
+the model it is given, and a world of legged robots is mostly legs it must skip; the
+scene gives the same ranges, bit for bit.
 
 The scan plane is horizontal (a levelled LiDAR) at the trunk centre height plus
 ``height_offset``. Rays see geom groups 0 (walls, boxes, cylinders, moving obstacles) and
