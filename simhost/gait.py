@@ -28,6 +28,7 @@ frame for the legs, the levelling terms correcting for roll and pitch. Units m, 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -259,11 +260,12 @@ class GaitController:
     def clamp(self, vx: float, vy: float, wz: float) -> np.ndarray:
         """Clamp a body-frame command (m/s, m/s, rad/s) to the limits; NaN → 0."""
         lim = self.cfg.limits
-        v = np.nan_to_num(np.array([vx, vy, wz], dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
-        v[0] = np.clip(v[0], -lim.max_vx_back, lim.max_vx)
-        v[1] = np.clip(v[1], -lim.max_vy, lim.max_vy)
-        v[2] = np.clip(v[2], -lim.max_wz, lim.max_wz)
-        return v
+        # Plain floats: every driver cycle of every robot comes here (np.clip per value cost
+        # more than the rest of the command path); min(max()) is np.clip for a number.
+        vx, vy, wz = (c if math.isfinite(c) else 0.0 for c in (float(vx), float(vy), float(wz)))
+        return np.array([min(max(vx, -lim.max_vx_back), lim.max_vx),
+                         min(max(vy, -lim.max_vy), lim.max_vy),
+                         min(max(wz, -lim.max_wz), lim.max_wz)])
 
     def set_command(self, i: int, mode: str, vx: float = 0.0, vy: float = 0.0, wz: float = 0.0):
         """Request ``mode`` (a name in ``MODE_BY_NAME``) and a velocity for robot i.
