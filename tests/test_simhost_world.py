@@ -13,7 +13,8 @@ from scenarios.model import Box, Cylinder, MovingObstacle, RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost.mjcf import scenario_xml
 from simhost.robots import XG, XG_BLACK, robot_type
-from simhost.world import World, WorldConfig, moving_obstacle_xy
+from simhost.gait import roll_pitch_yaw
+from simhost.world import World, WorldConfig, moving_obstacle_xy, quat_to_rot
 
 
 def _scenario(*robots: RobotSpec, **arena) -> Scenario:
@@ -124,3 +125,27 @@ def test_kinematic_mode_is_opt_in_and_moves_bases_directly():
     assert s.velocity[0] == pytest.approx(0.5, abs=1e-6)
     assert s.position[2] == pytest.approx(XG.stand_height)
     assert summary.robot_robot_collisions >= 1  # they pass through each other, contact counted
+
+
+@pytest.mark.parametrize("locomotion", ["legged", "kinematic"])
+def test_robot_states_follow_every_step_though_frames_are_computed_once_per_step(locomotion):
+    """World.robot_state reads the trunk frames computed once per physics step for all
+    robots: after every step each robot's quaternion, roll-pitch-yaw and body velocity are
+    those of its own qpos and qvel now (a cache that went stale would repeat old ones)."""
+    sc = _scenario(RobotSpec("a"), RobotSpec("b", start=(1.5, 0.5, 1.0)), walls=False)
+    with World(sc, WorldConfig(locomotion=locomotion)) as w:
+        seen = set()
+        for k in range(12):
+            for i, rid in enumerate(w.robot_ids):
+                w.set_command(rid, "walk", 0.4, 0.0, 0.5 * (-1) ** i)
+            w.step(0.05)
+            for i, rid in enumerate(w.robot_ids):
+                s = w.robot_state(rid)
+                a, dof = w._root_qpos[i], w._root_dof[i]
+                quat = w.data.qpos[a + 3 : a + 7]
+                rot = quat_to_rot(quat[None])[0]
+                assert s.quaternion == tuple(float(v) for v in quat)
+                assert s.rpy == tuple(float(v) for v in roll_pitch_yaw(rot[None])[0])
+                assert s.velocity == tuple(float(v) for v in rot.T @ w.data.qvel[dof : dof + 3])
+                seen.add(s.rpy[2])
+        assert len(seen) > 12  # headings changed from step to step
