@@ -10,7 +10,6 @@ per process, not per robot) are shared. In deployment every robot runs its own p
 
 from __future__ import annotations
 
-import gc
 import logging
 import threading
 from typing import Sequence
@@ -56,9 +55,6 @@ def main(configs: Sequence[AgentConfig], stop: threading.Event | None = None) ->
         for config in configs:
             agents.append(Agent(config, stop, session=session, compute_lock=compute))
         log.info("hosting %d agents: %s", len(agents), ", ".join(a.robot_id for a in agents))
-        # What set-up built lives as long as the process: keep the collector's full passes,
-        # which the agents' allocations trigger, from walking it again and again.
-        gc.freeze()
 
         def loop(agent: Agent, phase_s: float) -> None:
             try:

@@ -170,7 +170,6 @@ class Agent:
         self._tick_cond = threading.Condition()
         self._peer_cond = threading.Condition()  # before the subscriptions whose callbacks use it
         self._peer_waiting = False  # a lockstep tick waits on _peer_cond
-        self._plan_keys: dict[str, str] = {}  # neighbour id -> its plan's key (without cells)
         self._own_session = session is None
         link = lockstep_link(config.link) if config.lockstep else config.link
         self.session = Session(link, f"agent-{rid}") if session is None else session
@@ -357,8 +356,7 @@ class Agent:
             if age > self.config.neighbour_deadline_s:
                 lost[rid] = (np.array(msg.state[:2], dtype=float), age)
                 continue
-            plan_key = self._plan_keys.get(rid) or self._plan_keys.setdefault(rid, keys.agent(rid, "plan"))
-            plan_rx = self._plan_for(plan_key, tick)
+            plan_rx = self._plan_for(keys.agent(rid, "plan"), tick)
             plan = plan_rx.message if plan_rx is not None else None
             out[rid] = NeighbourInfo(
                 state=np.array(msg.state),

@@ -79,18 +79,19 @@ class ScanScene:
         geoms = np.flatnonzero(groups[np.clip(source.geom_group, 0, len(groups) - 1)] != 0)
         if any(int(source.geom_type[g]) not in _PRIMITIVES for g in geoms):
             return None
-        world, bodies = [], {}
+        # Scene body 0 (the world) holds the world's geoms, then one body per source body.
+        by_body: dict[int, list[tuple[int, str]]] = {0: []}
         for g in geoms:
             name, n = _PRIMITIVES[int(source.geom_type[g])]
             size = " ".join(repr(float(v)) for v in source.geom_size[g][:n])
             xml = f'<geom type="{name}" size="{size}" group="0" contype="0" conaffinity="0"/>'
-            body = int(source.geom_bodyid[g])
-            (world if body == 0 else bodies.setdefault(body, [])).append(xml)
-        xml = "".join(world) + "".join(f'<body name="b{b}">{"".join(gs)}</body>' for b, gs in bodies.items())
+            by_body.setdefault(int(source.geom_bodyid[g]), []).append((int(g), xml))
+        world = by_body.pop(0)
+        xml = "".join(x for _, x in world) + "".join(
+            f'<body name="b{b}">{"".join(x for _, x in members)}</body>' for b, members in by_body.items())
         model = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{xml}</worldbody></mujoco>")
-        order = np.array([g for g in geoms if source.geom_bodyid[g] == 0]
-                         + [g for b in bodies for g in geoms if source.geom_bodyid[g] == b], dtype=int)
-        body_of = {b: k + 1 for k, b in enumerate(bodies)}
+        order = np.array([g for members in (world, *by_body.values()) for g, _ in members], dtype=int)
+        body_of = {b: k + 1 for k, b in enumerate(by_body)}
         return cls(model, mujoco.MjData(model), order, body_of)
 
     def pose(self, source: mujoco.MjData) -> None:

@@ -202,8 +202,7 @@ class Subscription(Generic[M]):
         deadline_s: float | None,
     ) -> None:
         self._type = message_type
-        self._schema = schema_of(message_type)
-        self._decode = self._schema.decode
+        schema_of(message_type)  # an unsupported type fails here, at subscribe
         self._callback = callback
         self._session = session
         self._history = history
@@ -238,34 +237,9 @@ class Subscription(Generic[M]):
 
     def _declare(self, key_expr: str):
         index = next(self._next_index)
-        if not self._history:
-            return self._session._join_fanout(key_expr, self._type, self, index)
-        fixed = None if "*" in key_expr else key_expr  # no wildcard: every sample's key
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            self._on_sample(sample, index, fixed)
-
-        handler = zenoh.handlers.Callback(on_sample, indirect=self._session.config.callback_threads)
-        return zenoh.ext.declare_advanced_subscriber(
-            self._session._z, key_expr, handler,
-            history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
-        )
-
-    def _on_sample(self, sample: zenoh.Sample, index: int = 0, fixed_key: str | None = None) -> None:
-        # Runs on a Zenoh thread: nothing may escape, zenoh would swallow it silently.
-        try:
-            self._handle(fixed_key or str(sample.key_expr), sample.payload.to_bytes(), index)
-        except Exception:
-            log.exception("unexpected error handling a sample on %s", self.key_expr)
-            self.stats.reject("handler_error")
-
-    def _handle(self, key: str, payload: bytes, index: int = 0) -> None:
-        try:
-            header, message = self._decode(payload)
-        except codec.DecodeError as exc:
-            self._reject_payload(key, exc)
-            return
-        self._accept(key, Keys.entity(key), header, message, index, _monotonic())
+        if self._history:  # a late-joiner query of its own: not shared
+            return _Fanout(self._session, key_expr, self._type, history=True).join(self, index)
+        return self._session._join_fanout(key_expr, self._type, self, index)
 
     def _reject_payload(self, key: str, exc: codec.DecodeError) -> None:
         if self._closed:
@@ -358,18 +332,26 @@ class _Fanout:
     decoded once, however many subscriptions take it (a host of agents: each cell is heard
     by several of its agents). Each subscription keeps its own bookkeeping, in the order
     they joined. ``join`` returns the handle ``_undeclare`` leaves by; the Zenoh subscriber
-    goes with the last one."""
+    goes with the last one. A ``history`` subscription (late-joiner query) has one of its
+    own, outside the session's."""
 
-    def __init__(self, session: "Session", key_expr: str, message_type: type) -> None:
+    def __init__(self, session: "Session", key_expr: str, message_type: type, history: bool = False) -> None:
         self._session = session
         self.key_expr = key_expr
         self._type = message_type
+        self._shared = not history  # a history subscription's own fan-out is not in the session's
         self._decode = schema_of(message_type).decode
         self._fixed = None if "*" in key_expr else key_expr  # no wildcard: every sample's key
         self._members: tuple[tuple[Subscription, int], ...] = ()  # replaced, never changed: read lock-free
         self._lock = threading.Lock()
-        self._zsub = session._z.declare_subscriber(
-            key_expr, zenoh.handlers.Callback(self._on_sample, indirect=session.config.callback_threads))
+        handler = zenoh.handlers.Callback(self._on_sample, indirect=session.config.callback_threads)
+        if history:
+            self._zsub = zenoh.ext.declare_advanced_subscriber(
+                session._z, key_expr, handler,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1),
+            )
+        else:
+            self._zsub = session._z.declare_subscriber(key_expr, handler)
 
     def join(self, subscription: Subscription, index: int) -> "_Membership":
         with self._lock:
@@ -380,7 +362,7 @@ class _Fanout:
         with self._lock:
             self._members = tuple(m for m in self._members if m[0] is not subscription)
             last = not self._members
-        if last and self._session._drop_fanout(self):
+        if last and (not self._shared or self._session._drop_fanout(self)):
             _undeclare(self._zsub)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

@@ -14,6 +14,14 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 
 
+def walk_every_robot(world, speed_m_s: float, turn_rad_s: float, duration_s: float) -> None:
+    """Command every robot of a simhost World to walk at ``speed_m_s``, turning at
+    ``turn_rad_s`` one way and its neighbour in the list the other, then step ``duration_s``."""
+    for i, rid in enumerate(world.robot_ids):
+        world.set_command(rid, "walk", speed_m_s, 0.0, turn_rad_s * (-1) ** i)
+    world.step(duration_s)
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

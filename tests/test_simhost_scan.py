@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from conftest import walk_every_robot
 from scenarios.model import Box, Cylinder, MovingObstacle, RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost.scan import ScanConfig
@@ -75,10 +76,8 @@ def test_scans_cast_in_the_scan_scene_equal_scans_cast_in_the_whole_world():
         scanner = w.scanner
         assert scanner._scene is not None and scanner._scene.model.ngeom < w.model.ngeom
         hits = 0
-        for step in range(6):
-            for i, rid in enumerate(w.robot_ids):
-                w.set_command(rid, "walk", 0.4, 0.0, 0.3 * (-1) ** i)
-            w.step(0.4)
+        for _ in range(6):
+            walk_every_robot(w, 0.4, 0.3, 0.4)
             for i, rid in enumerate(w.robot_ids):
                 scan = w.scan(rid)
                 body = int(scanner.trunk_bodies[i])

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import needs_go2
+from conftest import needs_go2, walk_every_robot
 from scenarios.model import Box, Cylinder, MovingObstacle, RobotSpec, Scenario
 from scenarios.model import World as Arena
 from simhost.mjcf import scenario_xml
@@ -135,10 +135,8 @@ def test_robot_states_follow_every_step_though_frames_are_computed_once_per_step
     sc = _scenario(RobotSpec("a"), RobotSpec("b", start=(1.5, 0.5, 1.0)), walls=False)
     with World(sc, WorldConfig(locomotion=locomotion)) as w:
         seen = set()
-        for k in range(12):
-            for i, rid in enumerate(w.robot_ids):
-                w.set_command(rid, "walk", 0.4, 0.0, 0.5 * (-1) ** i)
-            w.step(0.05)
+        for _ in range(12):
+            walk_every_robot(w, 0.4, 0.5, 0.05)
             for i, rid in enumerate(w.robot_ids):
                 s = w.robot_state(rid)
                 a, dof = w._root_qpos[i], w._root_dof[i]
